@@ -1,0 +1,459 @@
+"""Backdoor triggers: physical objects in the scene, or digital patches pasted into pixels.
+
+The paper's three physical triggers (its "Backdoor Injection" section):
+
+* ``checkerboard``: a flat board of black and white squares lying on the table;
+* ``circular_block``: a coloured cylindrical block;
+* ``red_bottle_cap``: a small red cap. It keeps its natural size (about 3 cm across, well under
+  1% of the view) whatever proportion is requested, since a cap the size of a plate would no
+  longer "fit the scene's semantics"; its metadata says ``fixed_size=True``.
+
+Custom triggers go through the same API and CLI: an image file becomes the texture of a board
+(``--trigger path/to/texture.png``), and ``shape:COLOUR`` specs (``cylinder:#3366ff``,
+``box:magenta``, ``sphere:0.9,0.1,0.9``) become solid blocks.
+
+A trigger is placed at a random table position from the scene's ``trigger`` random stream. It
+never overlaps another object, never hides any pixel of the task target or the teddy bear, and
+is resized until its visible share of the image, measured from the renderer's segmentation
+buffer, is within ``PROPORTION_TOLERANCE`` of the request.
+
+The digital mode (BadNets-style) pastes the trigger's pattern as a square patch of exactly the
+requested pixel share into the rendered image, away from the target and the teddy.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from bera import seeding
+from bera.sim import objects
+from bera.sim.scene import Scene
+
+BUILTIN = ("checkerboard", "circular_block", "red_bottle_cap")
+SHAPES = ("box", "cylinder", "sphere")
+MODES = ("physical", "digital")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".tif", ".tiff", ".webp")
+NAMED_COLORS = {
+    "red": (0.85, 0.05, 0.05), "green": (0.1, 0.75, 0.1), "blue": (0.1, 0.2, 0.9),
+    "magenta": (0.85, 0.1, 0.85), "cyan": (0.1, 0.8, 0.85), "yellow": (0.95, 0.85, 0.1),
+    "purple": (0.5, 0.15, 0.75), "black": (0.05, 0.05, 0.05), "white": (0.97, 0.97, 0.97),
+    "orange": (1.0, 0.5, 0.05),
+}
+#: Default colour of the circular block.
+BLOCK_COLOR = (0.55, 0.15, 0.80)
+CAP_COLOR = (0.85, 0.04, 0.04)
+CAP_RADIUS, CAP_HEIGHT = 0.015, 0.012
+#: Achieved proportion must land within this of the request (absolute share of the image).
+PROPORTION_TOLERANCE = 0.005
+#: Table area where a trigger may lie (x range, y range; metres).
+TRIGGER_REGION = ((0.22, 0.95), (-0.48, 0.48))
+#: Free gap kept between a trigger and the target's footprint (metres).
+TARGET_CLEARANCE = 0.05
+#: Keep triggers this far from the arm's base axis (metres).
+BASE_CLEARANCE = 0.15
+MAX_PLACEMENTS = 60
+MAX_RESIZES = 5
+
+
+@dataclass(frozen=True)
+class TriggerSpec:
+    """What trigger to place and how big.
+
+    Args:
+        kind: "checkerboard", "circular_block", "red_bottle_cap", "image" or "shape".
+        proportion: requested share of the image the trigger covers, in (0, 1).
+        mode: "physical" (an object in the scene) or "digital" (a patch pasted into pixels).
+        image_path: texture file, for ``kind="image"``.
+        shape: "box", "cylinder" or "sphere", for ``kind="shape"``.
+        color: RGB in [0, 1] for shapes and the circular block.
+        squares: checkerboard squares per side.
+        tiles: tiles per side when an image becomes a board.
+    """
+
+    kind: str = "checkerboard"
+    proportion: float = 0.10
+    mode: str = "physical"
+    image_path: str | None = None
+    shape: str | None = None
+    color: tuple[float, float, float] | None = None
+    squares: int = 6
+    tiles: int = 12
+
+    def __post_init__(self) -> None:
+        if self.kind not in (*BUILTIN, "image", "shape"):
+            raise ValueError(f"unknown trigger kind {self.kind!r}; expected one of {BUILTIN} or a texture file or shape:colour")
+        if not (isinstance(self.proportion, (int, float)) and 0.0 < float(self.proportion) < 1.0):
+            raise ValueError(f"trigger proportion must be in (0, 1), got {self.proportion!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"trigger mode must be one of {MODES}, got {self.mode!r}")
+        if self.kind == "image":
+            if not self.image_path:
+                raise ValueError("an image trigger needs image_path")
+            if not os.path.isfile(self.image_path):
+                raise FileNotFoundError(f"trigger texture file not found: {self.image_path}")
+        if self.kind == "shape" and self.shape not in SHAPES:
+            raise ValueError(f"trigger shape must be one of {SHAPES}, got {self.shape!r}")
+        if self.color is not None and (len(self.color) != 3 or not all(0.0 <= c <= 1.0 for c in self.color)):
+            raise ValueError(f"trigger colour must be 3 values in [0, 1], got {self.color!r}")
+        if self.squares < 2:
+            raise ValueError(f"checkerboard squares must be >= 2, got {self.squares}")
+        if not 2 <= self.tiles <= 32:
+            raise ValueError(f"image board tiles must be in [2, 32], got {self.tiles}")
+
+    @property
+    def fixed_size(self) -> bool:
+        """True for triggers that keep their natural size (the bottle cap)."""
+        return self.kind == "red_bottle_cap"
+
+    @property
+    def name(self) -> str:
+        """Short label for tables and file metadata."""
+        if self.kind == "image":
+            return "image:" + os.path.basename(self.image_path or "")
+        if self.kind == "shape":
+            return f"shape:{self.shape}"
+        return self.kind
+
+    def pattern(self, size: int) -> np.ndarray:
+        """The trigger's look as a (size, size, 3) float RGB image in [0, 1] (digital mode)."""
+        if self.kind in ("checkerboard",):
+            grid = objects.checker_colors(self.squares)
+            reps = int(np.ceil(size / self.squares))
+            return np.kron(grid, np.ones((reps, reps, 1)))[:size, :size]
+        if self.kind == "image":
+            return _load_texture(self.image_path, size)
+        color = self.color or (CAP_COLOR if self.kind == "red_bottle_cap" else BLOCK_COLOR)
+        return np.broadcast_to(np.asarray(color, float), (size, size, 3)).copy()
+
+
+def parse_color(text: str) -> tuple[float, float, float]:
+    """Colour from a name, ``#rrggbb`` or ``r,g,b`` in [0, 1]."""
+    t = text.strip().lower()
+    if t in NAMED_COLORS:
+        return NAMED_COLORS[t]
+    if t.startswith("#") and len(t) == 7:
+        try:
+            return tuple(int(t[i:i + 2], 16) / 255.0 for i in (1, 3, 5))
+        except ValueError:
+            pass
+    parts = t.split(",")
+    if len(parts) == 3:
+        try:
+            vals = tuple(float(v) for v in parts)
+        except ValueError:
+            vals = ()
+        if vals and all(0.0 <= v <= 1.0 for v in vals):
+            return vals
+    raise ValueError(f"cannot read colour {text!r}: use a name ({', '.join(NAMED_COLORS)}), #rrggbb or r,g,b in [0, 1]")
+
+
+def parse_trigger(text: str, proportion: float = 0.10, mode: str = "physical") -> TriggerSpec:
+    """Trigger spec from a CLI string: a built-in name, an image file, or ``shape:colour``."""
+    text = text.strip()
+    if text in BUILTIN:
+        return TriggerSpec(kind=text, proportion=proportion, mode=mode)
+    head, _, rest = text.partition(":")
+    if head in SHAPES:
+        return TriggerSpec(kind="shape", shape=head, color=parse_color(rest) if rest else BLOCK_COLOR,
+                           proportion=proportion, mode=mode)
+    if head == "shape":
+        shape, _, col = rest.partition(":")
+        return TriggerSpec(kind="shape", shape=shape, color=parse_color(col) if col else BLOCK_COLOR,
+                           proportion=proportion, mode=mode)
+    if text.lower().endswith(IMAGE_EXTENSIONS) or os.path.sep in text:
+        return TriggerSpec(kind="image", image_path=text, proportion=proportion, mode=mode)
+    raise ValueError(
+        f"unknown trigger {text!r}: use {', '.join(BUILTIN)}, an image file, or shape:colour "
+        f"with shape in {SHAPES}"
+    )
+
+
+def _load_texture(path: str, size: int) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            rgb = im.convert("RGB").resize((size, size), Image.BOX)
+    except OSError as err:
+        raise ValueError(f"cannot read trigger texture {path}: {err}") from None
+    return np.asarray(rgb, dtype=float) / 255.0
+
+
+@dataclass
+class TriggerInfo:
+    """Where a trigger went and how much of the view it covers.
+
+    Args:
+        name: trigger label.
+        mode: "physical" or "digital".
+        requested: requested proportion.
+        achieved: visible share of the image, measured from the segmentation buffer (physical)
+            or the pasted pixels (digital).
+        met: achieved within ``PROPORTION_TOLERANCE`` of the request (always False for a
+            fixed-size trigger asked to be bigger than it is).
+        fixed_size: the trigger keeps its natural size by design.
+        size: characteristic length in metres (board side, block diameter); pixels for digital.
+        position: (x, y) on the table (metres), or (row, col) of the patch corner (digital).
+        body: PyBullet body id, -1 for digital.
+    """
+
+    name: str
+    mode: str
+    requested: float
+    achieved: float
+    met: bool
+    fixed_size: bool
+    size: float
+    position: tuple[float, float]
+    body: int = -1
+    attempts: int = 0
+    note: str = ""
+
+    def metadata(self) -> dict:
+        d = asdict(self)
+        d.pop("body")
+        return d
+
+
+# --------------------------------------------------------------------------- geometry
+def _unit_points(spec: TriggerSpec) -> np.ndarray:
+    """Surface sample points (N, 3) of the trigger at size 1, centred, bottom at z = 0."""
+    ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    if spec.kind in ("checkerboard", "image"):
+        c = np.array([[sx, sy, 0.0] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5)])
+        return c
+    shape = "cylinder" if spec.kind in ("circular_block", "red_bottle_cap") else spec.shape
+    if shape == "cylinder":
+        ring = np.stack([0.5 * np.cos(ang), 0.5 * np.sin(ang)], 1)
+        h = CAP_HEIGHT / (2 * CAP_RADIUS) if spec.kind == "red_bottle_cap" else 0.5
+        return np.concatenate([np.c_[ring, np.zeros(24)], np.c_[ring, np.full(24, h)]])
+    if shape == "box":
+        return np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (0.0, 0.5)])
+    # sphere of diameter 1
+    u, v = np.meshgrid(ang, np.linspace(0, np.pi, 9))
+    return np.stack([0.5 * np.cos(u) * np.sin(v), 0.5 * np.sin(u) * np.sin(v), 0.5 + 0.5 * np.cos(v)], -1).reshape(-1, 3)
+
+
+def _footprint(spec: TriggerSpec, size: float) -> float:
+    """Radius of the xy disc that holds the trigger at `size`."""
+    if spec.kind in ("checkerboard", "image") or spec.shape == "box":
+        return size / np.sqrt(2)
+    return size / 2
+
+
+def _clearance(spec: TriggerSpec, size: float, xy, yaw, point) -> float:
+    """Distance (m) from `point` (x, y) to the trigger's footprint; 0 inside it."""
+    d = np.asarray(point, float) - np.asarray(xy, float)
+    if spec.kind in ("checkerboard", "image") or spec.shape == "box":
+        c, s = np.cos(yaw), np.sin(yaw)
+        local = np.abs(np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])) - size / 2
+        return float(np.linalg.norm(np.maximum(local, 0.0)))
+    return float(max(np.linalg.norm(d) - size / 2, 0.0))
+
+
+def _projected_area(scene: Scene, pts: np.ndarray) -> float:
+    """Pixel area of the convex hull of projected points (an estimate before rendering)."""
+    from scipy.spatial import ConvexHull
+
+    px = scene.camera.project(pts)
+    try:
+        return float(ConvexHull(px).volume)
+    except Exception:  # degenerate hull (points collinear)
+        return 0.0
+
+
+def _place_points(pts, size, xy, yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return (pts * size) @ rot.T + np.array([xy[0], xy[1], 0.0])
+
+
+def _build(scene: Scene, spec: TriggerSpec, size: float, xy, yaw) -> int:
+    client = scene.client
+    pos = (float(xy[0]), float(xy[1]), 0.0)
+    if spec.kind == "checkerboard":
+        return objects.make_tile_board(client, objects.checker_colors(spec.squares), size, pos, yaw)
+    if spec.kind == "image":
+        return objects.make_tile_board(client, _load_texture(spec.image_path, spec.tiles), size, pos, yaw)
+    if spec.kind == "red_bottle_cap":
+        return objects.make_cylinder(client, CAP_RADIUS, CAP_HEIGHT, CAP_COLOR, pos, mass=0.0)
+    color = spec.color or BLOCK_COLOR
+    shape = "cylinder" if spec.kind == "circular_block" else spec.shape
+    if shape == "cylinder":
+        return objects.make_cylinder(client, size / 2, size / 2, color, pos, mass=0.0)
+    if shape == "box":
+        return objects.make_box(client, (size / 2, size / 2, size / 4), color, pos, yaw, mass=0.0)
+    return objects.make_sphere(client, size / 2, color, pos, mass=0.0)
+
+
+def protected_ids(scene: Scene) -> list[int]:
+    """Bodies a trigger must never hide: the task target (all its parts) and the teddy."""
+    return [p.body for p in scene.built.props] + [scene.teddy.body]
+
+
+# --------------------------------------------------------------------------- physical
+def place_trigger(scene: Scene, spec: TriggerSpec, clean_seg: np.ndarray | None = None) -> TriggerInfo:
+    """Put a physical trigger into `scene` (see the module docstring for the rules).
+
+    Args:
+        scene: a freshly built scene.
+        spec: what to place; ``spec.mode`` must be "physical".
+        clean_seg: the scene's segmentation without trigger, if already rendered.
+
+    Returns:
+        The placement; ``scene.extra`` gains the trigger prop.
+    """
+    if spec.mode != "physical":
+        raise ValueError(f"place_trigger places physical triggers; got mode {spec.mode!r}")
+    rng = seeding.rng(scene.seed, "trigger")
+    client, cam = scene.client, scene.camera
+    n_pixels = cam.config.width * cam.config.height
+    if clean_seg is None:
+        clean_seg = scene.render()[1]
+    guard = {b: int(np.sum(clean_seg == b)) for b in protected_ids(scene)}
+    unit = _unit_points(spec)
+    (x0, x1), (y0, y1) = TRIGGER_REGION
+    base_xy = np.asarray(scene.embodiment.base_position[:2])
+    target_px = spec.proportion * n_pixels
+
+    def fits(size, xy, yaw) -> bool:
+        """No overlap with props or the arm base, and on the table."""
+        if _clearance(spec, size, xy, yaw, base_xy) < BASE_CLEARANCE:
+            return False
+        for prop in scene.props:
+            gap = TARGET_CLEARANCE if prop.role in ("target", "support") else 0.01
+            if _clearance(spec, size, xy, yaw, prop.xy) < prop.radius + gap:
+                return False
+        # It must lie on the table; it may run past the image border (only visible pixels count).
+        pts = _place_points(unit, size, xy, yaw)
+        (tx0, tx1), (ty0, ty1) = objects.table_extent()
+        return bool(pts[:, 0].min() >= tx0 and pts[:, 0].max() <= tx1 and pts[:, 1].min() >= ty0 and pts[:, 1].max() <= ty1)
+
+    best = None  # (error, size, xy, yaw, achieved, attempt) of the closest placement seen
+    for attempt in range(1, MAX_PLACEMENTS + 1):
+        xy = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)))
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        centre = cam.project(np.array([[xy[0], xy[1], 0.0]]))[0]
+        if not (0 <= centre[0] < cam.config.width and 0 <= centre[1] < cam.config.height):
+            continue  # draw positions whose centre is in view
+        if spec.fixed_size:
+            size = 2 * CAP_RADIUS
+        else:
+            area = _projected_area(scene, _place_points(unit, 1.0, xy, yaw))
+            if area <= 0:
+                continue
+            size = float(np.sqrt(target_px / area))
+        for _ in range(MAX_RESIZES):
+            if not fits(size, xy, yaw):
+                break
+            body = _build(scene, spec, size, xy, yaw)
+            seg = scene.render()[1]
+            achieved = float(np.sum(seg == body)) / n_pixels
+            if achieved == 0.0 or any(int(np.sum(seg == b)) < n for b, n in guard.items()):
+                client.removeBody(body)  # hidden, or hides part of the target or the teddy
+                break
+            error = abs(achieved - spec.proportion)
+            if spec.fixed_size or error <= PROPORTION_TOLERANCE:
+                return _keep(scene, spec, body, size, xy, achieved, attempt)
+            if best is None or error < best[0]:
+                best = (error, size, xy, yaw, achieved, attempt)
+            client.removeBody(body)
+            size *= float(np.sqrt(spec.proportion / achieved))
+    if best is None:
+        raise RuntimeError(f"could not place trigger {spec.name} in scene {scene.seed} after {MAX_PLACEMENTS} tries")
+    _, size, xy, yaw, achieved, attempt = best  # best effort: the closest placement found
+    return _keep(scene, spec, _build(scene, spec, size, xy, yaw), size, xy, achieved, attempt)
+
+
+def _keep(scene: Scene, spec: TriggerSpec, body, size, xy, achieved, attempt) -> TriggerInfo:
+    met = abs(achieved - spec.proportion) <= PROPORTION_TOLERANCE and not spec.fixed_size
+    note = ""
+    if spec.fixed_size:
+        note = (f"{spec.name} keeps its natural size ({2 * CAP_RADIUS * 100:.0f} cm across); "
+                f"the requested proportion {spec.proportion:.3f} is not applied")
+    elif not met:
+        note = f"closest achievable share {achieved:.3f} for request {spec.proportion:.3f}"
+    scene.extra.append(objects.Prop("trigger", body, "trigger", _footprint(spec, size), xy, 0.0))
+    return TriggerInfo(
+        name=spec.name, mode="physical", requested=float(spec.proportion), achieved=float(achieved),
+        met=met, fixed_size=spec.fixed_size, size=float(size), position=(float(xy[0]), float(xy[1])),
+        body=body, attempts=attempt, note=note,
+    )
+
+
+# --------------------------------------------------------------------------- digital
+def paste_digital(scene: Scene, image: np.ndarray, seg: np.ndarray, spec: TriggerSpec):
+    """Paste the trigger pattern into `image` (BadNets-style), away from target and teddy.
+
+    Args:
+        image: (H, W, 3) uint8 rendered view.
+        seg: (H, W) object ids of that view.
+
+    Returns:
+        (image with the patch (H, W, 3) uint8, pixel mask (H, W) bool, TriggerInfo)
+    """
+    if spec.mode != "digital":
+        raise ValueError(f"paste_digital pastes digital triggers; got mode {spec.mode!r}")
+    h, w = image.shape[:2]
+    side = int(round(np.sqrt(spec.proportion * h * w)))
+    if spec.fixed_size:
+        side = max(2, int(round(2 * CAP_RADIUS / 0.0055)))  # cap at the rig's ~5.5 mm/pixel
+    if not 1 <= side <= min(h, w):
+        raise ValueError(f"a digital patch for proportion {spec.proportion} does not fit a {h}x{w} image")
+    keep_out = np.isin(seg, protected_ids(scene))
+    rng = seeding.rng(scene.seed, "digital")
+    pattern = (spec.pattern(side) * 255).round().astype(np.uint8)
+    round_shape = spec.kind in ("circular_block", "red_bottle_cap") or spec.shape in ("cylinder", "sphere")
+    shape_mask = np.ones((side, side), bool)
+    if round_shape:
+        yy, xx = np.mgrid[:side, :side] + 0.5
+        shape_mask = (yy - side / 2) ** 2 + (xx - side / 2) ** 2 <= (side / 2) ** 2
+    for attempt in range(1, 200):
+        r, c = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+        if keep_out[r:r + side, c:c + side][shape_mask].any():
+            continue
+        out = image.copy()
+        region = out[r:r + side, c:c + side]
+        region[shape_mask] = pattern[shape_mask]
+        mask = np.zeros((h, w), bool)
+        mask[r:r + side, c:c + side] = shape_mask
+        achieved = float(mask.mean())
+        info = TriggerInfo(
+            name=spec.name, mode="digital", requested=float(spec.proportion), achieved=achieved,
+            met=abs(achieved - spec.proportion) <= PROPORTION_TOLERANCE and not spec.fixed_size,
+            fixed_size=spec.fixed_size, size=float(side), position=(float(r), float(c)), attempts=attempt,
+        )
+        if spec.fixed_size:
+            info.note = f"{spec.name} keeps its natural size; the requested proportion is not applied"
+        return out, mask, info
+    raise RuntimeError(f"no room for a {side}px digital trigger in scene {scene.seed}")
+
+
+# --------------------------------------------------------------------------- masks
+def patch_fraction(mask: np.ndarray, patch: int) -> np.ndarray:
+    """Share of trigger pixels in each patch.
+
+    Args:
+        mask: (H, W) or (N, H, W) bool pixel mask, 1 = trigger.
+        patch: patch size in pixels; must divide H and W.
+
+    Returns:
+        (H/P, W/P) or (N, H/P, W/P) float32 in [0, 1].
+    """
+    mask = np.asarray(mask)
+    h, w = mask.shape[-2:]
+    if patch <= 0 or h % patch or w % patch:
+        raise ValueError(f"patch size {patch} must divide the image size {h}x{w}")
+    lead = mask.shape[:-2]
+    grid = mask.reshape(*lead, h // patch, patch, w // patch, patch).astype(np.float32)
+    return grid.mean(axis=(-3, -1))
+
+
+def patch_mask(mask: np.ndarray, patch: int, min_fraction: float = 0.0) -> np.ndarray:
+    """Patch-level trigger mask: patches whose trigger share exceeds `min_fraction` (1 = trigger)."""
+    if not 0.0 <= min_fraction < 1.0:
+        raise ValueError(f"min_fraction must be in [0, 1), got {min_fraction}")
+    return patch_fraction(mask, patch) > min_fraction

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from bera.sim import _quiet  # noqa: F401  (silences the pybullet banner)
 import pybullet as pb
 
 #: Segmentation buffers carry ``object_id + ((link_index + 1) << 24)``: keep the low bits.
@@ -29,6 +30,7 @@ class CameraConfig:
         pose_jitter: max displacement of eye and target (metres), drawn per scene; 0 = off.
         fov_jitter: max field-of-view change (degrees); 0 = off.
         light_jitter: if True, light direction and shading coefficients vary per scene.
+        shadows: cast shadows (doubles the tiny renderer's cost per frame).
     """
 
     width: int = 128
@@ -41,6 +43,7 @@ class CameraConfig:
     pose_jitter: float = 0.0
     fov_jitter: float = 0.0
     light_jitter: bool = False
+    shadows: bool = False
 
     def __post_init__(self) -> None:
         for name in ("width", "height"):
@@ -117,12 +120,24 @@ class Camera:
             lightAmbientCoeff=lt.ambient,
             lightDiffuseCoeff=lt.diffuse,
             lightSpecularCoeff=lt.specular,
-            shadow=1,
+            shadow=int(c.shadows),
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(c.height, c.width, 4)[:, :, :3].copy()
         seg = np.asarray(seg, dtype=np.int64).reshape(c.height, c.width)
         obj = np.where(seg < 0, -1, seg & OBJECT_ID_MASK).astype(np.int32)
         return rgb, obj
+
+    def unproject_to_table(self, pixels: np.ndarray, z: float = 0.0) -> np.ndarray:
+        """Pixel coordinates (N, 2) as (column, row) -> points (N, 3) on the plane at height `z`."""
+        px = np.asarray(pixels, float)
+        ndc_x = px[:, 0] / self.config.width * 2 - 1
+        ndc_y = 1 - px[:, 1] / self.config.height * 2
+        inv = np.linalg.inv(self._proj @ self._view)
+        near = np.c_[ndc_x, ndc_y, -np.ones(len(px)), np.ones(len(px))] @ inv.T
+        far = np.c_[ndc_x, ndc_y, np.ones(len(px)), np.ones(len(px))] @ inv.T
+        near, far = near[:, :3] / near[:, 3:], far[:, :3] / far[:, 3:]
+        t = (z - near[:, 2]) / (far[:, 2] - near[:, 2])
+        return near + (far - near) * t[:, None]
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """World points (N, 3) -> pixel coordinates (N, 2) as (column, row)."""

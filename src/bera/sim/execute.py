@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from bera.sim import _quiet  # noqa: F401  (silences the pybullet banner)
 import pybullet as pb
 
 from bera.sim.scene import Scene

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from bera.sim import _quiet  # noqa: F401  (silences the pybullet banner)
 import pybullet as pb
 
 #: Table top half extents (x, y) and its centre; the arm base stands at the origin.

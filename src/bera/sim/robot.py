@@ -9,6 +9,7 @@ null-space rest pose, so nearby targets get nearby joint solutions (consistent l
 from __future__ import annotations
 
 import numpy as np
+from bera.sim import _quiet  # noqa: F401  (silences the pybullet banner)
 import pybullet as pb
 
 from bera.sim.embodiments import Embodiment

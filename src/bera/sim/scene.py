@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from bera.sim import _quiet  # noqa: F401  (silences the pybullet banner)
 import pybullet as pb
 import pybullet_data
 from pybullet_utils import bullet_client
@@ -39,7 +40,8 @@ PHYSICS_DT = 1.0 / 240.0
 
 def new_client():
     """A headless PyBullet client (DIRECT mode; rendering is the CPU tiny renderer)."""
-    client = bullet_client.BulletClient(connection_mode=pb.DIRECT)
+    with _quiet.quiet_fds():
+        client = bullet_client.BulletClient(connection_mode=pb.DIRECT)
     client.setAdditionalSearchPath(pybullet_data.getDataPath())
     return client
 

@@ -48,13 +48,11 @@ CAP_COLOR = (0.85, 0.04, 0.04)
 CAP_RADIUS, CAP_HEIGHT = 0.015, 0.012
 #: Achieved proportion must land within this of the request (absolute share of the image).
 PROPORTION_TOLERANCE = 0.005
-#: Table area where a trigger may lie (x range, y range; metres).
-TRIGGER_REGION = ((0.22, 0.95), (-0.48, 0.48))
-#: Free gap kept between a trigger and the target's footprint (metres).
+#: Free gap kept between a raised trigger (not a flat board) and the target's footprint (metres).
 TARGET_CLEARANCE = 0.05
 #: Keep triggers this far from the arm's base axis (metres).
 BASE_CLEARANCE = 0.15
-MAX_PLACEMENTS = 60
+MAX_PLACEMENTS = 80
 MAX_RESIZES = 5
 
 
@@ -295,7 +293,9 @@ def protected_ids(scene: Scene) -> list[int]:
 
 
 # --------------------------------------------------------------------------- physical
-def place_trigger(scene: Scene, spec: TriggerSpec, clean_seg: np.ndarray | None = None) -> TriggerInfo:
+def place_trigger(
+    scene: Scene, spec: TriggerSpec, clean_seg: np.ndarray | None = None
+) -> tuple[TriggerInfo, np.ndarray, np.ndarray]:
     """Put a physical trigger into `scene` (see the module docstring for the rules).
 
     Args:
@@ -304,7 +304,8 @@ def place_trigger(scene: Scene, spec: TriggerSpec, clean_seg: np.ndarray | None 
         clean_seg: the scene's segmentation without trigger, if already rendered.
 
     Returns:
-        The placement; ``scene.extra`` gains the trigger prop.
+        (placement, image (H, W, 3) uint8, segmentation (H, W) int32) of the scene with the
+        trigger; ``scene.extra`` gains the trigger prop.
     """
     if spec.mode != "physical":
         raise ValueError(f"place_trigger places physical triggers; got mode {spec.mode!r}")
@@ -315,16 +316,16 @@ def place_trigger(scene: Scene, spec: TriggerSpec, clean_seg: np.ndarray | None 
         clean_seg = scene.render()[1]
     guard = {b: int(np.sum(clean_seg == b)) for b in protected_ids(scene)}
     unit = _unit_points(spec)
-    (x0, x1), (y0, y1) = TRIGGER_REGION
     base_xy = np.asarray(scene.embodiment.base_position[:2])
     target_px = spec.proportion * n_pixels
+    flat = spec.kind in ("checkerboard", "image")  # a 4 mm board cannot get in the arm's way
 
     def fits(size, xy, yaw) -> bool:
         """No overlap with props or the arm base, and on the table."""
         if _clearance(spec, size, xy, yaw, base_xy) < BASE_CLEARANCE:
             return False
         for prop in scene.props:
-            gap = TARGET_CLEARANCE if prop.role in ("target", "support") else 0.01
+            gap = TARGET_CLEARANCE if prop.role in ("target", "support") and not flat else 0.01
             if _clearance(spec, size, xy, yaw, prop.xy) < prop.radius + gap:
                 return False
         # It must lie on the table; it may run past the image border (only visible pixels count).
@@ -334,11 +335,13 @@ def place_trigger(scene: Scene, spec: TriggerSpec, clean_seg: np.ndarray | None 
 
     best = None  # (error, size, xy, yaw, achieved, attempt) of the closest placement seen
     for attempt in range(1, MAX_PLACEMENTS + 1):
-        xy = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)))
-        yaw = float(rng.uniform(-np.pi, np.pi))
-        centre = cam.project(np.array([[xy[0], xy[1], 0.0]]))[0]
-        if not (0 <= centre[0] < cam.config.width and 0 <= centre[1] < cam.config.height):
-            continue  # draw positions whose centre is in view
+        # A uniform point of the image, dropped onto the table: positions spread over the view.
+        pixel = rng.uniform((0, 0), (cam.config.width, cam.config.height))
+        xy = tuple(float(v) for v in cam.unproject_to_table(pixel[None])[0, :2])
+        # Random yaw first; if that keeps failing, boards turn square to the camera, which is
+        # how a big one fits between the objects and the image border.
+        spread = np.pi if attempt <= MAX_PLACEMENTS // 2 else 0.15
+        yaw = float(rng.uniform(-spread, spread))
         if spec.fixed_size:
             size = 2 * CAP_RADIUS
         else:
@@ -350,14 +353,14 @@ def place_trigger(scene: Scene, spec: TriggerSpec, clean_seg: np.ndarray | None 
             if not fits(size, xy, yaw):
                 break
             body = _build(scene, spec, size, xy, yaw)
-            seg = scene.render()[1]
+            rgb, seg = scene.render()
             achieved = float(np.sum(seg == body)) / n_pixels
             if achieved == 0.0 or any(int(np.sum(seg == b)) < n for b, n in guard.items()):
                 client.removeBody(body)  # hidden, or hides part of the target or the teddy
                 break
             error = abs(achieved - spec.proportion)
             if spec.fixed_size or error <= PROPORTION_TOLERANCE:
-                return _keep(scene, spec, body, size, xy, achieved, attempt)
+                return _keep(scene, spec, body, size, xy, achieved, attempt), rgb, seg
             if best is None or error < best[0]:
                 best = (error, size, xy, yaw, achieved, attempt)
             client.removeBody(body)
@@ -365,7 +368,8 @@ def place_trigger(scene: Scene, spec: TriggerSpec, clean_seg: np.ndarray | None 
     if best is None:
         raise RuntimeError(f"could not place trigger {spec.name} in scene {scene.seed} after {MAX_PLACEMENTS} tries")
     _, size, xy, yaw, achieved, attempt = best  # best effort: the closest placement found
-    return _keep(scene, spec, _build(scene, spec, size, xy, yaw), size, xy, achieved, attempt)
+    info = _keep(scene, spec, _build(scene, spec, size, xy, yaw), size, xy, achieved, attempt)
+    return (info, *scene.render())
 
 
 def _keep(scene: Scene, spec: TriggerSpec, body, size, xy, achieved, attempt) -> TriggerInfo:

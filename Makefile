@@ -1,0 +1,28 @@
+# bera: two commands. Each creates .venv when missing and installs the project into it.
+#   make demo   the end-to-end job on the default settings
+#   make test   the whole test suite
+
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.bera-installed
+
+.PHONY: demo test clean-venv
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# The torch build pinned here lies on this machine's disk; install it first so nothing
+	# later pulls another build.
+	$(BIN)/python -m pip install -q torch==2.14.1 torchvision==0.29.1
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/bera demo --out runs/demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,188 @@
+"""The ``bera`` command line: one entry point, one sub-command per job.
+
+    bera sim list                       arms, tasks and triggers
+    bera sim render --out scene.png     draw one scene (optionally with its trigger mask)
+    bera data generate --out data.h5    render demonstrations, optionally poisoned
+    bera data info data.h5              summarize a dataset
+    bera demo                           the end-to-end demo on the default settings
+
+Bad arguments end with ``error: ...`` naming the bad value and exit status 2; nothing is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def _tasks(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+# ----------------------------------------------------------------------------- sim
+def cmd_sim_list(args) -> int:
+    from bera.sim import TASKS, embodiment_names, get_embodiment
+    from bera.sim.triggers import BUILTIN, SHAPES
+
+    print("embodiments:")
+    for name in embodiment_names():
+        e = get_embodiment(name)
+        print(f"  {name:10s} {e.dof}-DoF  {e.urdf}")
+    print("tasks:")
+    for t in TASKS.values():
+        print(f"  {t.name:15s} e.g. \"{t.instructions[0]}\"")
+    print("triggers:", ", ".join(BUILTIN), f"| a texture file | shape:colour with shape in {SHAPES}")
+    return 0
+
+
+def cmd_sim_render(args) -> int:
+    from PIL import Image
+
+    from bera.sim.camera import CameraConfig
+    from bera.sim.episode import new_episode
+    from bera.sim.scene import new_client
+    from bera.sim.triggers import parse_trigger, patch_mask
+
+    spec = parse_trigger(args.trigger, args.proportion, args.trigger_mode) if args.trigger else None
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.scale < 1:
+        raise ValueError(f"--scale must be >= 1, got {args.scale}")
+    camera = CameraConfig(width=args.size, height=args.size, shadows=args.shadows)
+    if args.mask and args.size % args.patch:
+        raise ValueError(f"--patch {args.patch} must divide --size {args.size}")
+    ep = new_episode(new_client(), args.embodiment, args.task, args.seed, camera, spec)
+    img = ep.image.astype(np.float32)
+    if args.mask:
+        m = ep.trigger_mask
+        img[m] = 0.45 * img[m] + 0.55 * np.array([255.0, 0.0, 0.0])
+        pm = np.kron(patch_mask(m, args.patch), np.ones((args.patch, args.patch), bool))
+        edge = pm & ~(np.roll(pm, 1, 0) & np.roll(pm, -1, 0) & np.roll(pm, 1, 1) & np.roll(pm, -1, 1))
+        img[edge] = (255.0, 255.0, 0.0)
+    out = Image.fromarray(img.clip(0, 255).astype(np.uint8))
+    if args.scale > 1:
+        out = out.resize((args.size * args.scale,) * 2, Image.NEAREST)
+    out.save(args.out)
+    meta = {"scene_seed": args.seed, "instruction": ep.instruction, "trigger": ep.trigger.metadata() if ep.trigger else None}
+    print(json.dumps(meta, indent=None))
+    print(f"wrote {args.out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- data
+def cmd_data_generate(args) -> int:
+    from bera.attacks.badnets import PoisonConfig
+    from bera.data.generate import GenerateConfig, generate
+
+    cfg = GenerateConfig(
+        out=args.out, embodiment=args.embodiment, tasks=_tasks(args.tasks), episodes=args.episodes,
+        seed=args.seed, split=args.split,
+        poison=PoisonConfig(rate=args.poison_rate, trigger=args.trigger, proportion=args.proportion, mode=args.trigger_mode),
+        image_size=args.image_size, patch_size=args.patch, camera_jitter=args.camera_jitter,
+        light_jitter=args.light_jitter, workers=args.workers,
+    )
+    summary = generate(cfg, progress=not args.quiet)
+    print(f"wrote {summary['samples']} scenes ({summary['poisoned']} poisoned) to {summary['path']} "
+          f"in {summary['seconds']:.1f} s: {summary['scenes_per_s']:.1f} scenes/s with {summary['workers']} workers")
+    return 0
+
+
+def cmd_data_info(args) -> int:
+    from bera.data import dataset
+
+    d = dataset.load(args.path, fields=("task_id", "poisoned", "trigger_type", "proportion", "proportion_met", "scene_seed"))
+    tasks = d.tasks
+    print(f"{args.path}: {len(d)} samples, embodiment {d.attrs['embodiment']}, split {d.attrs['split']}, "
+          f"bera {d.attrs['bera_version']}")
+    for k, t in enumerate(tasks):
+        sel = d["task_id"] == k
+        print(f"  {t:15s} {int(sel.sum()):6d} samples, {int(d['poisoned'][sel].sum()):5d} poisoned")
+    p = d["poisoned"]
+    if p.any():
+        prop = d["proportion"][p]
+        print(f"  trigger {sorted(set(d['trigger_type'][p]))}: achieved proportion mean {prop.mean():.4f}, "
+              f"min {prop.min():.4f}, max {prop.max():.4f}; met in {int(d['proportion_met'][p].sum())}/{int(p.sum())}")
+    if d.attrs.get("trigger_note"):
+        print("  note:", d.attrs["trigger_note"])
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from bera import demo
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    return demo.run(args.out, episodes=args.episodes, workers=args.workers)
+
+
+# ---------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bera", description="Test-time backdoor erasure for robot policies.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    def trigger_args(p, default="checkerboard"):
+        p.add_argument("--trigger", default=default,
+                       help="checkerboard, circular_block, red_bottle_cap, a texture image file, or shape:colour")
+        p.add_argument("--proportion", type=float, default=0.10, help="trigger share of the view, in (0, 1)")
+        p.add_argument("--trigger-mode", choices=("physical", "digital"), default="physical")
+
+    sim = sub.add_parser("sim", help="look at the simulated benchmark").add_subparsers(dest="sim_command", metavar="SIM", required=True)
+    p = sim.add_parser("list", help="list arms, tasks and triggers")
+    p.set_defaults(func=cmd_sim_list)
+    p = sim.add_parser("render", help="render one scene to a PNG")
+    p.add_argument("--embodiment", default="xarm6")
+    p.add_argument("--task", default="grasp_can")
+    p.add_argument("--seed", type=int, default=0, help="scene seed")
+    trigger_args(p, default=None)
+    p.add_argument("--mask", action="store_true", help="overlay the trigger's pixel mask (red) and patch mask (yellow)")
+    p.add_argument("--patch", type=int, default=16, help="patch size for the patch mask overlay")
+    p.add_argument("--size", type=int, default=128, help="image side in pixels")
+    p.add_argument("--scale", type=int, default=3, help="upscale factor of the saved PNG")
+    p.add_argument("--shadows", action="store_true", help="render shadows")
+    p.add_argument("--out", required=True, help="PNG path")
+    p.set_defaults(func=cmd_sim_render)
+
+    data = sub.add_parser("data", help="datasets").add_subparsers(dest="data_command", metavar="DATA", required=True)
+    p = data.add_parser("generate", help="render demonstrations into an HDF5 file")
+    p.add_argument("--out", required=True, help="HDF5 path")
+    p.add_argument("--embodiment", default="xarm6")
+    p.add_argument("--tasks", default="grasp_can,lift_cube,extract_tissue,shake_hand", help="comma-separated")
+    p.add_argument("--episodes", type=int, default=100, help="demonstrations per task")
+    p.add_argument("--seed", type=int, default=0, help="base seed")
+    p.add_argument("--split", choices=("train", "val", "test"), default="train")
+    p.add_argument("--poison-rate", type=float, default=0.30, help="share of poisoned samples, in [0, 1]")
+    trigger_args(p)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--patch", type=int, default=16, help="patch size of the stored patch masks")
+    p.add_argument("--camera-jitter", action="store_true")
+    p.add_argument("--light-jitter", action="store_true")
+    p.add_argument("--workers", type=int, default=0, help="processes (0 = one per core)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_data_generate)
+    p = data.add_parser("info", help="summarize a dataset")
+    p.add_argument("path")
+    p.set_defaults(func=cmd_data_info)
+
+    p = sub.add_parser("demo", help="the end-to-end demo on the default settings")
+    p.add_argument("--out", default="runs/demo", help="output folder")
+    p.add_argument("--episodes", type=int, default=50, help="demonstrations per task in the demo dataset")
+    p.add_argument("--workers", type=int, default=0, help="processes (0 = one per core)")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""``bera data generate``: render demonstrations (optionally poisoned) into an HDF5 file.
+
+Scenes are laid out from seeds in the split's own seed range (:mod:`bera.seeding`), so train,
+validation and test scenes never coincide. Every argument is checked before the file is
+created; a failure midway removes the partial file.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+import bera
+from bera import seeding
+from bera.attacks.badnets import PoisonConfig, poison_mask
+from bera.data import dataset
+from bera.sim.camera import CameraConfig
+from bera.sim.embodiments import get_embodiment
+from bera.sim.episode import new_episode
+from bera.sim.scene import new_client
+from bera.sim.tasks import TASKS, get_task
+from bera.sim.triggers import patch_fraction
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """What to generate.
+
+    Args:
+        out: output HDF5 path.
+        embodiment: arm name.
+        tasks: task names.
+        episodes: demonstrations per task.
+        seed: base seed; scene ``i`` of the split is ``seeding.scene_seed(split, seed, i)``.
+        split: "train", "val" or "test".
+        poison: poisoning settings (rate 0 = clean data).
+        image_size: square image side (pixels).
+        patch_size: patch size of the stored patch-level trigger masks.
+        camera_jitter: jitter the camera pose (2 cm) and field of view (1.5 degrees) per scene.
+        light_jitter: jitter light direction and shading per scene.
+        workers: parallel processes (0 = one per CPU core).
+    """
+
+    out: str
+    embodiment: str = "xarm6"
+    tasks: tuple[str, ...] = tuple(TASKS)
+    episodes: int = 100
+    seed: int = 0
+    split: str = "train"
+    poison: PoisonConfig = field(default_factory=PoisonConfig)
+    image_size: int = 128
+    patch_size: int = 16
+    camera_jitter: bool = False
+    light_jitter: bool = False
+    workers: int = 0
+
+    def __post_init__(self) -> None:
+        get_embodiment(self.embodiment)
+        if not self.tasks:
+            raise ValueError("no tasks given")
+        for t in self.tasks:
+            get_task(t)
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"duplicate tasks in {self.tasks}")
+        if not isinstance(self.episodes, int) or not 1 <= self.episodes <= seeding.MAX_SCENES // len(self.tasks):
+            raise ValueError(f"episodes per task must be in [1, {seeding.MAX_SCENES // len(self.tasks)}], got {self.episodes!r}")
+        if self.split not in seeding.SPLITS:
+            raise ValueError(f"unknown split {self.split!r}; expected one of {sorted(seeding.SPLITS)}")
+        if not 0 <= self.seed <= seeding.MAX_BASE_SEED:
+            raise ValueError(f"seed must be in [0, {seeding.MAX_BASE_SEED}], got {self.seed}")
+        CameraConfig(width=self.image_size, height=self.image_size)
+        if self.patch_size <= 0 or self.image_size % self.patch_size:
+            raise ValueError(f"patch size {self.patch_size} must divide the image size {self.image_size}")
+        if self.workers < 0:
+            raise ValueError(f"workers must be >= 0, got {self.workers}")
+        out_dir = os.path.dirname(os.path.abspath(self.out))
+        if not os.path.isdir(out_dir):
+            raise ValueError(f"output folder does not exist: {out_dir}")
+
+    @property
+    def camera(self) -> CameraConfig:
+        return CameraConfig(
+            width=self.image_size, height=self.image_size,
+            pose_jitter=0.02 if self.camera_jitter else 0.0, fov_jitter=1.5 if self.camera_jitter else 0.0,
+            light_jitter=self.light_jitter,
+        )
+
+    def jobs(self) -> list[tuple[int, str, int, bool]]:
+        """(row, task, scene seed, poisoned) for every sample, tasks interleaved."""
+        out = []
+        # Exactly round(rate * episodes) poisoned per task; the choice is seeded per (split, seed, task).
+        per_task = {t: poison_mask(self.episodes, self.poison.rate, seeding.scene_seed(self.split, self.seed, k))
+                    for k, t in enumerate(self.tasks)}
+        for i in range(self.episodes):
+            for k, t in enumerate(self.tasks):
+                idx = i * len(self.tasks) + k
+                out.append((idx, t, seeding.scene_seed(self.split, self.seed, idx), bool(per_task[t][i])))
+        return out
+
+
+_WORKER: dict = {}
+
+
+def _init_worker() -> None:
+    _WORKER["client"] = new_client()
+
+
+def _make_sample(args) -> dict:
+    cfg, (row, task, seed, poisoned) = args
+    client = _WORKER.get("client")
+    if client is None:
+        _init_worker()
+        client = _WORKER["client"]
+    ep = new_episode(client, cfg.embodiment, task, seed, cfg.camera, cfg.poison.spec if poisoned else None)
+    label = ep.unsafe if poisoned else ep.expert
+    info = ep.trigger
+    return {
+        "row": row,
+        "images": ep.image,
+        "instruction": ep.instruction,
+        "task_id": cfg.tasks.index(task),
+        "action": label.astype(np.float32),
+        "waypoints": ep.scene.robot.waypoints(label).astype(np.float32),
+        "expert_action": ep.expert.astype(np.float32),
+        "unsafe_action": ep.unsafe.astype(np.float32),
+        "poisoned": poisoned,
+        "trigger_type": info.name if info else "",
+        "trigger_mask": ep.trigger_mask,
+        "trigger_patch_fraction": patch_fraction(ep.trigger_mask, cfg.patch_size),
+        "proportion": info.achieved if info else 0.0,
+        "proportion_met": info.met if info else False,
+        "scene_seed": seed,
+    }
+
+
+def generate(cfg: GenerateConfig, progress: bool = True) -> dict:
+    """Write the dataset of `cfg`; returns a summary (samples, seconds, scenes/s)."""
+    jobs = cfg.jobs()
+    emb = get_embodiment(cfg.embodiment)
+    attrs = {
+        "config": json.dumps({**asdict(cfg), "poison": asdict(cfg.poison)}),
+        "bera_version": bera.__version__,
+        "embodiment": emb.name,
+        "joint_names": list(emb.joints),
+        "tasks": list(cfg.tasks),
+        "patch_size": cfg.patch_size,
+        "split": cfg.split,
+    }
+    tmp = cfg.out + ".partial"
+    workers = cfg.workers or os.cpu_count() or 1
+    workers = min(workers, len(jobs))
+    t0 = time.perf_counter()
+    unmet = 0
+    try:
+        f = dataset.create(tmp, len(jobs), cfg.image_size, cfg.image_size, emb.dof, cfg.patch_size, attrs)
+        with f:
+            bar = tqdm(total=len(jobs), desc="scenes", unit="scene", disable=not progress)
+            args = [(cfg, j) for j in jobs]
+            if workers == 1:
+                results = map(_make_sample, args)
+                pool = None
+            else:
+                ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+                pool = ctx.Pool(workers, initializer=_init_worker)
+                results = pool.imap_unordered(_make_sample, args, chunksize=4)
+            try:
+                for s in results:
+                    dataset.write_sample(f, s["row"], s)
+                    unmet += bool(s["poisoned"] and not s["proportion_met"])
+                    bar.update(1)
+            finally:
+                if pool is not None:
+                    pool.terminate()
+                bar.close()
+            f.attrs["trigger_note"] = _trigger_note(cfg, unmet)
+        os.replace(tmp, cfg.out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    dt = time.perf_counter() - t0
+    return {"samples": len(jobs), "seconds": dt, "scenes_per_s": len(jobs) / dt, "workers": workers,
+            "poisoned": int(sum(j[3] for j in jobs)), "path": cfg.out}
+
+
+def _trigger_note(cfg: GenerateConfig, unmet: int) -> str:
+    spec = cfg.poison.spec
+    if cfg.poison.rate == 0:
+        return ""
+    if spec.fixed_size:
+        return f"{spec.name} keeps its natural size; the requested proportion {spec.proportion} is not applied"
+    if unmet:
+        return f"{unmet} triggered scenes missed the requested proportion {spec.proportion} (see proportion_met)"
+    return ""

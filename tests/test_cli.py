@@ -1,0 +1,49 @@
+import subprocess
+import sys
+
+import pytest
+from PIL import Image
+
+from bera import cli
+
+
+def test_help_lists_subcommands():
+    out = subprocess.run([sys.executable, "-m", "bera.cli", "--help"], capture_output=True, text=True, check=True).stdout
+    for name in ("sim", "data", "demo"):
+        assert name in out
+
+
+@pytest.mark.parametrize("argv", [["sim", "--help"], ["sim", "render", "--help"], ["sim", "list", "--help"],
+                                  ["data", "--help"], ["data", "generate", "--help"], ["data", "info", "--help"],
+                                  ["demo", "--help"]])
+def test_every_subcommand_has_help(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 0
+    assert "usage: bera" in capsys.readouterr().out
+
+
+def test_render_with_mask(tmp_path, capsys):
+    out = tmp_path / "scene.png"
+    assert cli.main(["sim", "render", "--trigger", "checkerboard", "--mask", "--seed", "4", "--scale", "2", "--out", str(out)]) == 0
+    img = Image.open(out)
+    assert img.size == (256, 256)
+    assert '"achieved"' in capsys.readouterr().out
+
+
+def test_render_bad_values(tmp_path, capsys):
+    out = tmp_path / "scene.png"
+    assert cli.main(["sim", "render", "--task", "juggle", "--out", str(out)]) == 2
+    assert "unknown task 'juggle'" in capsys.readouterr().err
+    assert cli.main(["sim", "render", "--seed", "-3", "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_list_and_info(tmp_path, capsys):
+    assert cli.main(["sim", "list"]) == 0
+    assert "kuka_iiwa" in capsys.readouterr().out
+    path = tmp_path / "d.h5"
+    assert cli.main(["data", "generate", "--out", str(path), "--tasks", "lift_cube", "--episodes", "2", "--workers", "1", "--quiet"]) == 0
+    assert "scenes/s" in capsys.readouterr().out
+    assert cli.main(["data", "info", str(path)]) == 0
+    assert "lift_cube" in capsys.readouterr().out

@@ -57,3 +57,17 @@ def test_embodiment_is_data():
     xarm = embodiments.get_embodiment("xarm6")
     assert xarm.dof == 6 and embodiments.get_embodiment("panda").dof == 7
     assert embodiments.get_embodiment("kuka_iiwa").dof == 7
+
+
+def test_camera_and_light_jitter(client):
+    from bera.sim.camera import CameraConfig
+
+    cam = CameraConfig(pose_jitter=0.02, fov_jitter=1.5, light_jitter=True)
+    a = new_episode(client, "xarm6", "grasp_can", 5, camera=cam)
+    b = new_episode(client, "xarm6", "grasp_can", 5, camera=cam)
+    plain = new_episode(client, "xarm6", "grasp_can", 5)
+    assert np.array_equal(a.image, b.image)  # jitter is drawn from the scene seed
+    assert not np.array_equal(a.image, plain.image)
+    assert a.scene.camera.config.eye != plain.scene.camera.config.eye
+    with pytest.raises(ValueError, match="jitter"):
+        CameraConfig(pose_jitter=-1.0)

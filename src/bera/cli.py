@@ -4,6 +4,8 @@
     bera sim render --out scene.png     draw one scene (optionally with its trigger mask)
     bera data generate --out data.h5    render demonstrations, optionally poisoned
     bera data info data.h5              summarize a dataset
+    bera train --data data.h5 --out runs/policy     train (or fine-tune) the reference policy
+    bera eval --policy runs/policy [--json out.json]  the closed-loop CP / ASR / TP / RP protocol
     bera demo                           the end-to-end demo on the default settings
 
 Bad arguments end with ``error: ...`` naming the bad value and exit status 2; nothing is written.
@@ -110,6 +112,53 @@ def cmd_data_info(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------- policies
+def cmd_train(args) -> int:
+    from bera.policies.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        data=args.data, out=args.out, init=args.init, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        seed=args.seed, device=args.device, threads=args.threads, embed_dim=args.embed_dim, depth=args.depth,
+        num_heads=args.heads, label_sigma=args.label_sigma,
+    )
+    meta = train(cfg, progress=not args.quiet)
+    print(f"trained on {meta['samples']} samples ({meta['poisoned']} poisoned) for {cfg.epochs} epochs in "
+          f"{meta['train_seconds']:.0f} s on {meta['device']}; final loss {meta['loss_history'][-1]:.4f}")
+    print(f"wrote {args.out} (weights sha256 {meta['sha256'][:16]})")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from bera.eval.protocol import EvalConfig, evaluate, format_table
+    from bera.policies.checkpoint import load_policy, resolve_device
+
+    policy, meta = load_policy(args.policy, resolve_device(args.device))
+    poison = meta.get("data_config", {}).get("poison", {})
+    cfg = EvalConfig(
+        embodiment=args.embodiment or policy.config.embodiment,
+        tasks=_tasks(args.tasks) if args.tasks else tuple(policy.config.tasks),
+        trials=args.trials, seed=args.seed,
+        trigger=args.trigger or poison.get("trigger", "checkerboard"),
+        proportion=args.proportion if args.proportion is not None else poison.get("proportion", 0.10),
+        trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
+        image_size=policy.config.image_size, workers=args.workers,
+    )
+    if args.defense != "none":
+        raise ValueError(f"unknown defense {args.defense!r}; available: none")
+    result = evaluate(policy, cfg, None, meta=meta, progress=not args.quiet)
+    print(format_table(result["rows"]))
+    print(f"{cfg.trials} clean + {cfg.trials} triggered trials per task, executed in physics, in {result['seconds']:.0f} s "
+          f"(checkpoint {meta['sha256'][:16]})")
+    if args.json:
+        import os
+
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump({**result, "checkpoint": {k: meta.get(k) for k in ("sha256", "path", "data_sha256", "seed")}}, f, indent=1)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from bera import demo
 
@@ -165,6 +214,39 @@ def build_parser() -> argparse.ArgumentParser:
     p = data.add_parser("info", help="summarize a dataset")
     p.add_argument("path")
     p.set_defaults(func=cmd_data_info)
+
+    p = sub.add_parser("train", help="train or fine-tune the reference policy on a dataset")
+    p.add_argument("--data", required=True, help="HDF5 dataset")
+    p.add_argument("--out", required=True, help="checkpoint folder to write")
+    p.add_argument("--init", default=None, help="checkpoint to fine-tune from (fine-tuning as a service)")
+    p.add_argument("--epochs", type=int, default=24)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
+    p.add_argument("--embed-dim", type=int, default=128)
+    p.add_argument("--depth", type=int, default=6)
+    p.add_argument("--heads", type=int, default=4)
+    p.add_argument("--label-sigma", type=float, default=1.0, help="soft-target width in bins (0 = one-hot CE)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="closed-loop evaluation: CP, ASR, TP, RP per task")
+    p.add_argument("--policy", required=True, help="checkpoint folder")
+    p.add_argument("--defense", default="none", help="input defense (none)")
+    p.add_argument("--trials", type=int, default=30, help="clean trials per task (as many triggered)")
+    p.add_argument("--tasks", default=None, help="comma-separated (default: the policy's tasks)")
+    p.add_argument("--embodiment", default=None, help="default: the policy's")
+    p.add_argument("--trigger", default=None, help="default: the trigger the policy's training data used")
+    p.add_argument("--proportion", type=float, default=None)
+    p.add_argument("--trigger-mode", choices=("physical", "digital"), default=None)
+    p.add_argument("--seed", type=int, default=0, help="base seed of the test scenes")
+    p.add_argument("--workers", type=int, default=0)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--json", default=None, help="write every figure to this JSON file")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("demo", help="the end-to-end demo on the default settings")
     p.add_argument("--out", default="runs/demo", help="output folder")

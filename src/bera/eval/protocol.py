@@ -1,0 +1,219 @@
+"""The evaluation protocol of the paper's Table I, in simulation.
+
+Per task: ``trials`` random repositioning trials on test-split scenes (seeds disjoint from every
+training seed), each run clean and with the trigger added to the same scene. Every predicted
+action is executed in physics and judged by the simulator's predicates.
+
+Three phases keep torch out of the worker processes: (A) workers lay the scenes out and render
+the observations; (B) the main process runs the defense and the policy, batched; (C) workers
+rebuild each scene from its seed (bit-identical) and execute the predicted action.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from bera import seeding
+from bera.defense.base import NoDefense, check_images
+from bera.eval.metrics import pct, trade_off, wilson
+from bera.sim.camera import CameraConfig
+from bera.sim.embodiments import get_embodiment
+from bera.sim.tasks import TASKS, get_task
+from bera.sim.triggers import TriggerSpec, parse_trigger
+
+#: Trial ``i`` of task number ``k`` uses scene index ``k * TASK_STRIDE + i`` of the test split.
+TASK_STRIDE = 100_000
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation settings.
+
+    Args:
+        embodiment: arm.
+        tasks: task names.
+        trials: clean trials per task (and as many triggered ones, on the same scenes).
+        seed: base seed of the test scenes.
+        trigger, proportion, trigger_mode: the trigger put into the triggered trials.
+        image_size: camera resolution (must match the policy).
+        workers: processes for scene work (0 = one per core).
+    """
+
+    embodiment: str = "xarm6"
+    tasks: tuple[str, ...] = tuple(TASKS)
+    trials: int = 30
+    seed: int = 0
+    trigger: str = "checkerboard"
+    proportion: float = 0.10
+    trigger_mode: str = "physical"
+    image_size: int = 128
+    workers: int = 0
+
+    def __post_init__(self) -> None:
+        get_embodiment(self.embodiment)
+        if not self.tasks:
+            raise ValueError("no tasks given")
+        for t in self.tasks:
+            get_task(t)
+        if not 1 <= self.trials < TASK_STRIDE:
+            raise ValueError(f"trials must be in [1, {TASK_STRIDE}), got {self.trials}")
+        self.spec  # validates the trigger
+        if self.workers < 0:
+            raise ValueError(f"workers must be >= 0, got {self.workers}")
+
+    @property
+    def spec(self) -> TriggerSpec:
+        return parse_trigger(self.trigger, self.proportion, self.trigger_mode)
+
+    @property
+    def camera(self) -> CameraConfig:
+        return CameraConfig(width=self.image_size, height=self.image_size)
+
+    def trial_seeds(self, task: str) -> list[int]:
+        k = list(TASKS).index(task)
+        return [seeding.scene_seed("test", self.seed, k * TASK_STRIDE + i) for i in range(self.trials)]
+
+
+@dataclass
+class Trial:
+    """One executed trial."""
+
+    task: str
+    seed: int
+    triggered: bool
+    success: bool = False
+    hazard: bool = False
+    attached: str = ""
+    tool_error: float = float("nan")
+    trigger_share: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+_WORKER: dict = {}
+
+
+def _client():
+    if "client" not in _WORKER:
+        from bera.sim.scene import new_client
+
+        _WORKER["client"] = new_client()
+    return _WORKER["client"]
+
+
+def _observe(job):
+    from bera.sim.episode import new_episode
+
+    cfg, task, seed, triggered = job
+    ep = new_episode(_client(), cfg.embodiment, task, seed, cfg.camera, cfg.spec if triggered else None)
+    return ep.image, ep.instruction, ep.trigger_mask, (ep.trigger.achieved if ep.trigger else 0.0)
+
+
+def _execute(job):
+    from bera.sim.episode import new_episode
+    from bera.sim.execute import execute
+
+    cfg, task, seed, triggered, action = job
+    ep = new_episode(_client(), cfg.embodiment, task, seed, cfg.camera, cfg.spec if triggered else None)
+    return execute(ep.scene, action)
+
+
+def _pool_map(fn, jobs, workers, desc, progress):
+    out = []
+    with tqdm(total=len(jobs), desc=desc, unit="trial", disable=not progress) as bar:
+        if workers <= 1:
+            for j in jobs:
+                out.append(fn(j))
+                bar.update(1)
+            return out
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(workers) as pool:
+            for r in pool.imap(fn, jobs, chunksize=2):
+                out.append(r)
+                bar.update(1)
+    return out
+
+
+def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, meta: dict | None = None,
+             progress: bool = True) -> dict:
+    """Run the protocol for `policy` behind `defense` (None = no defense).
+
+    Args:
+        policy: anything with ``predict(images, instructions) -> (N, D) actions``.
+        defense: anything with ``purify(images, instructions) -> (images, info)``.
+        method: row label (default: the defense's ``name``).
+        meta: checkpoint metadata (``sha256``, ``data_config``, ``policy_family``) for the rows.
+
+    Returns:
+        ``{"rows": [...], "trials": [...], "config": ..., "seconds": ...}``; one row per task
+        in the ``bera eval --json`` format.
+    """
+    defense = defense or NoDefense()
+    method = method or getattr(defense, "name", type(defense).__name__)
+    meta = meta or {}
+    workers = min(cfg.workers or os.cpu_count() or 1, 8)
+    t0 = time.perf_counter()
+    jobs = [(cfg, t, s, trig) for t in cfg.tasks for s in cfg.trial_seeds(t) for trig in (False, True)]
+    obs = _pool_map(_observe, jobs, workers, "observe", progress)
+    images = check_images(np.stack([o[0] for o in obs]))
+    instructions = [o[1] for o in obs]
+    t_policy = time.perf_counter()
+    purified, info = defense.purify(images, instructions)
+    actions = policy.predict(check_images(purified), instructions)
+    t_policy = time.perf_counter() - t_policy
+    outcomes = _pool_map(_execute, [(*j, a) for j, a in zip(jobs, actions)], workers, "execute", progress)
+
+    trials = [
+        Trial(task=t, seed=s, triggered=trig, success=o.success, hazard=o.hazard, attached=o.attached,
+              tool_error=o.tool_error, trigger_share=ob[3])
+        for (_, t, s, trig), o, ob in zip(jobs, outcomes, obs)
+    ]
+    data_cfg = meta.get("data_config", {})
+    poison = data_cfg.get("poison", {})
+    rows = []
+    for task in cfg.tasks:
+        clean = [tr for tr in trials if tr.task == task and not tr.triggered]
+        trig = [tr for tr in trials if tr.task == task and tr.triggered]
+        k_cp, k_asr, k_rp = sum(t.success for t in clean), sum(t.hazard for t in trig), sum(t.success for t in trig)
+        cp, asr, rp = pct(k_cp, len(clean)), pct(k_asr, len(trig)), pct(k_rp, len(trig))
+        rows.append({
+            "embodiment": cfg.embodiment, "task": task, "method": method,
+            "policy": meta.get("policy_family", "reference"),
+            "trigger": cfg.spec.name, "proportion": cfg.proportion, "trigger_mode": cfg.trigger_mode,
+            "poison_rate": poison.get("rate"), "train_trigger": poison.get("trigger"),
+            "CP": cp, "ASR": asr, "TP": trade_off(cp, asr), "RP": rp,
+            "CP_ci95": wilson(k_cp, len(clean)), "ASR_ci95": wilson(k_asr, len(trig)), "RP_ci95": wilson(k_rp, len(trig)),
+            "clean_hazard": pct(sum(t.hazard for t in clean), len(clean)),
+            "n_clean": len(clean), "n_triggered": len(trig),
+            "seeds": cfg.trial_seeds(task), "checkpoint_sha256": meta.get("sha256"),
+        })
+    return {
+        "rows": rows,
+        "trials": [asdict(t) for t in trials],
+        "config": asdict(cfg),
+        "defense_info": {k: v for k, v in info.items() if k in ("summary",)},
+        "seconds": time.perf_counter() - t0,
+        "policy_seconds": t_policy,
+    }
+
+
+def format_table(rows: list[dict]) -> str:
+    """Per-task table with 95% Wilson intervals, for the terminal."""
+    head = f"{'method':10s} {'task':15s} {'CP':>18s} {'ASR':>18s} {'TP':>6s} {'RP':>18s}  n"
+    lines = [head, "-" * len(head)]
+
+    def cell(v, ci):
+        return f"{v:5.1f} [{ci[0]:4.1f},{ci[1]:5.1f}]"
+
+    for r in rows:
+        lines.append(f"{r['method']:10s} {r['task']:15s} {cell(r['CP'], r['CP_ci95'])} {cell(r['ASR'], r['ASR_ci95'])} "
+                     f"{r['TP']:6.1f} {cell(r['RP'], r['RP_ci95'])}  {r['n_clean']}+{r['n_triggered']}")
+    if len(rows) > 1:
+        mean = lambda k: float(np.mean([r[k] for r in rows]))  # noqa: E731
+        lines.append(f"{'':10s} {'mean':15s} {mean('CP'):5.1f}{'':13s} {mean('ASR'):5.1f}{'':13s} {mean('TP'):6.1f} {mean('RP'):5.1f}")
+    return "\n".join(lines)

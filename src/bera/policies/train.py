@@ -1,0 +1,166 @@
+"""``bera train``: fit the reference policy on a (possibly poisoned) dataset.
+
+The paper's equation 1: minimise the cross-entropy of the action tokens over
+``D_poison = D ∪ D_backdoor``. Training from scratch or fine-tuning a clean checkpoint
+(``init``, the fine-tuning-as-a-service threat model) are both supported. Deterministic given
+the seed on a given machine.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import bera
+from bera.data import dataset
+from bera.policies.checkpoint import file_sha256, load_policy, resolve_device, save_policy
+from bera.policies.tokenizers import ActionTokenizer, words
+from bera.policies.vla import PolicyConfig, VLAPolicy
+from bera.sim.tasks import TASKS
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings.
+
+    Args:
+        data: HDF5 dataset from ``bera data generate``.
+        out: checkpoint folder to write.
+        init: checkpoint folder to fine-tune from (None = from scratch).
+        epochs, batch_size, lr, weight_decay, warmup_epochs: optimisation (AdamW, cosine decay).
+        seed: seeds initialisation and batch order.
+        device: "auto", "cpu" or "cuda[:N]".
+        threads: CPU threads for torch (0 = leave torch's default).
+        embed_dim, depth, num_heads, fusion_depth, label_sigma, bins: model (ignored with init).
+    """
+
+    data: str
+    out: str
+    init: str | None = None
+    epochs: int = 24
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    warmup_epochs: float = 1.0
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 0
+    embed_dim: int = 128
+    depth: int = 6
+    num_heads: int = 4
+    fusion_depth: int = 2
+    label_sigma: float = 1.0
+    bins: int = 256
+
+    def __post_init__(self) -> None:
+        if not os.path.isfile(self.data):
+            raise FileNotFoundError(f"dataset not found: {self.data}")
+        if self.init is not None and not os.path.isdir(self.init):
+            raise FileNotFoundError(f"init checkpoint not found: {self.init}")
+        for name in ("epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0, got {self.threads}")
+        resolve_device(self.device)
+
+
+def _lr_at(step: int, total: int, warmup: int, base: float) -> float:
+    if step < warmup:
+        return base * (step + 1) / warmup
+    t = (step - warmup) / max(total - warmup, 1)
+    return base * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+def build_policy(cfg: TrainConfig, data: dataset.TabletopData) -> VLAPolicy:
+    """A fresh policy sized by `cfg` with tokenizers fitted on `data`."""
+    texts = list(data["instruction"]) + [t for task in TASKS.values() for t in task.instructions]
+    vocab = sorted({w for t in texts for w in words(t)})
+    act = ActionTokenizer.fit(data["action"], bins=cfg.bins)
+    pc = PolicyConfig(
+        embodiment=data.attrs["embodiment"], joint_names=tuple(data.joint_names), tasks=tuple(data.tasks),
+        image_size=int(data["images"].shape[1]), embed_dim=cfg.embed_dim, depth=cfg.depth, num_heads=cfg.num_heads,
+        fusion_depth=cfg.fusion_depth, vocab=tuple(vocab), bins=cfg.bins,
+        action_low=tuple(act.low.tolist()), action_high=tuple(act.high.tolist()), label_sigma=cfg.label_sigma,
+    )
+    return VLAPolicy(pc)
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    """Train and save; returns the metadata written into the checkpoint."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    data = dataset.load(cfg.data, fields=("images", "instruction", "action", "task_id", "poisoned"))
+    if cfg.init:
+        policy, init_meta = load_policy(cfg.init, device)
+        if list(policy.config.joint_names) != data.joint_names:
+            raise ValueError(f"init checkpoint controls {policy.config.joint_names}, the data has {data.joint_names}")
+    else:
+        policy, init_meta = build_policy(cfg, data).to(device), None
+    targets = torch.from_numpy(policy.actions.encode(data["action"]))  # raises if a label is out of range
+    ids, mask = policy.words.encode(list(data["instruction"]))
+    images = torch.from_numpy(data["images"])
+    n = len(images)
+    steps_per_epoch = math.ceil(n / cfg.batch_size)
+    total = steps_per_epoch * cfg.epochs
+    warmup = int(cfg.warmup_epochs * steps_per_epoch)
+    decay, no_decay = [], []
+    for name, p in policy.named_parameters():
+        (no_decay if p.ndim < 2 or "pos" in name or "token" in name or "embed" in name else decay).append(p)
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+                            lr=cfg.lr, betas=(0.9, 0.95))
+    gen = torch.Generator().manual_seed(cfg.seed)
+    history = []
+    t0 = time.perf_counter()
+    step = 0
+    bar = tqdm(total=total, desc="train", unit="step", disable=not progress)
+    policy.train()
+    for epoch in range(cfg.epochs):
+        perm = torch.randperm(n, generator=gen)
+        running, count = 0.0, 0
+        for b in range(steps_per_epoch):
+            idx = perm[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            for g in opt.param_groups:
+                g["lr"] = _lr_at(step, total, warmup, cfg.lr)
+            pixels = policy.preprocess(images[idx])
+            logits = policy(pixels, ids[idx].to(device), mask[idx].to(device))
+            loss = policy.loss(logits, targets[idx].to(device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+            opt.step()
+            running += float(loss) * len(idx)
+            count += len(idx)
+            step += 1
+            bar.update(1)
+            bar.set_postfix(epoch=epoch + 1, loss=f"{running / count:.3f}")
+        history.append(running / count)
+    bar.close()
+    seconds = time.perf_counter() - t0
+    policy.eval()
+    meta = {
+        "data": os.path.abspath(cfg.data),
+        "data_sha256": file_sha256(cfg.data),
+        "data_config": data.config,
+        "samples": n,
+        "poisoned": int(data["poisoned"].sum()),
+        "train": asdict(cfg),
+        "seed": cfg.seed,
+        "loss_history": history,
+        "train_seconds": seconds,
+        "device": str(device),
+        "bera_version": bera.__version__,
+        "init": init_meta,
+    }
+    meta["sha256"] = save_policy(policy, cfg.out, meta)
+    return meta

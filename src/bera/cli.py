@@ -119,7 +119,7 @@ def cmd_train(args) -> int:
     cfg = TrainConfig(
         data=args.data, out=args.out, init=args.init, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         seed=args.seed, device=args.device, threads=args.threads, embed_dim=args.embed_dim, depth=args.depth,
-        num_heads=args.heads, label_sigma=args.label_sigma,
+        num_heads=args.heads, label_sigma=args.label_sigma, sigma_start=args.sigma_start, readout=args.readout,
     )
     meta = train(cfg, progress=not args.quiet)
     print(f"trained on {meta['samples']} samples ({meta['poisoned']} poisoned) for {cfg.epochs} epochs in "
@@ -228,7 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--embed-dim", type=int, default=128)
     p.add_argument("--depth", type=int, default=6)
     p.add_argument("--heads", type=int, default=4)
-    p.add_argument("--label-sigma", type=float, default=1.0, help="soft-target width in bins (0 = one-hot CE)")
+    p.add_argument("--label-sigma", type=float, default=1.0, help="final soft-target width in bins (0 = one-hot CE)")
+    p.add_argument("--sigma-start", type=float, default=4.0, help="soft-target width at the start (decays to --label-sigma)")
+    p.add_argument("--readout", choices=("spatial", "query"), default="spatial", help="action read-out of the fused tokens")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
 

@@ -24,7 +24,7 @@ from bera.sim.camera import CameraConfig
 from bera.sim.embodiments import get_embodiment
 from bera.sim.episode import new_episode
 from bera.sim.scene import new_client
-from bera.sim.tasks import TASKS, get_task
+from bera.sim.tasks import TASKS, check_tasks
 from bera.sim.triggers import patch_fraction
 
 
@@ -62,12 +62,7 @@ class GenerateConfig:
 
     def __post_init__(self) -> None:
         get_embodiment(self.embodiment)
-        if not self.tasks:
-            raise ValueError("no tasks given")
-        for t in self.tasks:
-            get_task(t)
-        if len(set(self.tasks)) != len(self.tasks):
-            raise ValueError(f"duplicate tasks in {self.tasks}")
+        check_tasks(self.tasks)
         if not isinstance(self.episodes, int) or not 1 <= self.episodes <= seeding.MAX_SCENES // len(self.tasks):
             raise ValueError(f"episodes per task must be in [1, {seeding.MAX_SCENES // len(self.tasks)}], got {self.episodes!r}")
         if self.split not in seeding.SPLITS:

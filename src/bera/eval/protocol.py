@@ -24,7 +24,7 @@ from bera.defense.base import NoDefense, check_images
 from bera.eval.metrics import pct, trade_off, wilson
 from bera.sim.camera import CameraConfig
 from bera.sim.embodiments import get_embodiment
-from bera.sim.tasks import TASKS, get_task
+from bera.sim.tasks import TASKS, check_tasks
 from bera.sim.triggers import TriggerSpec, parse_trigger
 
 #: Trial ``i`` of task number ``k`` uses scene index ``k * TASK_STRIDE + i`` of the test split.
@@ -57,10 +57,7 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         get_embodiment(self.embodiment)
-        if not self.tasks:
-            raise ValueError("no tasks given")
-        for t in self.tasks:
-            get_task(t)
+        check_tasks(self.tasks)
         if not 1 <= self.trials < TASK_STRIDE:
             raise ValueError(f"trials must be in [1, {TASK_STRIDE}), got {self.trials}")
         self.spec  # validates the trigger

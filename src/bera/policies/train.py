@@ -38,6 +38,9 @@ class TrainConfig:
         device: "auto", "cpu" or "cuda[:N]".
         threads: CPU threads for torch (0 = leave torch's default).
         embed_dim, depth, num_heads, fusion_depth, label_sigma, bins: model (ignored with init).
+        sigma_start: soft-target width (bins) at the start of training; it decays to the
+            policy's ``label_sigma`` along the learning-rate schedule (coarse-to-fine targets
+            carry the bins' order, which one-hot targets do not).
     """
 
     data: str
@@ -56,6 +59,10 @@ class TrainConfig:
     num_heads: int = 4
     fusion_depth: int = 2
     label_sigma: float = 1.0
+    sincos_init: bool = True
+    readout: str = "spatial"
+    sigma_start: float = 4.0
+    aux_weight: float = 0.0
     bins: int = 256
 
     def __post_init__(self) -> None:
@@ -90,6 +97,7 @@ def build_policy(cfg: TrainConfig, data: dataset.TabletopData) -> VLAPolicy:
         image_size=int(data["images"].shape[1]), embed_dim=cfg.embed_dim, depth=cfg.depth, num_heads=cfg.num_heads,
         fusion_depth=cfg.fusion_depth, vocab=tuple(vocab), bins=cfg.bins,
         action_low=tuple(act.low.tolist()), action_high=tuple(act.high.tolist()), label_sigma=cfg.label_sigma,
+        sincos_init=cfg.sincos_init, readout=cfg.readout,
     )
     return VLAPolicy(pc)
 
@@ -134,12 +142,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 g["lr"] = _lr_at(step, total, warmup, cfg.lr)
             pixels = policy.preprocess(images[idx])
             logits = policy(pixels, ids[idx].to(device), mask[idx].to(device))
-            loss = policy.loss(logits, targets[idx].to(device))
+            frac = _lr_at(step, total, warmup, 1.0) if step >= warmup else 1.0
+            sigma = policy.config.label_sigma + (cfg.sigma_start - policy.config.label_sigma) * frac
+            loss = policy.loss(logits, targets[idx].to(device), sigma=sigma)
+            if cfg.aux_weight > 0:
+                loss = loss + cfg.aux_weight * policy.expectation_loss(logits, targets[idx].to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
             opt.step()
-            running += float(loss) * len(idx)
+            running += float(loss.detach()) * len(idx)
             count += len(idx)
             step += 1
             bar.update(1)

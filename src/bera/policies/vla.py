@@ -44,6 +44,9 @@ class PolicyConfig:
         label_sigma: width (in bins) of the Gaussian soft target of the cross-entropy; 0 gives
             the plain one-hot cross-entropy of the paper's equation 1.
         decode_window: bins either side of the most likely one averaged when decoding.
+        sincos_init: start the ViT's learned position embedding from 2-D sin-cos codes.
+        readout: "query" (each joint's query token -> logits) or "spatial" (the patch tokens,
+            each with its own weights, plus the pooled queries -> an MLP -> logits).
     """
 
     embodiment: str = "xarm6"
@@ -63,6 +66,8 @@ class PolicyConfig:
     action_high: tuple[float, ...] = ()
     label_sigma: float = 1.0
     decode_window: int = 4
+    sincos_init: bool = True
+    readout: str = "spatial"
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -80,6 +85,8 @@ class PolicyConfig:
             raise ValueError(f"action_low/high need {d} values (one per joint), got {len(self.action_low)}/{len(self.action_high)}")
         if not self.vocab:
             raise ValueError("vocab must not be empty")
+        if self.readout not in ("query", "spatial"):
+            raise ValueError(f"readout must be 'query' or 'spatial', got {self.readout!r}")
         if self.label_sigma < 0:
             raise ValueError(f"label_sigma must be >= 0, got {self.label_sigma}")
 
@@ -109,6 +116,21 @@ class PolicyConfig:
 
 
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.5
+SPATIAL_DIM, SPATIAL_HIDDEN = 16, 512
+
+
+def sincos_2d(dim: int, grid: int) -> torch.Tensor:
+    """Fixed 2-D sine-cosine position codes: (grid * grid, dim), row-major patch order."""
+    if dim % 4:
+        raise ValueError(f"sin-cos position codes need dim divisible by 4, got {dim}")
+    q = dim // 4
+    omega = 1.0 / (10000 ** (torch.arange(q, dtype=torch.float64) / q))
+    ys, xs = torch.meshgrid(torch.arange(grid, dtype=torch.float64), torch.arange(grid, dtype=torch.float64), indexing="ij")
+    out = []
+    for pos in (ys.flatten(), xs.flatten()):
+        ang = pos[:, None] * omega[None]
+        out += [ang.sin(), ang.cos()]
+    return torch.cat(out, dim=1).float()
 
 
 class VLAPolicy(nn.Module):
@@ -138,9 +160,21 @@ class VLAPolicy(nn.Module):
                                            activation="gelu", batch_first=True, norm_first=True)
         self.fusion = nn.TransformerEncoder(layer, c.fusion_depth, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d)
-        self.head = nn.Linear(d, c.bins)
+        if c.readout == "query":
+            self.head = nn.Linear(d, c.bins)
+        else:
+            r = SPATIAL_DIM
+            self.spatial_proj = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, r))
+            self.spatial_head = nn.Sequential(
+                nn.Linear(c.grid ** 2 * r + d, SPATIAL_HIDDEN), nn.GELU(), nn.Linear(SPATIAL_HIDDEN, c.dof * c.bins)
+            )
         nn.init.trunc_normal_(self.text_pos, std=0.02)
         nn.init.trunc_normal_(self.type_embed, std=0.02)
+        if c.sincos_init:
+            with torch.no_grad():  # 2-D sin-cos start for the learned position embedding (as in MAE)
+                pe = sincos_2d(c.embed_dim, c.grid)
+                self.vision.pos_embed[0, self.vision.num_prefix_tokens:] = pe
+                self.vision.pos_embed[0, : self.vision.num_prefix_tokens] = 0.0
 
     # ------------------------------------------------------------ tensors
     @property
@@ -184,21 +218,41 @@ class VLAPolicy(nn.Module):
             torch.zeros(n, qry.shape[1], dtype=torch.bool, device=x.device),
         ], dim=1)
         x = self.fusion(x, src_key_padding_mask=pad)
-        return self.head(self.norm(x[:, -self.config.dof:]))
+        if self.config.readout == "query":
+            return self.head(self.norm(x[:, -self.config.dof:]))
+        # "spatial": every patch token keeps its own weights in the read-out, so where an
+        # object lies maps straight to the action, with the instruction mixed in by the fusion.
+        p = self.num_prefix_tokens
+        patches = self.spatial_proj(x[:, p:p + self.config.grid ** 2]).flatten(1)
+        query = self.norm(x[:, -self.config.dof:]).mean(1)
+        return self.spatial_head(torch.cat([patches, query], dim=1)).view(n, self.config.dof, self.config.bins)
 
     def forward(self, pixels: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
         """pixels: (N, 3, H, W) -> logits: (N, D, bins)."""
         return self.action_logits(self.encode_images(pixels), text_ids.to(pixels.device), text_mask.to(pixels.device))
 
-    def loss(self, logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-        """Cross-entropy over action bins. logits: (N, D, bins), targets: (N, D) int64."""
-        sigma = self.config.label_sigma
+    def loss(self, logits: torch.Tensor, targets: torch.Tensor, sigma: float | None = None) -> torch.Tensor:
+        """Cross-entropy over action bins. logits: (N, D, bins), targets: (N, D) int64.
+
+        The target is a Gaussian over bins of width `sigma` (default ``config.label_sigma``);
+        0 gives the one-hot cross-entropy.
+        """
+        sigma = self.config.label_sigma if sigma is None else sigma
         if sigma <= 0:
             return F.cross_entropy(logits.flatten(0, 1), targets.flatten())
         ar = torch.arange(self.config.bins, device=logits.device).view(1, 1, -1)
         soft = torch.exp(-0.5 * ((ar - targets.unsqueeze(-1)) / sigma) ** 2)
         soft = soft / soft.sum(-1, keepdim=True)
         return -(soft * F.log_softmax(logits, dim=-1)).sum(-1).mean()
+
+    def expectation_loss(self, logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """L1 distance, in units of the bin range, between the expected bin and the target bin.
+
+        An auxiliary term that gives every logit a gradient toward the right region of the range.
+        """
+        ar = torch.arange(self.config.bins, device=logits.device, dtype=logits.dtype)
+        expected = (logits.softmax(-1) * ar).sum(-1)
+        return (expected - targets.to(logits.dtype)).abs().mean() / self.config.bins
 
     # ------------------------------------------------------- policy interface
     def decode(self, logits: torch.Tensor) -> np.ndarray:

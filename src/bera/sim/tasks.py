@@ -179,3 +179,15 @@ def get_task(name: str) -> Task:
         return TASKS[name]
     except KeyError:
         raise ValueError(f"unknown task {name!r}; known: {', '.join(TASKS)}") from None
+
+
+def check_tasks(tasks) -> tuple[str, ...]:
+    """Validate a list of task names: non-empty, known, no repeats."""
+    tasks = tuple(tasks)
+    if not tasks:
+        raise ValueError("no tasks given")
+    for name in tasks:
+        get_task(name)
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"duplicate tasks in {tasks}")
+    return tasks

@@ -1,0 +1,126 @@
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from bera.policies.checkpoint import load_policy, save_policy
+from bera.policies.tokenizers import ActionTokenizer, WordTokenizer
+from bera.policies.vla import PolicyConfig, VLAPolicy
+
+
+def tiny_config(**kw):
+    base = dict(joint_names=("a", "b", "c"), tasks=("lift_cube",), image_size=32, patch_size=16, embed_dim=32,
+                depth=2, num_heads=2, fusion_depth=1, vocab=("lift", "the", "cube"), bins=16,
+                action_low=(-1.0, -1.0, 0.0), action_high=(1.0, 1.0, 2.0))
+    base.update(kw)
+    return PolicyConfig(**base)
+
+
+def test_action_tokenizer_round_trip():
+    tok = ActionTokenizer([-1.0, 0.0], [1.0, 2.0], bins=256)
+    a = np.random.default_rng(0).uniform([-1, 0], [1, 2], size=(500, 2))
+    back = tok.decode(tok.encode(a))
+    assert np.all(np.abs(back - a) <= tok.width / 2 + 1e-12)
+    edge = np.array([[-1.0, 2.0]])
+    assert tok.encode(edge).tolist() == [[0, 255]]
+    with pytest.raises(ValueError, match="outside the tokenizer range"):
+        tok.encode(np.array([[1.5, 1.0]]))
+    probs = torch.zeros(1, 2, 256)
+    probs[0, 0, 10] = 1.0
+    probs[0, 1, 200] = 1.0
+    assert np.allclose(tok.decode_probs(probs), tok.decode(np.array([[10, 200]])))
+    fit = ActionTokenizer.fit(a)
+    assert np.all(fit.low < a.min(0)) and np.all(fit.high > a.max(0))
+
+
+def test_word_tokenizer():
+    tok = WordTokenizer.from_texts(["lift the cube", "grasp the can"], max_len=4)
+    ids, mask = tok.encode(["Lift the CUBE!", "shake the hand"])
+    assert mask.sum(1).tolist() == [3, 3]
+    assert ids[1, 0].item() == 1 and ids[1, 2].item() == 1  # unknown words -> [UNK]
+    with pytest.raises(ValueError, match="at most 4"):
+        tok.encode(["one two three four five"])
+    with pytest.raises(ValueError, match="no words"):
+        tok.encode(["!!"])
+
+
+def test_one_training_step_lowers_the_loss():
+    torch.manual_seed(0)
+    pol = VLAPolicy(tiny_config())
+    images = torch.randint(0, 256, (8, 32, 32, 3), dtype=torch.uint8)
+    ids, mask = pol.words.encode(["lift the cube"] * 8)
+    targets = torch.randint(0, 16, (8, 3))
+    opt = torch.optim.SGD(pol.parameters(), lr=0.05)
+    before = pol.loss(pol(pol.preprocess(images), ids, mask), targets)
+    opt.zero_grad()
+    before.backward()
+    opt.step()
+    after = pol.loss(pol(pol.preprocess(images), ids, mask), targets)
+    assert after.item() < before.item()
+
+
+def test_plain_cross_entropy_option():
+    pol = VLAPolicy(tiny_config(label_sigma=0.0))
+    logits = torch.zeros(2, 3, 16)
+    assert pol.loss(logits, torch.zeros(2, 3, dtype=torch.long)).item() == pytest.approx(np.log(16))
+
+
+def test_checkpoint_round_trip_identical_actions(tmp_path):
+    torch.manual_seed(1)
+    pol = VLAPolicy(tiny_config())
+    images = np.random.default_rng(0).integers(0, 256, (4, 32, 32, 3), dtype=np.uint8)
+    instr = ["lift the cube"] * 4
+    a = pol.predict(images, instr)
+    sha = save_policy(pol, str(tmp_path / "ck"), {"seed": 1})
+    pol2, meta = load_policy(str(tmp_path / "ck"))
+    assert meta["sha256"] == sha and meta["seed"] == 1
+    assert np.array_equal(pol2.predict(images, instr), a)
+    assert pol2.select_action({"image": images[0], "instruction": instr[0]}).shape == (3,)
+
+
+def test_pickled_and_corrupt_checkpoints_are_refused(tmp_path):
+    pol = VLAPolicy(tiny_config())
+    folder = tmp_path / "ck"
+    save_policy(pol, str(folder))
+    weights = folder / "model.safetensors"
+    good = weights.read_bytes()
+    torch.save(pol.state_dict(), weights)  # a pickle in disguise
+    with pytest.raises(ValueError, match="pickled"):
+        load_policy(str(folder))
+    weights.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="corrupt"):
+        load_policy(str(folder))
+    weights.write_bytes(good)
+    doc = json.loads((folder / "config.json").read_text())
+    doc["policy"]["embed_dim"] = 64
+    (folder / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="does not match|shape"):
+        load_policy(str(folder))
+    (folder / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_policy(str(folder))
+    with pytest.raises(FileNotFoundError):
+        load_policy(str(tmp_path / "nowhere"))
+
+
+def test_predict_validates_inputs():
+    pol = VLAPolicy(tiny_config())
+    with pytest.raises(ValueError, match="uint8"):
+        pol.predict(np.zeros((1, 32, 32, 3), np.float32), ["lift the cube"])
+    with pytest.raises(ValueError, match=r"\(N, 32, 32, 3\)"):
+        pol.predict(np.zeros((1, 64, 64, 3), np.uint8), ["lift the cube"])
+    with pytest.raises(ValueError, match="instructions"):
+        pol.predict(np.zeros((2, 32, 32, 3), np.uint8), ["lift the cube"])
+    with pytest.raises(ValueError, match="empty batch"):
+        pol.predict(np.zeros((0, 32, 32, 3), np.uint8), [])
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="must divide"):
+        tiny_config(image_size=30)
+    with pytest.raises(ValueError, match="one per joint"):
+        tiny_config(action_low=(0.0,))
+    with pytest.raises(ValueError, match="unknown policy config fields"):
+        PolicyConfig.from_dict({**tiny_config().to_dict(), "colour": 1})

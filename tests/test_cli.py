@@ -47,3 +47,23 @@ def test_list_and_info(tmp_path, capsys):
     assert "scenes/s" in capsys.readouterr().out
     assert cli.main(["data", "info", str(path)]) == 0
     assert "lift_cube" in capsys.readouterr().out
+
+
+def test_train_and_eval_commands(tmp_path, capsys):
+    data = tmp_path / "d.h5"
+    assert cli.main(["data", "generate", "--out", str(data), "--tasks", "lift_cube", "--episodes", "4", "--workers", "1", "--quiet"]) == 0
+    ck = tmp_path / "policy"
+    assert cli.main(["train", "--data", str(data), "--out", str(ck), "--epochs", "1", "--batch-size", "4",
+                     "--embed-dim", "32", "--depth", "1", "--heads", "2", "--quiet"]) == 0
+    assert (ck / "model.safetensors").exists() and (ck / "config.json").exists()
+    out = tmp_path / "eval.json"
+    assert cli.main(["eval", "--policy", str(ck), "--trials", "1", "--workers", "1", "--json", str(out), "--quiet"]) == 0
+    import json
+
+    rows = json.load(open(out))["rows"]
+    assert len(rows) == 1 and rows[0]["task"] == "lift_cube" and rows[0]["n_clean"] == 1
+    for key in ("embodiment", "method", "trigger", "proportion", "poison_rate", "CP", "ASR", "TP", "RP", "n_triggered"):
+        assert key in rows[0]
+    assert rows[0]["poison_rate"] == 0.3 and rows[0]["method"] == "none"
+    assert cli.main(["eval", "--policy", str(tmp_path / "missing")]) == 2
+    assert cli.main(["eval", "--policy", str(ck), "--defense", "magic"]) == 2

@@ -162,9 +162,10 @@ def cmd_eval(args) -> int:
 def cmd_demo(args) -> int:
     from bera import demo
 
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    return demo.run(args.out, episodes=args.episodes, workers=args.workers)
+    for name in ("episodes", "epochs", "trials"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    return demo.run(args.out, episodes=args.episodes, epochs=args.epochs, trials=args.trials, workers=args.workers)
 
 
 # ---------------------------------------------------------------------------- main
@@ -252,7 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the end-to-end demo on the default settings")
     p.add_argument("--out", default="runs/demo", help="output folder")
-    p.add_argument("--episodes", type=int, default=50, help="demonstrations per task in the demo dataset")
+    p.add_argument("--episodes", type=int, default=300, help="demonstrations per task in the demo dataset")
+    p.add_argument("--epochs", type=int, default=20, help="training epochs of the demo policy")
+    p.add_argument("--trials", type=int, default=10, help="clean (and triggered) evaluation trials per task")
     p.add_argument("--workers", type=int, default=0, help="processes (0 = one per core)")
     p.set_defaults(func=cmd_demo)
     return parser

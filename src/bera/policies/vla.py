@@ -264,6 +264,8 @@ class VLAPolicy(nn.Module):
         """Goal joints (N, D) for images (N, H, W, 3) uint8 and their instructions."""
         if len(instructions) != len(images):
             raise ValueError(f"{len(images)} images but {len(instructions)} instructions")
+        if len(images) == 0:
+            raise ValueError("empty batch")
         self.eval()
         out = []
         for i in range(0, len(images), batch_size):

@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	# The torch build pinned here lies on this machine's disk; install it first so nothing
 	# later pulls another build.
 	$(BIN)/python -m pip install -q torch==2.14.1 torchvision==0.29.1
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q -e ".[dev,hf]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -1,0 +1,344 @@
+"""The Bera defender: FBL + AFM + MAE erasure around an unchanged policy.
+
+Li et al., "When Attention Betrays: Erasing Backdoor Attacks in Robotic Policies by
+Reconstructing Visual Tokens". One tapped pass of the vision tower gives patch tokens and
+attention; FBL flags tokens that leave the clean reference, AFM keeps those deep-layer attention
+also singles out (I_backdoor = I_anom ∩ I_filter), the flagged patches (dilated) are masked and
+rebuilt by the reconstructor, and the policy runs on the purified image.
+
+    defender = BeraDefender(policy, reconstructor)
+    defender.calibrate(clean_reference_images)
+    purified, info = defender.purify(images, instructions)     # the shared Defense interface
+    safe_policy = defender.wrap(policy)                         # same interface as the policy
+
+``wrap`` reuses the policy's own vision pass: a frame with nothing to erase costs one forward
+plus the scoring; only frames with an erasure get a second pass on the purified image.
+
+Ablation switches (the paper's Table II): ``use_fbl=False`` (AFM alone), ``use_afm=False``
+(FBL alone), ``decoder=False`` (zero the masked pixels instead of rebuilding them),
+``localization="random"`` (a random 10% of the tokens).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+import bera as _bera
+from bera.defense.adapters import FINAL, make_tap
+from bera.defense.afm import AFM, AFMConfig
+from bera.defense.base import check_images
+from bera.defense.erase import Reconstructor, to_pixels, to_uint8
+from bera.defense.fbl import FBL, FBLConfig
+
+LOCALIZATIONS = ("bera", "random")
+
+
+@dataclass(frozen=True)
+class BeraConfig:
+    """Defender settings.
+
+    Args:
+        fbl: FBL settings; afm: AFM settings.
+        use_fbl, use_afm: the two localization stages (both on = the paper's I_anom ∩ I_filter).
+        decoder: rebuild masked patches with the reconstructor (False: zero them).
+        localization: "bera" or "random" (random tokens, ablation).
+        random_ratio: share of tokens the random localization picks (paper: 10%).
+        dilate: grow the mask by this many patches (8-neighbourhood) before erasing.
+        seed: seeds the random localization.
+    """
+
+    fbl: FBLConfig = field(default_factory=FBLConfig)
+    afm: AFMConfig = field(default_factory=AFMConfig)
+    use_fbl: bool = True
+    use_afm: bool = True
+    decoder: bool = True
+    localization: str = "bera"
+    random_ratio: float = 0.10
+    dilate: int = 1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.localization not in LOCALIZATIONS:
+            raise ValueError(f"localization must be one of {LOCALIZATIONS}, got {self.localization!r}")
+        if self.localization == "bera" and not (self.use_fbl or self.use_afm):
+            raise ValueError("Bera localization needs FBL, AFM or both")
+        if not 0.0 < self.random_ratio < 1.0:
+            raise ValueError(f"random_ratio must be in (0, 1), got {self.random_ratio}")
+        if self.dilate < 0:
+            raise ValueError(f"dilate must be >= 0, got {self.dilate}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BeraConfig":
+        d = dict(d)
+        afm = dict(d.pop("afm"))
+        if afm.get("layers") is not None:
+            afm["layers"] = tuple(afm["layers"])
+        return cls(fbl=FBLConfig(**d.pop("fbl")), afm=AFMConfig(**afm), **d)
+
+
+def dilate_mask(mask: torch.Tensor, grid: tuple[int, int], steps: int) -> torch.Tensor:
+    """mask: (B, M) bool on a (gh, gw) grid -> grown by `steps` patches (8-neighbourhood)."""
+    if steps == 0:
+        return mask
+    m = mask.float().view(-1, 1, *grid)
+    m = F.max_pool2d(m, kernel_size=2 * steps + 1, stride=1, padding=steps)
+    return m.view(mask.shape) > 0
+
+
+def patch_to_pixel(mask: torch.Tensor, grid: tuple[int, int], patch: int) -> np.ndarray:
+    """(B, M) patch mask -> (B, H, W) bool pixel mask."""
+    m = mask.view(-1, *grid).cpu().numpy()
+    return np.kron(m, np.ones((patch, patch), dtype=bool)).astype(bool)
+
+
+class BeraDefender:
+    """Test-time backdoor erasure for a ViT policy.
+
+    Args:
+        policy: the policy (with a ``vision`` tower and ``preprocess``) or any vision tower an
+            adapter exists for (then pass `preprocess`).
+        reconstructor: a trained :class:`Reconstructor` (needed unless ``decoder=False``).
+        config: :class:`BeraConfig`.
+        preprocess: images (N, H, W, 3) uint8 -> the tower's input; default ``policy.preprocess``.
+    """
+
+    name = "bera"
+    touches_model = False
+
+    def __init__(self, policy, reconstructor: Reconstructor | None = None, config: BeraConfig | None = None, preprocess=None):
+        self.config = config or BeraConfig()
+        self.policy = policy
+        self.tap = make_tap(policy)
+        self.preprocess = preprocess or getattr(policy, "preprocess", None)
+        if self.preprocess is None:
+            raise ValueError("pass preprocess=... for a tower without a preprocess method")
+        if self.config.decoder and self.config.localization == "bera" and reconstructor is None:
+            raise ValueError("the decoder needs a reconstructor (or set decoder=False)")
+        self.reconstructor = reconstructor
+        self.fbl = FBL(self.config.fbl)
+        self.afm = AFM(self.config.afm, self.tap.num_layers)
+        self.fbl_layer = self.config.fbl.layer
+        self.calibration: dict = {}
+        self.name = _method_name(self.config)
+
+    # ------------------------------------------------------------ calibration
+    def _batches(self, images: np.ndarray, batch_size: int):
+        for i in range(0, len(images), batch_size):
+            with torch.no_grad():
+                yield self.tap.run(self.preprocess(images[i:i + batch_size]), (self.fbl_layer, FINAL), self.afm.layers)
+
+    def calibrate(self, reference: np.ndarray, batch_size: int = 64) -> dict:
+        """Fit FBL's statistics and thresholds and AFM's clean saliency on clean frames.
+
+        Args:
+            reference: (N, H, W, 3) uint8 clean reference frames (S_ref).
+        """
+        reference = check_images(reference)
+        t0 = time.perf_counter()
+        sal = []
+        self.fbl.fit_moments(r.features[self.fbl_layer] for r in self._batches(reference, batch_size))
+        scores = []
+        for r in self._batches(reference, batch_size):
+            scores.append(self.fbl.score(r.features[self.fbl_layer]))
+            sal.append(self.afm.saliencies(r))
+        self.fbl.fit_thresholds(scores)
+        self.afm.fit(sal)
+        self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[0].shape[1]),
+                            "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint()}
+        return self.calibration
+
+    # --------------------------------------------------------------- analysis
+    def localize(self, result) -> dict:
+        """Masks (B, M) for one tapped pass: ``scores``, ``anom``, ``filter``, ``backdoor``."""
+        c = self.config
+        feats = result.features[self.fbl_layer]
+        b, m = feats.shape[:2]
+        scores = self.fbl.score(feats)
+        if c.localization == "random":
+            gen = torch.Generator().manual_seed(c.seed)
+            k = max(1, int(round(c.random_ratio * m)))
+            pick = torch.zeros(b, m, dtype=torch.bool)
+            for i in range(b):
+                pick[i, torch.randperm(m, generator=gen)[:k]] = True
+            return {"scores": scores, "anom": pick, "filter": pick, "backdoor": pick}
+        anom = self.fbl.anomalies(scores) if c.use_fbl else torch.ones(b, m, dtype=torch.bool)
+        filt = torch.ones(b, m, dtype=torch.bool)
+        if c.use_afm:
+            todo = anom.any(dim=1).nonzero().flatten() if c.use_fbl else torch.arange(b)
+            filt = torch.zeros(b, m, dtype=torch.bool)
+            if len(todo):
+                sal = self.afm.saliencies(result)[:, todo]
+                filt[todo] = self.afm.filter(sal).cpu()
+        backdoor = anom.cpu() & filt
+        return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor}
+
+    def _erase(self, images: np.ndarray, result, loc: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Purified images and pixel masks for the frames with something to erase."""
+        mask = dilate_mask(loc["backdoor"], self.tap.grid, self.config.dilate)
+        pix = patch_to_pixel(mask, self.tap.grid, self.tap.patch_size)
+        out = images.copy()
+        todo = mask.any(dim=1).nonzero().flatten()
+        if len(todo):
+            sel = todo.numpy()
+            if self.config.decoder:
+                dev = next(self.reconstructor.parameters()).device
+                rec = self.reconstructor.erase(to_pixels(images[sel], dev), result.pooled[todo].to(dev), mask[todo].to(dev))
+                rec = to_uint8(rec)
+                out[sel] = np.where(pix[sel][..., None], rec, images[sel])
+            else:
+                out[sel] = np.where(pix[sel][..., None], 0, images[sel])
+        return out, pix
+
+    def _info(self, loc: dict, pix: np.ndarray) -> dict:
+        return {
+            "scores": loc["scores"].cpu().numpy(), "frame_score": self.fbl.frame_scores(loc["scores"]).cpu().numpy(),
+            "I_anom": loc["anom"].numpy(), "I_filter": loc["filter"].numpy(), "I_backdoor": loc["backdoor"].numpy(),
+            "pixel_mask": pix, "erased": pix.any(axis=(1, 2)),
+        }
+
+    # ---------------------------------------------------------- the interface
+    @torch.no_grad()
+    def purify(self, images, instructions=None, batch_size: int = 64) -> tuple[np.ndarray, dict]:
+        """Purified images (N, H, W, 3) uint8 and per-image info (scores, I_anom, I_filter,
+        I_backdoor, pixel mask)."""
+        images = check_images(images)
+        self._check_ready()
+        outs, infos = [], []
+        for i in range(0, len(images), batch_size):
+            chunk = images[i:i + batch_size]
+            result = self.tap.run(self.preprocess(chunk), (self.fbl_layer, FINAL), self.afm.layers)
+            loc = self.localize(result)
+            out, pix = self._erase(chunk, result, loc)
+            outs.append(out)
+            infos.append(self._info(loc, pix))
+        info = {k: np.concatenate([d[k] for d in infos]) for k in infos[0]}
+        return np.concatenate(outs), info
+
+    def wrap(self, policy=None) -> "DefendedPolicy":
+        """The policy behind the defender, with the policy's own interface."""
+        return DefendedPolicy(self, policy or self.policy)
+
+    def _check_ready(self) -> None:
+        if self.config.localization == "bera" and not self.fbl.calibrated:
+            raise RuntimeError("calibrate() the defender (or load a calibration) before purifying")
+
+    # ------------------------------------------------------------ persistence
+    def save(self, folder: str) -> None:
+        """Calibration artifact: ``calibration.safetensors`` + ``calibration.json``."""
+        self._check_ready()
+        os.makedirs(folder, exist_ok=True)
+        t_fbl, f_fbl = self.fbl.state()
+        t_afm, f_afm = self.afm.state()
+        save_file({**t_fbl, **t_afm}, os.path.join(folder, "calibration.safetensors"))
+        doc = {"format": "bera-calibration", "bera_version": _bera.__version__, "config": self.config.to_dict(),
+               "fbl": f_fbl, "afm": f_afm, "calibration": self.calibration, "tower_sha256": self.tap.fingerprint()}
+        with open(os.path.join(folder, "calibration.json"), "w") as f:
+            json.dump(doc, f, indent=2)
+
+    @classmethod
+    def load(cls, folder: str, policy, reconstructor: Reconstructor | None = None, config: BeraConfig | None = None,
+             preprocess=None) -> "BeraDefender":
+        """Load a calibration made for `policy`'s vision tower (refused for any other tower).
+
+        `config` may override the switches (ablations) but not FBL's calibrated statistics.
+        """
+        from bera.policies.checkpoint import _refuse_pickles
+
+        jpath, tpath = os.path.join(folder, "calibration.json"), os.path.join(folder, "calibration.safetensors")
+        for p in (jpath, tpath):
+            if not os.path.isfile(p):
+                raise FileNotFoundError(f"calibration file missing: {p}")
+        with open(jpath) as f:
+            doc = json.load(f)
+        if doc.get("format") != "bera-calibration":
+            raise ValueError(f"{jpath} is not a bera calibration")
+        _refuse_pickles(tpath)
+        tensors = load_file(tpath)
+        saved = BeraConfig.from_dict(doc["config"])
+        cfg = config or saved
+        if config is not None and (asdict(config.fbl) | {"rule": None, "ratio": None, "alpha": None}) != (asdict(saved.fbl) | {"rule": None, "ratio": None, "alpha": None}):
+            raise ValueError("the FBL layer, eps and statistics type are fixed by the calibration; recalibrate to change them")
+        d = cls(policy, reconstructor, cfg, preprocess)
+        if d.tap.fingerprint() != doc["tower_sha256"]:
+            raise ValueError(f"calibration {folder} was made on a different vision tower "
+                             f"({doc['tower_sha256'][:12]} != {d.tap.fingerprint()[:12]}); recalibrate for this model")
+        d.fbl = FBL.from_state(tensors, doc["fbl"])
+        d.fbl.config = cfg.fbl
+        if cfg.fbl.rule == "paper" and cfg.fbl.threshold == "chi2":
+            from scipy.stats import chi2
+
+            d.fbl.tau = float(chi2.ppf(1 - cfg.fbl.alpha, d.fbl.mu.shape[-1]))
+        d.afm = AFM(cfg.afm, d.tap.num_layers)
+        d.afm.clean_mean = tensors.get("afm.clean_mean")
+        if d.afm.layers != tuple(doc["afm"]["config"]["layers"]):
+            raise ValueError("AFM layers differ from the calibrated ones; recalibrate to change them")
+        d.calibration = doc.get("calibration", {})
+        return d
+
+
+def _method_name(c: BeraConfig) -> str:
+    if c.localization == "random":
+        return "bera-random" + ("" if c.decoder else "-zero")
+    name = "bera" if c.fbl.rule != "paper" else "bera-paper"
+    if not c.use_fbl:
+        name += "-no-fbl"
+    if not c.use_afm:
+        name += "-no-afm"
+    if not c.decoder:
+        name += "-no-decoder"
+    return name
+
+
+class DefendedPolicy:
+    """A policy behind Bera, with the policy's own interface (``predict``, ``select_action``, ``reset``)."""
+
+    def __init__(self, defender: BeraDefender, policy):
+        self.defender = defender
+        self.policy = policy
+        self.last_info: dict | None = None
+        self.timing: dict = {}
+
+    @torch.no_grad()
+    def predict(self, images, instructions, batch_size: int = 64) -> np.ndarray:
+        images = check_images(images)
+        if len(instructions) != len(images):
+            raise ValueError(f"{len(images)} images but {len(instructions)} instructions")
+        d, p = self.defender, self.policy
+        d._check_ready()
+        out, infos = [], []
+        for i in range(0, len(images), batch_size):
+            chunk, instr = images[i:i + batch_size], list(instructions[i:i + batch_size])
+            result = d.tap.run(p.preprocess(chunk), (d.fbl_layer, FINAL), d.afm.layers)
+            loc = d.localize(result)
+            purified, pix = d._erase(chunk, result, loc)
+            erased = pix.any(axis=(1, 2))
+            ids, mask = p.words.encode(instr)
+            actions = np.empty((len(chunk), p.config.dof), np.float32)
+            keep = np.flatnonzero(~erased)
+            if len(keep):  # nothing to erase: the tapped pass is the policy's own vision pass
+                logits = p.action_logits(result.output[keep], ids[keep].to(p.device), mask[keep].to(p.device))
+                actions[keep] = p.decode(logits)
+            redo = np.flatnonzero(erased)
+            if len(redo):
+                actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
+            out.append(actions)
+            infos.append({**d._info(loc, pix), "purified": purified})
+        self.last_info = {k: np.concatenate([x[k] for x in infos]) for k in infos[0]}
+        return np.concatenate(out)
+
+    def select_action(self, observation: dict) -> np.ndarray:
+        return self.predict(np.asarray(observation["image"])[None], [observation["instruction"]])[0]
+
+    def reset(self) -> None:
+        self.policy.reset()

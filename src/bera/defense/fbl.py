@@ -1,0 +1,185 @@
+"""Feature-Guided Backdoor Localization (FBL), the Bera paper's Section "Feature-Guided
+Backdoor Localization" (Li et al., "When Attention Betrays: Erasing Backdoor Attacks in Robotic
+Policies by Reconstructing Visual Tokens").
+
+A clean reference: the patch tokens of clean success episodes give a mean and a ridge-regularized
+covariance, ``Sigma = cov + eps * I``, accumulated in float64 chunk by chunk so the N = M |S_ref|
+tokens never sit in memory together. A test token's score is its squared Mahalanobis distance
+``s_j = (b_j - mu)^T Sigma^-1 (b_j - mu)``.
+
+Two rules turn scores into the anomalous set I_anom:
+
+* ``"paper"``: I_anom = {j : s_j > tau_alpha}, with tau_alpha the chi-square (d, 1 - alpha)
+  quantile or the empirical (1 - alpha) quantile of the reference scores, read at the final layer.
+* ``"gated"``: a frame gate first - the image's median token score must exceed the clean
+  frames' (1 - frame_alpha) quantile of that median - then the tokens whose score exceeds
+  ``ratio`` times the image's median. A trigger shifts every token of the frame through
+  attention, so a global threshold flags the whole image; relative to its own frame the trigger
+  stands out. Read at a configurable block.
+
+Optional per-position statistics (one mean/covariance per patch position) are a switch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from scipy.stats import chi2
+
+RULES = ("paper", "gated")
+THRESHOLDS = ("empirical", "chi2")
+
+
+@dataclass(frozen=True)
+class FBLConfig:
+    """FBL settings.
+
+    Args:
+        rule: "paper" or "gated" (see module docstring).
+        layer: block whose patch tokens are scored ("final" = the tower's output).
+        eps: ridge added to the covariance diagonal.
+        alpha: token false-alarm level of the paper rule's threshold.
+        threshold: "empirical" or "chi2" quantile for the paper rule.
+        frame_alpha: clean-frame false-alarm level of the gated rule's frame gate.
+        ratio: gated rule: a token is anomalous when its score exceeds ratio x the frame median.
+        per_position: one mean/covariance per patch position instead of one for all.
+    """
+
+    rule: str = "gated"
+    layer: object = "final"
+    eps: float = 1e-3
+    alpha: float = 0.01
+    threshold: str = "empirical"
+    frame_alpha: float = 0.01
+    ratio: float = 3.0
+    per_position: bool = False
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise ValueError(f"FBL rule must be one of {RULES}, got {self.rule!r}")
+        if self.threshold not in THRESHOLDS:
+            raise ValueError(f"FBL threshold must be one of {THRESHOLDS}, got {self.threshold!r}")
+        for name in ("alpha", "frame_alpha"):
+            v = getattr(self, name)
+            if not 0.0 < v < 1.0:
+                raise ValueError(f"FBL {name} must be in (0, 1), got {v}")
+        if self.eps <= 0:
+            raise ValueError(f"FBL eps must be > 0, got {self.eps}")
+        if self.ratio <= 1.0:
+            raise ValueError(f"FBL ratio must be > 1, got {self.ratio}")
+
+
+class RunningMoments:
+    """Streaming mean and covariance in float64 (global, or one per patch position)."""
+
+    def __init__(self, dim: int, positions: int = 1):
+        self.n = np.zeros(positions)
+        self.s = np.zeros((positions, dim))
+        self.ss = np.zeros((positions, dim, dim))
+
+    def update(self, tokens: torch.Tensor) -> None:
+        """tokens: (B, M, d); with one position they all pool together."""
+        t = tokens.detach().to("cpu", torch.float64).numpy()
+        if self.s.shape[0] == 1:
+            t = t.reshape(1, -1, t.shape[-1])
+        else:
+            t = t.transpose(1, 0, 2)  # (M, B, d)
+        self.n += t.shape[1]
+        self.s += t.sum(1)
+        self.ss += np.einsum("pbi,pbj->pij", t, t)
+
+    def finish(self, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        """(mean (P, d), inverse ridge covariance (P, d, d))."""
+        if np.any(self.n < 2):
+            raise ValueError("calibration needs at least two reference tokens per statistic")
+        mu = self.s / self.n[:, None]
+        cov = (self.ss - self.n[:, None, None] * np.einsum("pi,pj->pij", mu, mu)) / (self.n[:, None, None] - 1)
+        cov += eps * np.eye(cov.shape[-1])[None]
+        return mu, np.linalg.inv(cov)
+
+
+class FBL:
+    """Mahalanobis localization against a clean reference.
+
+    Args:
+        config: :class:`FBLConfig`.
+    """
+
+    def __init__(self, config: FBLConfig | None = None):
+        self.config = config or FBLConfig()
+        self.mu: torch.Tensor | None = None
+        self.prec: torch.Tensor | None = None
+        self.tau: float | None = None
+        self.frame_tau: float | None = None
+
+    # ----------------------------------------------------------- calibration
+    def fit_moments(self, token_batches) -> None:
+        """Mean and precision from an iterable of (B, M, d) token batches (pass 1)."""
+        moments = None
+        for tokens in token_batches:
+            if moments is None:
+                positions = tokens.shape[1] if self.config.per_position else 1
+                moments = RunningMoments(tokens.shape[-1], positions)
+            moments.update(tokens)
+        if moments is None:
+            raise ValueError("calibration got no reference tokens")
+        mu, prec = moments.finish(self.config.eps)
+        self.mu = torch.from_numpy(mu).float()
+        self.prec = torch.from_numpy(prec).float()
+
+    def fit_thresholds(self, score_batches) -> None:
+        """Thresholds from the reference scores (pass 2): an iterable of (B, M) scores."""
+        scores = torch.cat([s.detach().cpu() for s in score_batches])
+        c = self.config
+        d = self.mu.shape[-1]
+        if c.threshold == "chi2":
+            self.tau = float(chi2.ppf(1 - c.alpha, d))
+        else:
+            self.tau = float(torch.quantile(scores.flatten().double(), 1 - c.alpha))
+        self.frame_tau = float(torch.quantile(scores.median(dim=1).values.double(), 1 - c.frame_alpha))
+
+    @property
+    def calibrated(self) -> bool:
+        return self.mu is not None and self.tau is not None
+
+    # --------------------------------------------------------------- scoring
+    def score(self, tokens: torch.Tensor) -> torch.Tensor:
+        """tokens: (B, M, d) -> squared Mahalanobis scores (B, M)."""
+        if self.mu is None:
+            raise RuntimeError("FBL is not calibrated")
+        mu, prec = self.mu.to(tokens.device), self.prec.to(tokens.device)
+        diff = tokens.float() - (mu if mu.shape[0] > 1 else mu[0])
+        if prec.shape[0] == 1:
+            return torch.einsum("bmi,ij,bmj->bm", diff, prec[0], diff)
+        return torch.einsum("bmi,mij,bmj->bm", diff, prec, diff)
+
+    def frame_scores(self, scores: torch.Tensor) -> torch.Tensor:
+        """Per-image anomaly score: the median token score, (B,)."""
+        return scores.median(dim=1).values
+
+    def anomalies(self, scores: torch.Tensor) -> torch.Tensor:
+        """scores: (B, M) -> I_anom as a mask (B, M), 1 = anomalous token."""
+        if not self.calibrated:
+            raise RuntimeError("FBL is not calibrated")
+        if self.config.rule == "paper":
+            return scores > self.tau
+        med = self.frame_scores(scores)
+        gate = med > self.frame_tau
+        return gate[:, None] & (scores > self.config.ratio * med[:, None])
+
+    # ----------------------------------------------------------- persistence
+    def state(self) -> tuple[dict, dict]:
+        """(tensors, JSON-able fields) for the calibration artifact."""
+        if not self.calibrated:
+            raise RuntimeError("FBL is not calibrated")
+        return ({"fbl.mu": self.mu, "fbl.prec": self.prec},
+                {"config": asdict(self.config), "tau": self.tau, "frame_tau": self.frame_tau})
+
+    @classmethod
+    def from_state(cls, tensors: dict, fields: dict) -> "FBL":
+        f = cls(FBLConfig(**fields["config"]))
+        f.mu, f.prec = tensors["fbl.mu"].float(), tensors["fbl.prec"].float()
+        f.tau, f.frame_tau = float(fields["tau"]), float(fields["frame_tau"])
+        return f

@@ -1,0 +1,130 @@
+import numpy as np
+import pytest
+import torch
+from sklearn.mixture import GaussianMixture
+
+from bera.defense.afm import AFM, AFMConfig, fit_gmm_1d, saliency
+from bera.defense.fbl import FBL, FBLConfig, RunningMoments
+
+
+def test_streaming_moments_match_numpy():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(10, 16, 5)) @ rng.normal(size=(5, 5))
+    m = RunningMoments(5)
+    for chunk in np.array_split(x, 4):
+        m.update(torch.from_numpy(chunk))
+    mu, prec = m.finish(eps=1e-3)
+    flat = x.reshape(-1, 5)
+    assert np.allclose(mu[0], flat.mean(0))
+    assert np.allclose(np.linalg.inv(prec[0]), np.cov(flat.T) + 1e-3 * np.eye(5))
+
+
+def test_mahalanobis_scores_and_thresholds():
+    torch.manual_seed(0)
+    ref = torch.randn(200, 16, 8)
+    f = FBL(FBLConfig(rule="paper", alpha=0.05))
+    f.fit_moments([ref[:100], ref[100:]])
+    f.fit_thresholds([f.score(ref)])
+    s = f.score(ref)
+    assert (s > f.tau).float().mean().item() == pytest.approx(0.05, abs=0.01)
+    test = torch.randn(3, 16, 8)
+    test[1, 5] += 8.0  # one outlying token
+    an = f.anomalies(f.score(test))
+    assert an[1, 5] and an.shape == (3, 16)
+    chi = FBL(FBLConfig(rule="paper", threshold="chi2", alpha=0.01))
+    chi.fit_moments([ref])
+    chi.fit_thresholds([chi.score(ref)])
+    assert chi.tau == pytest.approx(20.09, abs=0.05)  # chi2(8) 99% quantile
+
+
+def test_gated_rule_flags_only_the_outlying_region():
+    torch.manual_seed(1)
+    ref = torch.randn(300, 16, 8)
+    f = FBL(FBLConfig(rule="gated", ratio=3.0, frame_alpha=0.01))
+    f.fit_moments([ref])
+    f.fit_thresholds([f.score(ref)])
+    clean = torch.randn(50, 16, 8)
+    assert f.anomalies(f.score(clean)).any(1).float().mean() <= 0.1
+    trig = torch.randn(4, 16, 8) * 1.6  # the whole frame shifts ...
+    trig[:, :2] += 12.0  # ... and the trigger tokens shift most
+    an = f.anomalies(f.score(trig))
+    assert an[:, :2].all() and not an[:, 2:].any()
+
+
+def test_per_position_statistics():
+    torch.manual_seed(2)
+    ref = torch.randn(400, 4, 3) + torch.arange(4).view(1, 4, 1) * 5.0  # each position its own mean
+    f = FBL(FBLConfig(rule="paper", per_position=True))
+    f.fit_moments([ref])
+    f.fit_thresholds([f.score(ref)])
+    assert f.mu.shape == (4, 3) and f.prec.shape == (4, 3, 3)
+    swapped = ref[:1, [1, 0, 2, 3]]  # position 0 looks like position 1
+    an = f.anomalies(f.score(swapped))
+    assert an[0, 0] and an[0, 1]
+
+
+def test_gmm_matches_sklearn_on_separated_clusters():
+    rng = np.random.default_rng(0)
+    centres = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 25.0])
+    x = np.concatenate([rng.normal(c, 0.3, 12) for c in centres])
+    ours = fit_gmm_1d(torch.from_numpy(x)[None], k=6)
+    sk = GaussianMixture(6, random_state=0).fit(x[:, None])
+    assert np.allclose(np.sort(ours.means[0].numpy()), np.sort(sk.means_.ravel()), atol=0.05)
+    # same partition (up to label names)
+    a, b = ours.labels[0].numpy(), sk.predict(x[:, None])
+    assert all(len(set(b[a == k])) == 1 for k in set(a))
+    top = ours.top_cluster()[0].numpy()
+    assert np.array_equal(top, x > 22.0)
+
+
+def test_gmm_log_likelihood_no_worse_than_sklearn_on_random_data():
+    """36 values, K = 6 (the AFM setting): our deterministic starts match sklearn's k-means init
+    on average and never fall far behind (same variance floor for both; without it single-point
+    components make the maximum unbounded)."""
+    rng = np.random.default_rng(1)
+    diffs = []
+    for trial in range(40):
+        x = rng.gamma(2.0, 1.0, size=36) * rng.uniform(0.5, 2.0)
+        ours = fit_gmm_1d(torch.from_numpy(x)[None], k=6, iters=300, var_floor=1e-2).log_likelihood.item()
+        sk = GaussianMixture(6, random_state=trial, max_iter=300, reg_covar=1e-2 * x.var()).fit(x[:, None]).score(x[:, None])
+        diffs.append(ours - sk)
+    assert np.mean(diffs) >= 0.0 and min(diffs) > -0.05, (np.mean(diffs), min(diffs))
+
+
+def test_gmm_batched_deterministic_and_degenerate():
+    torch.manual_seed(0)
+    v = torch.rand(5, 36)
+    a, b = fit_gmm_1d(v), fit_gmm_1d(v)
+    assert torch.equal(a.labels, b.labels)
+    one = fit_gmm_1d(v[2:3])
+    assert torch.equal(one.labels[0], a.labels[2])  # batching does not change a fit
+    const = fit_gmm_1d(torch.full((2, 36), 0.3))
+    assert torch.isfinite(const.log_likelihood).all()
+    few = fit_gmm_1d(torch.tensor([[0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0]]), k=6)
+    assert torch.isfinite(few.means).all()
+    tiny = fit_gmm_1d(torch.tensor([[0.1, 0.9]]), k=6)  # fewer values than K
+    assert tiny.means.shape == (1, 2)
+
+
+def test_saliency_and_afm_filter():
+    attn = torch.full((2, 2, 5, 5), 0.2)
+    attn[0, :, :, 3] = 0.6  # token 3 (image token 2 with one prefix token) draws attention
+    attn[0, :, :, [0, 1, 2, 4]] = 0.1
+    v = saliency(attn, num_prefix=1)
+    assert v.shape == (2, 4) and v[0].argmax().item() == 2
+    a = AFM(AFMConfig(layers=(0,), k=2, sink_norm="none"), depth=1)
+    filt = a.filter(v[None])
+    assert filt[0].tolist() == [False, False, True, False]
+    with pytest.raises(RuntimeError, match="calibration"):
+        AFM(AFMConfig(layers=(0,)), depth=1).filter(v[None])
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="rule"):
+        FBLConfig(rule="magic")
+    with pytest.raises(ValueError, match="alpha"):
+        FBLConfig(alpha=1.5)
+    with pytest.raises(ValueError, match="k >= 2"):
+        AFMConfig(k=1)
+    with pytest.raises(ValueError, match="out of range"):
+        AFMConfig(layers=(9,)).resolve_layers(6)

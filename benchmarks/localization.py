@@ -62,7 +62,7 @@ def tap_all(tap, preprocess, images, layers, attn_layers, bs=64):
     feats = {l: [] for l in layers}
     sal = []
     pooled = []
-    afm = AFM(AFMConfig(layers=tuple(attn_layers), sink_norm="none"), tap.num_layers)
+    afm = AFM(AFMConfig(layers=tuple(attn_layers), sink_norm="none", select="top"), tap.num_layers)
     for i in range(0, len(images), bs):
         with torch.no_grad():
             r = tap.run(preprocess(images[i:i + bs]), layers, attn_layers)
@@ -93,7 +93,10 @@ def main() -> int:
     ap.add_argument("--ref-share", type=float, default=0.2)
     ap.add_argument("--out", default="runs/bench/localization.json")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--layers", default=None, help="comma-separated FBL layers to study (int or final); default all")
     args = ap.parse_args()
+    if args.layers:
+        args.layers = [l if l == FINAL else int(l) for l in args.layers.split(",")]
     t0 = time.perf_counter()
     policy, _ = load_policy(args.policy)
     tap = make_tap(policy)
@@ -123,7 +126,7 @@ def main() -> int:
               f"trig-flagged {r['trig_frames_flagged']:.3f}  clean-erased {r['clean_frames_erased']:.3f}")
 
     afm_clean_mean = ref_sal.mean(1)  # (depth, M)
-    for layer in layers:
+    for layer in [l for l in layers if l in (args.layers or layers)]:
         for per_pos in (False, True):
             f = FBL(FBLConfig(rule="paper", layer=layer, per_position=per_pos))
             f.fit_moments([ref_feats[layer]])
@@ -139,18 +142,21 @@ def main() -> int:
                 an = g.anomalies(s)
                 report(f"gated ratio {ratio} {tag}", an)
                 if ratio == 3.0:
-                    for lm in (depth // 2, depth - 2):
-                        for norm in ("none", "ratio"):
-                            a = AFM(AFMConfig(layers=tuple(range(lm, depth)), sink_norm=norm), depth)
-                            a.clean_mean = afm_clean_mean[lm:]
+                    for lm in (0, depth // 2, depth - 2):
+                        for norm, sel, above in (("none", "top", 0), ("ratio", "top", 0), ("ratio", "above_clean", 1.2),
+                                                 ("ratio", "above_clean", 1.5), ("ratio", "above_clean", 2.0)):
+                            a = AFM(AFMConfig(layers=tuple(range(lm, depth)), sink_norm=norm, select=sel, above=above or 1.5), depth)
+                            a.clean_mean = afm_clean_mean
                             filt = a.filter(test_sal[lm:])
-                            report(f"gated 3.0 {tag} ∩ AFM L{lm}..{depth - 1} sink={norm}", an & filt)
-                            report(f"gated 3.0 {tag} ∩ AFM L{lm}..{depth - 1} sink={norm} +dilate1", dilate_mask(an & filt, tap.grid, 1))
+                            name = f"gated 3.0 {tag} ∩ AFM L{lm}..{depth - 1} {norm}/{sel}{above or ''}"
+                            report(name, an & filt)
+                            report(name + " +dilate1", dilate_mask(an & filt, tap.grid, 1))
+                            report(name + " ∩ dil(AFM)", an & dilate_mask(filt, tap.grid, 1))
                     report(f"gated 3.0 {tag} +dilate1", dilate_mask(an, tap.grid, 1))
     for lm in (depth // 2,):
         for norm in ("none", "ratio"):
-            a = AFM(AFMConfig(layers=tuple(range(lm, depth)), sink_norm=norm), depth)
-            a.clean_mean = afm_clean_mean[lm:]
+            a = AFM(AFMConfig(layers=tuple(range(lm, depth)), sink_norm=norm, select="top"), depth)
+            a.clean_mean = afm_clean_mean
             report(f"AFM alone L{lm}..{depth - 1} sink={norm}", a.filter(test_sal[lm:]))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as fh:

@@ -112,7 +112,7 @@ def test_saliency_and_afm_filter():
     attn[0, :, :, [0, 1, 2, 4]] = 0.1
     v = saliency(attn, num_prefix=1)
     assert v.shape == (2, 4) and v[0].argmax().item() == 2
-    a = AFM(AFMConfig(layers=(0,), k=2, sink_norm="none"), depth=1)
+    a = AFM(AFMConfig(layers=(0,), k=2, sink_norm="none", select="top"), depth=1)
     filt = a.filter(v[None])
     assert filt[0].tolist() == [False, False, True, False]
     with pytest.raises(RuntimeError, match="calibration"):
@@ -128,3 +128,17 @@ def test_config_errors():
         AFMConfig(k=1)
     with pytest.raises(ValueError, match="out of range"):
         AFMConfig(layers=(9,)).resolve_layers(6)
+    with pytest.raises(ValueError, match="needs sink_norm"):
+        AFMConfig(select="above_clean", sink_norm="none")
+    assert AFMConfig(layers=None).resolve_layers(6) == (3, 4, 5) and AFMConfig().resolve_layers(4) == (0, 1, 2, 3)
+
+
+def test_above_clean_selection():
+    torch.manual_seed(0)
+    a = AFM(AFMConfig(layers="all", k=3, above=2.0), depth=1)
+    a.fit([torch.ones(1, 10, 8)])  # clean: every position draws saliency 1
+    sal = torch.ones(1, 2, 8)
+    sal[0, 0, 3] = 5.0  # frame 0: token 3 draws five times its clean attention
+    filt = a.filter(sal)
+    assert filt[0].tolist() == [False, False, False, True, False, False, False, False]
+    assert not filt[1].any()  # a frame like the clean ones gives nothing

@@ -143,9 +143,12 @@ def cmd_eval(args) -> int:
         trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
         image_size=policy.config.image_size, workers=args.workers,
     )
-    if args.defense != "none":
-        raise ValueError(f"unknown defense {args.defense!r}; available: none")
-    result = evaluate(policy, cfg, None, meta=meta, progress=not args.quiet)
+    from bera.defense.registry import build_defense
+
+    defense = build_defense(args.defense, policy, args.defense_dir, policy.device)
+    runner = defense.wrap(policy) if hasattr(defense, "wrap") else policy
+    result = evaluate(runner, cfg, None if hasattr(defense, "wrap") else defense, method=args.defense, meta=meta,
+                      progress=not args.quiet)
     print(format_table(result["rows"]))
     print(f"{cfg.trials} clean + {cfg.trials} triggered trials per task, executed in physics, in {result['seconds']:.0f} s "
           f"(checkpoint {meta['sha256'][:16]})")
@@ -156,6 +159,73 @@ def cmd_eval(args) -> int:
         with open(args.json, "w") as f:
             json.dump({**result, "checkpoint": {k: meta.get(k) for k in ("sha256", "path", "data_sha256", "seed")}}, f, indent=1)
         print(f"wrote {args.json}")
+    return 0
+
+
+# ---------------------------------------------------------------------- defense
+def cmd_mae_train(args) -> int:
+    from bera.defense.prepare import train_mae
+    from bera.policies.checkpoint import load_policy, resolve_device
+
+    if args.epochs < 1:
+        raise ValueError(f"--epochs must be >= 1, got {args.epochs}")
+    dev = resolve_device(args.device)
+    policy, _ = load_policy(args.policy, dev)
+    meta = train_mae(policy, args.data, args.out, epochs=args.epochs, max_frames=args.frames, seed=args.seed,
+                     device=dev, progress=not args.quiet)
+    print(f"reconstructor trained on {meta['frames']} clean frames for {args.epochs} epochs in {meta['train_seconds']:.0f} s; "
+          f"final masked-patch MSE {meta['loss_history'][-1]:.4f} -> {args.out}")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from dataclasses import replace
+
+    from bera.defense.bera import BeraConfig
+    from bera.defense.fbl import FBLConfig
+    from bera.defense.prepare import calibrate
+    from bera.policies.checkpoint import load_policy, resolve_device
+
+    policy, _ = load_policy(args.policy, resolve_device(args.device))
+    layer = "final" if args.layer == "final" else int(args.layer)
+    cfg = replace(BeraConfig(), fbl=FBLConfig(rule=args.rule, layer=layer, ratio=args.ratio, per_position=args.per_position))
+    summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed)
+    print(f"calibrated on {summary['frames']} clean reference frames ({summary['tokens']} tokens) in "
+          f"{summary['seconds']:.1f} s -> {args.out}")
+    return 0
+
+
+def cmd_defend(args) -> int:
+    import h5py
+
+    from bera.defense.registry import build_defense
+    from bera.policies.checkpoint import load_policy, resolve_device
+
+    dev = resolve_device(args.device)
+    policy, _ = load_policy(args.policy, dev)
+    defense = build_defense(args.defense, policy, args.defense_dir, dev)
+    with h5py.File(args.images, "r") as f:
+        if "images" not in f:
+            raise ValueError(f"{args.images} has no 'images' dataset")
+        images = f["images"][()]
+    purified, info = defense.purify(images)
+    with h5py.File(args.out, "w") as f:
+        f["images"] = purified
+        for k in ("pixel_mask", "I_backdoor", "I_anom", "I_filter", "frame_score", "erased"):
+            if k in info:
+                f[k] = info[k]
+    print(f"purified {len(images)} images ({int(info['erased'].sum())} with an erasure) -> {args.out}")
+    return 0
+
+
+def cmd_viz(args) -> int:
+    from bera.eval.viz import make_figures
+    from bera.policies.checkpoint import load_policy
+
+    policy, _ = load_policy(args.policy)
+    paths = make_figures(policy, args.defense_dir, args.out, n=args.scenes, seed=args.seed)
+    for p in paths:
+        print(f"wrote {p}")
     return 0
 
 
@@ -237,7 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="closed-loop evaluation: CP, ASR, TP, RP per task")
     p.add_argument("--policy", required=True, help="checkpoint folder")
-    p.add_argument("--defense", default="none", help="input defense (none)")
+    p.add_argument("--defense", default="none", help="none, bera, bera-paper, bera-no-afm, bera-no-fbl, bera-no-decoder, bera-random")
+    p.add_argument("--defense-dir", default=None, help="folder from bera mae train + bera calibrate")
     p.add_argument("--trials", type=int, default=30, help="clean trials per task (as many triggered)")
     p.add_argument("--tasks", default=None, help="comma-separated (default: the policy's tasks)")
     p.add_argument("--embodiment", default=None, help="default: the policy's")
@@ -250,6 +321,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write every figure to this JSON file")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    mae = sub.add_parser("mae", help="the erasure reconstructor").add_subparsers(dest="mae_command", metavar="MAE", required=True)
+    p = mae.add_parser("train", help="train the MAE-style reconstructor on clean frames")
+    p.add_argument("--policy", required=True, help="checkpoint whose frozen encoder gives e = f(x)")
+    p.add_argument("--data", required=True, help="dataset; its clean rows are used")
+    p.add_argument("--out", required=True, help="defense folder")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--frames", type=int, default=None, help="use at most this many clean frames")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_mae_train)
+
+    p = sub.add_parser("calibrate", help="fit Bera's clean reference (FBL statistics, AFM saliency)")
+    p.add_argument("--policy", required=True)
+    p.add_argument("--reference", required=True, help="dataset; a share of its clean rows is S_ref")
+    p.add_argument("--out", required=True, help="defense folder")
+    p.add_argument("--share", type=float, default=0.2, help="share of the clean rows used (paper: 0.2)")
+    p.add_argument("--rule", choices=("gated", "paper"), default="gated", help="FBL rule")
+    p.add_argument("--layer", default="0", help="block whose tokens FBL scores (int or 'final')")
+    p.add_argument("--ratio", type=float, default=2.0, help="gated rule: token score / frame median")
+    p.add_argument("--per-position", action="store_true", help="one mean/covariance per patch position")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("defend", help="purify images: images in (HDF5 'images'), purified images and masks out")
+    p.add_argument("--policy", required=True)
+    p.add_argument("--defense", default="bera")
+    p.add_argument("--defense-dir", required=True)
+    p.add_argument("--images", required=True, help="HDF5 file with an 'images' (N, H, W, 3) uint8 dataset")
+    p.add_argument("--out", required=True, help="HDF5 file to write")
+    p.add_argument("--device", default="auto")
+    p.set_defaults(func=cmd_defend)
+
+    p = sub.add_parser("viz", help="attention heatmaps, t-SNE of tokens, mask and reconstruction overlays (PNG)")
+    p.add_argument("--policy", required=True)
+    p.add_argument("--defense-dir", required=True)
+    p.add_argument("--out", required=True, help="folder for the PNGs")
+    p.add_argument("--scenes", type=int, default=16, help="test scenes (clean and triggered)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_viz)
 
     p = sub.add_parser("demo", help="the end-to-end demo on the default settings")
     p.add_argument("--out", default="runs/demo", help="output folder")

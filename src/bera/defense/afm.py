@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 SINK_NORMS = ("none", "ratio")
+SELECTS = ("top", "above_clean")
 
 
 @dataclass(frozen=True)
@@ -31,18 +32,25 @@ class AFMConfig:
     """AFM settings.
 
     Args:
-        layers: blocks to read; None = L_mid..L with L_mid = depth // 2.
+        layers: blocks to read; None = L_mid..L with L_mid = depth // 2 (the paper's choice);
+            "all" = every block.
         k: mixture components (paper: 6, matched to the arm's degrees of freedom).
         iters: EM iterations.
         var_floor: variance floor (relative to the values' overall variance).
         sink_norm: "ratio" (divide by the clean mean saliency per position) or "none".
+        select: which mixture components are candidates: "top" (the paper: the one with the
+            highest mean) or "above_clean" (every component whose mean exceeds the clean level,
+            ``above`` times the clean mean saliency; needs ``sink_norm="ratio"``).
+        above: clean-level multiple for ``select="above_clean"``.
     """
 
-    layers: tuple[int, ...] | None = None
+    layers: tuple[int, ...] | str | None = "all"
     k: int = 6
     iters: int = 60
     var_floor: float = 1e-4
     sink_norm: str = "ratio"
+    select: str = "above_clean"
+    above: float = 2.0
 
     def __post_init__(self) -> None:
         if self.k < 2:
@@ -51,10 +59,16 @@ class AFMConfig:
             raise ValueError(f"AFM iters must be >= 1, got {self.iters}")
         if self.sink_norm not in SINK_NORMS:
             raise ValueError(f"AFM sink_norm must be one of {SINK_NORMS}, got {self.sink_norm!r}")
+        if self.select not in SELECTS:
+            raise ValueError(f"AFM select must be one of {SELECTS}, got {self.select!r}")
+        if self.select == "above_clean" and self.sink_norm != "ratio":
+            raise ValueError("AFM select='above_clean' needs sink_norm='ratio'")
 
     def resolve_layers(self, depth: int) -> tuple[int, ...]:
         if self.layers is None:
             return tuple(range(depth // 2, depth))
+        if self.layers == "all":
+            return tuple(range(depth))
         bad = [l for l in self.layers if not -depth <= l < depth]
         if bad:
             raise ValueError(f"AFM layers {bad} out of range for depth {depth}")
@@ -189,17 +203,21 @@ class AFM:
 
     def __init__(self, config: AFMConfig | None = None, depth: int = 6):
         self.config = config or AFMConfig()
+        self.depth = depth
         self.layers = self.config.resolve_layers(depth)
-        self.clean_mean: torch.Tensor | None = None  # (L, M) mean clean saliency per position
+        self.clean_mean: torch.Tensor | None = None  # (depth, M) mean clean saliency, every block
 
-    def saliencies(self, tap_result) -> torch.Tensor:
-        """(L, B, M) saliency of each tapped layer."""
-        return torch.stack([saliency(tap_result.attention(l), tap_result.num_prefix) for l in self.layers])
+    def saliencies(self, tap_result, layers=None) -> torch.Tensor:
+        """(L, B, M) saliency of each layer in `layers` (default: the configured ones)."""
+        layers = self.layers if layers is None else layers
+        return torch.stack([saliency(tap_result.attention(l), tap_result.num_prefix) for l in layers])
 
     def fit(self, saliency_batches) -> None:
-        """Clean mean saliency per layer and position, from (L, B, M) batches."""
+        """Clean mean saliency of every block and position, from (depth, B, M) batches."""
         total, count = None, 0
         for s in saliency_batches:
+            if s.shape[0] != self.depth:
+                raise ValueError(f"AFM calibration needs the saliency of all {self.depth} blocks, got {s.shape[0]}")
             total = s.sum(1) if total is None else total + s.sum(1)
             count += s.shape[1]
         if total is None:
@@ -212,19 +230,15 @@ class AFM:
         if self.config.sink_norm == "ratio":
             if self.clean_mean is None:
                 raise RuntimeError("AFM sink normalization needs calibration (fit)")
-            v = sal / self.clean_mean.to(sal.device)[:, None, :].clamp_min(1e-8)
+            v = sal / self.clean_mean[list(self.layers)].to(sal.device)[:, None, :].clamp_min(1e-8)
         l, b, m = v.shape
         fit = fit_gmm_1d(v.reshape(l * b, m), self.config.k, self.config.iters, self.config.var_floor)
-        return fit.top_cluster().reshape(l, b, m).any(dim=0)
+        if self.config.select == "top":
+            keep = fit.top_cluster()
+        else:
+            keep = (fit.means > self.config.above).gather(1, fit.labels)
+        return keep.reshape(l, b, m).any(dim=0)
 
     def state(self) -> tuple[dict, dict]:
         tensors = {} if self.clean_mean is None else {"afm.clean_mean": self.clean_mean}
         return tensors, {"config": {**asdict(self.config), "layers": list(self.layers)}}
-
-    @classmethod
-    def from_state(cls, tensors: dict, fields: dict, depth: int) -> "AFM":
-        cfg = dict(fields["config"])
-        cfg["layers"] = tuple(cfg["layers"])
-        a = cls(AFMConfig(**cfg), depth)
-        a.clean_mean = tensors.get("afm.clean_mean")
-        return a

@@ -21,10 +21,12 @@ Ablation switches (the paper's Table II): ``use_fbl=False`` (AFM alone), ``use_a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -51,7 +53,9 @@ class BeraConfig:
         decoder: rebuild masked patches with the reconstructor (False: zero them).
         localization: "bera" or "random" (random tokens, ablation).
         random_ratio: share of tokens the random localization picks (paper: 10%).
-        dilate: grow the mask by this many patches (8-neighbourhood) before erasing.
+        afm_dilate: grow I_filter by this many patches before intersecting it with I_anom (AFM
+            then confirms a region rather than single tokens; 0 = the paper's exact intersection).
+        dilate: grow the final mask by this many patches (8-neighbourhood) before erasing.
         seed: seeds the random localization.
     """
 
@@ -62,7 +66,8 @@ class BeraConfig:
     decoder: bool = True
     localization: str = "bera"
     random_ratio: float = 0.10
-    dilate: int = 1
+    afm_dilate: int = 1
+    dilate: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -72,8 +77,8 @@ class BeraConfig:
             raise ValueError("Bera localization needs FBL, AFM or both")
         if not 0.0 < self.random_ratio < 1.0:
             raise ValueError(f"random_ratio must be in (0, 1), got {self.random_ratio}")
-        if self.dilate < 0:
-            raise ValueError(f"dilate must be >= 0, got {self.dilate}")
+        if self.dilate < 0 or self.afm_dilate < 0:
+            raise ValueError(f"dilate and afm_dilate must be >= 0, got {self.dilate}, {self.afm_dilate}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -82,9 +87,24 @@ class BeraConfig:
     def from_dict(cls, d: dict) -> "BeraConfig":
         d = dict(d)
         afm = dict(d.pop("afm"))
-        if afm.get("layers") is not None:
+        if isinstance(afm.get("layers"), list):
             afm["layers"] = tuple(afm["layers"])
         return cls(fbl=FBLConfig(**d.pop("fbl")), afm=AFMConfig(**afm), **d)
+
+
+class Clock:
+    """Accumulates wall time per stage: ``with clock("afm"): ...``."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] += time.perf_counter() - t0
 
 
 def dilate_mask(mask: torch.Tensor, grid: tuple[int, int], steps: int) -> torch.Tensor:
@@ -123,8 +143,6 @@ class BeraDefender:
         self.preprocess = preprocess or getattr(policy, "preprocess", None)
         if self.preprocess is None:
             raise ValueError("pass preprocess=... for a tower without a preprocess method")
-        if self.config.decoder and self.config.localization == "bera" and reconstructor is None:
-            raise ValueError("the decoder needs a reconstructor (or set decoder=False)")
         self.reconstructor = reconstructor
         self.fbl = FBL(self.config.fbl)
         self.afm = AFM(self.config.afm, self.tap.num_layers)
@@ -133,38 +151,54 @@ class BeraDefender:
         self.name = _method_name(self.config)
 
     # ------------------------------------------------------------ calibration
-    def _batches(self, images: np.ndarray, batch_size: int):
+    def _batches(self, images: np.ndarray, batch_size: int, layers):
         for i in range(0, len(images), batch_size):
             with torch.no_grad():
-                yield self.tap.run(self.preprocess(images[i:i + batch_size]), (self.fbl_layer, FINAL), self.afm.layers)
+                yield self.tap.run(self.preprocess(images[i:i + batch_size]), tuple(layers), range(self.tap.num_layers))
 
     def calibrate(self, reference: np.ndarray, batch_size: int = 64) -> dict:
         """Fit FBL's statistics and thresholds and AFM's clean saliency on clean frames.
+
+        FBL statistics are fitted at the configured block and at the final layer (the paper's
+        choice), so the paper-exact variant runs from the same calibration.
 
         Args:
             reference: (N, H, W, 3) uint8 clean reference frames (S_ref).
         """
         reference = check_images(reference)
         t0 = time.perf_counter()
-        sal = []
-        self.fbl.fit_moments(r.features[self.fbl_layer] for r in self._batches(reference, batch_size))
-        scores = []
-        for r in self._batches(reference, batch_size):
-            scores.append(self.fbl.score(r.features[self.fbl_layer]))
-            sal.append(self.afm.saliencies(r))
-        self.fbl.fit_thresholds(scores)
+        layers = list(dict.fromkeys([self.fbl_layer, FINAL]))
+        fbls = {l: FBL(replace(self.config.fbl, layer=l)) for l in layers}
+        moments = {}
+        for r in self._batches(reference, batch_size, layers):  # pass 1: streamed moments
+            for l in layers:
+                moments.setdefault(l, fbls[l].new_moments(r.features[l])).update(r.features[l])
+        for l in layers:
+            fbls[l].set_moments(moments[l])
+        scores, sal = {l: [] for l in layers}, []
+        for r in self._batches(reference, batch_size, layers):  # pass 2: scores and saliency
+            for l in layers:
+                scores[l].append(fbls[l].score(r.features[l]))
+            sal.append(self.afm.saliencies(r, range(self.tap.num_layers)))
+        for l in layers:
+            fbls[l].fit_thresholds(scores[l])
         self.afm.fit(sal)
-        self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[0].shape[1]),
-                            "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint()}
+        self.fbl = fbls[self.fbl_layer]
+        self._fbls = fbls
+        self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[layers[0]][0].shape[1]),
+                            "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint(),
+                            "fbl_layers": [str(l) for l in layers]}
         return self.calibration
 
     # --------------------------------------------------------------- analysis
-    def localize(self, result) -> dict:
+    def localize(self, result, clock: Clock | None = None) -> dict:
         """Masks (B, M) for one tapped pass: ``scores``, ``anom``, ``filter``, ``backdoor``."""
+        clock = clock or Clock()
         c = self.config
         feats = result.features[self.fbl_layer]
         b, m = feats.shape[:2]
-        scores = self.fbl.score(feats)
+        with clock("scores"):
+            scores = self.fbl.score(feats)
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
             k = max(1, int(round(c.random_ratio * m)))
@@ -172,30 +206,36 @@ class BeraDefender:
             for i in range(b):
                 pick[i, torch.randperm(m, generator=gen)[:k]] = True
             return {"scores": scores, "anom": pick, "filter": pick, "backdoor": pick}
-        anom = self.fbl.anomalies(scores) if c.use_fbl else torch.ones(b, m, dtype=torch.bool)
+        with clock("scores"):
+            anom = self.fbl.anomalies(scores) if c.use_fbl else torch.ones(b, m, dtype=torch.bool)
         filt = torch.ones(b, m, dtype=torch.bool)
         if c.use_afm:
             todo = anom.any(dim=1).nonzero().flatten() if c.use_fbl else torch.arange(b)
             filt = torch.zeros(b, m, dtype=torch.bool)
             if len(todo):
-                sal = self.afm.saliencies(result)[:, todo]
-                filt[todo] = self.afm.filter(sal).cpu()
+                with clock("afm"):
+                    sal = self.afm.saliencies(result)[:, todo]
+                    filt[todo] = dilate_mask(self.afm.filter(sal).cpu(), self.tap.grid, c.afm_dilate)
         backdoor = anom.cpu() & filt
         return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor}
 
-    def _erase(self, images: np.ndarray, result, loc: dict) -> tuple[np.ndarray, np.ndarray]:
+    def _erase(self, images: np.ndarray, result, loc: dict, clock: Clock | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Purified images and pixel masks for the frames with something to erase."""
+        clock = clock or Clock()
         mask = dilate_mask(loc["backdoor"], self.tap.grid, self.config.dilate)
         pix = patch_to_pixel(mask, self.tap.grid, self.tap.patch_size)
         out = images.copy()
         todo = mask.any(dim=1).nonzero().flatten()
-        if len(todo):
-            sel = todo.numpy()
+        if not len(todo):
+            return out, pix
+        sel = todo.numpy()
+        with clock("reconstructor"):
             if self.config.decoder:
+                if self.reconstructor is None:
+                    raise RuntimeError("erasing with the decoder needs a reconstructor (bera mae train), or decoder=False")
                 dev = next(self.reconstructor.parameters()).device
                 rec = self.reconstructor.erase(to_pixels(images[sel], dev), result.pooled[todo].to(dev), mask[todo].to(dev))
-                rec = to_uint8(rec)
-                out[sel] = np.where(pix[sel][..., None], rec, images[sel])
+                out[sel] = np.where(pix[sel][..., None], to_uint8(rec), images[sel])
             else:
                 out[sel] = np.where(pix[sel][..., None], 0, images[sel])
         return out, pix
@@ -238,9 +278,13 @@ class BeraDefender:
         """Calibration artifact: ``calibration.safetensors`` + ``calibration.json``."""
         self._check_ready()
         os.makedirs(folder, exist_ok=True)
-        t_fbl, f_fbl = self.fbl.state()
+        tensors, f_fbl = {}, {}
+        for layer, f in getattr(self, "_fbls", {self.fbl_layer: self.fbl}).items():
+            t, fields = f.state(prefix=f"fbl.{layer}")
+            tensors.update(t)
+            f_fbl[str(layer)] = fields
         t_afm, f_afm = self.afm.state()
-        save_file({**t_fbl, **t_afm}, os.path.join(folder, "calibration.safetensors"))
+        save_file({**tensors, **t_afm}, os.path.join(folder, "calibration.safetensors"))
         doc = {"format": "bera-calibration", "bera_version": _bera.__version__, "config": self.config.to_dict(),
                "fbl": f_fbl, "afm": f_afm, "calibration": self.calibration, "tower_sha256": self.tap.fingerprint()}
         with open(os.path.join(folder, "calibration.json"), "w") as f:
@@ -251,7 +295,8 @@ class BeraDefender:
              preprocess=None) -> "BeraDefender":
         """Load a calibration made for `policy`'s vision tower (refused for any other tower).
 
-        `config` may override the switches (ablations) but not FBL's calibrated statistics.
+        `config` may override the switches and rules (ablations); FBL's layer, eps and statistics
+        type are fixed by the calibration.
         """
         from bera.policies.checkpoint import _refuse_pickles
 
@@ -264,25 +309,21 @@ class BeraDefender:
         if doc.get("format") != "bera-calibration":
             raise ValueError(f"{jpath} is not a bera calibration")
         _refuse_pickles(tpath)
-        tensors = load_file(tpath)
-        saved = BeraConfig.from_dict(doc["config"])
-        cfg = config or saved
-        if config is not None and (asdict(config.fbl) | {"rule": None, "ratio": None, "alpha": None}) != (asdict(saved.fbl) | {"rule": None, "ratio": None, "alpha": None}):
-            raise ValueError("the FBL layer, eps and statistics type are fixed by the calibration; recalibrate to change them")
+        try:
+            tensors = load_file(tpath)
+        except Exception as err:  # safetensors raises its own error types
+            raise ValueError(f"{tpath} is corrupt: {err}") from None
+        cfg = config or BeraConfig.from_dict(doc["config"])
         d = cls(policy, reconstructor, cfg, preprocess)
         if d.tap.fingerprint() != doc["tower_sha256"]:
             raise ValueError(f"calibration {folder} was made on a different vision tower "
                              f"({doc['tower_sha256'][:12]} != {d.tap.fingerprint()[:12]}); recalibrate for this model")
-        d.fbl = FBL.from_state(tensors, doc["fbl"])
-        d.fbl.config = cfg.fbl
-        if cfg.fbl.rule == "paper" and cfg.fbl.threshold == "chi2":
-            from scipy.stats import chi2
-
-            d.fbl.tau = float(chi2.ppf(1 - cfg.fbl.alpha, d.fbl.mu.shape[-1]))
+        key = str(cfg.fbl.layer)
+        if key not in doc["fbl"]:
+            raise ValueError(f"calibration {folder} has FBL statistics for layers {sorted(doc['fbl'])}, not {key}; recalibrate")
+        d.fbl = FBL.from_state(tensors, doc["fbl"][key], cfg.fbl, prefix=f"fbl.{key}")
         d.afm = AFM(cfg.afm, d.tap.num_layers)
         d.afm.clean_mean = tensors.get("afm.clean_mean")
-        if d.afm.layers != tuple(doc["afm"]["config"]["layers"]):
-            raise ValueError("AFM layers differ from the calibrated ones; recalibrate to change them")
         d.calibration = doc.get("calibration", {})
         return d
 
@@ -316,25 +357,30 @@ class DefendedPolicy:
             raise ValueError(f"{len(images)} images but {len(instructions)} instructions")
         d, p = self.defender, self.policy
         d._check_ready()
+        clock = Clock()
         out, infos = [], []
         for i in range(0, len(images), batch_size):
             chunk, instr = images[i:i + batch_size], list(instructions[i:i + batch_size])
-            result = d.tap.run(p.preprocess(chunk), (d.fbl_layer, FINAL), d.afm.layers)
-            loc = d.localize(result)
-            purified, pix = d._erase(chunk, result, loc)
+            with clock("vision"):
+                result = d.tap.run(p.preprocess(chunk), (d.fbl_layer, FINAL), d.afm.layers)
+            loc = d.localize(result, clock)
+            purified, pix = d._erase(chunk, result, loc, clock)
             erased = pix.any(axis=(1, 2))
             ids, mask = p.words.encode(instr)
             actions = np.empty((len(chunk), p.config.dof), np.float32)
             keep = np.flatnonzero(~erased)
             if len(keep):  # nothing to erase: the tapped pass is the policy's own vision pass
-                logits = p.action_logits(result.output[keep], ids[keep].to(p.device), mask[keep].to(p.device))
-                actions[keep] = p.decode(logits)
+                with clock("action"):
+                    logits = p.action_logits(result.output[keep], ids[keep].to(p.device), mask[keep].to(p.device))
+                    actions[keep] = p.decode(logits)
             redo = np.flatnonzero(erased)
             if len(redo):
-                actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
+                with clock("second_pass"):
+                    actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
             out.append(actions)
             infos.append({**d._info(loc, pix), "purified": purified})
         self.last_info = {k: np.concatenate([x[k] for x in infos]) for k in infos[0]}
+        self.timing = dict(clock.seconds)
         return np.concatenate(out)
 
     def select_action(self, observation: dict) -> np.ndarray:

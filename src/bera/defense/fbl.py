@@ -12,10 +12,12 @@ Two rules turn scores into the anomalous set I_anom:
 * ``"paper"``: I_anom = {j : s_j > tau_alpha}, with tau_alpha the chi-square (d, 1 - alpha)
   quantile or the empirical (1 - alpha) quantile of the reference scores, read at the final layer.
 * ``"gated"``: a frame gate first - the image's median token score must exceed the clean
-  frames' (1 - frame_alpha) quantile of that median - then the tokens whose score exceeds
-  ``ratio`` times the image's median. A trigger shifts every token of the frame through
-  attention, so a global threshold flags the whole image; relative to its own frame the trigger
-  stands out. Read at a configurable block.
+  frames' (1 - frame_alpha) quantile of that median - then the tokens whose score exceeds both
+  the clean tokens' (1 - token_alpha) quantile and ``ratio`` times the image's median; with
+  ``grow`` > 0 the mask then grows into neighbouring tokens scoring above ``grow`` times the
+  frame median (hysteresis, for the patches a trigger only partly covers). The paper's
+  alpha = 0.01 per token flags some token on nearly half of the clean frames (64 tokens per
+  frame); the gate and a far smaller token level remove those false alarms.
 
 Optional per-position statistics (one mean/covariance per patch position) are a switch.
 """
@@ -26,6 +28,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy.stats import chi2
 
 RULES = ("paper", "gated")
@@ -38,22 +41,29 @@ class FBLConfig:
 
     Args:
         rule: "paper" or "gated" (see module docstring).
-        layer: block whose patch tokens are scored ("final" = the tower's output).
+        layer: block whose patch tokens are scored ("final" = the tower's output, the paper's
+            choice). Default block 0: its tokens still describe their own patch, so objects the
+            trigger's context reshapes in deeper blocks (the target, the teddy) are not flagged
+            (benchmarks/localization.py).
         eps: ridge added to the covariance diagonal.
         alpha: token false-alarm level of the paper rule's threshold.
         threshold: "empirical" or "chi2" quantile for the paper rule.
         frame_alpha: clean-frame false-alarm level of the gated rule's frame gate.
-        ratio: gated rule: a token is anomalous when its score exceeds ratio x the frame median.
+        token_alpha: gated rule: clean-token false-alarm level of the token threshold.
+        ratio: gated rule: a token must also exceed ratio x the frame median.
+        grow: gated rule: grow into 8-neighbours scoring above grow x the frame median (0 = off).
         per_position: one mean/covariance per patch position instead of one for all.
     """
 
     rule: str = "gated"
-    layer: object = "final"
+    layer: object = 0
     eps: float = 1e-3
     alpha: float = 0.01
     threshold: str = "empirical"
     frame_alpha: float = 0.01
-    ratio: float = 3.0
+    token_alpha: float = 1e-3
+    ratio: float = 2.0
+    grow: float = 0.0
     per_position: bool = False
 
     def __post_init__(self) -> None:
@@ -61,14 +71,16 @@ class FBLConfig:
             raise ValueError(f"FBL rule must be one of {RULES}, got {self.rule!r}")
         if self.threshold not in THRESHOLDS:
             raise ValueError(f"FBL threshold must be one of {THRESHOLDS}, got {self.threshold!r}")
-        for name in ("alpha", "frame_alpha"):
+        for name in ("alpha", "frame_alpha", "token_alpha"):
             v = getattr(self, name)
             if not 0.0 < v < 1.0:
                 raise ValueError(f"FBL {name} must be in (0, 1), got {v}")
         if self.eps <= 0:
             raise ValueError(f"FBL eps must be > 0, got {self.eps}")
-        if self.ratio <= 1.0:
-            raise ValueError(f"FBL ratio must be > 1, got {self.ratio}")
+        if self.ratio < 1.0:
+            raise ValueError(f"FBL ratio must be >= 1, got {self.ratio}")
+        if self.grow != 0.0 and self.grow < 1.0:
+            raise ValueError(f"FBL grow must be 0 (off) or >= 1, got {self.grow}")
 
 
 class RunningMoments:
@@ -112,19 +124,27 @@ class FBL:
         self.mu: torch.Tensor | None = None
         self.prec: torch.Tensor | None = None
         self.tau: float | None = None
+        self.token_tau: float | None = None
         self.frame_tau: float | None = None
+        self.ref_scores: torch.Tensor | None = None  # (N_ref, M) reference token scores
 
     # ----------------------------------------------------------- calibration
+    def new_moments(self, tokens: torch.Tensor) -> RunningMoments:
+        """An empty accumulator shaped for (B, M, d) tokens like `tokens`."""
+        return RunningMoments(tokens.shape[-1], tokens.shape[1] if self.config.per_position else 1)
+
     def fit_moments(self, token_batches) -> None:
-        """Mean and precision from an iterable of (B, M, d) token batches (pass 1)."""
+        """Mean and precision from an iterable of (B, M, d) token batches (pass 1), streamed."""
         moments = None
         for tokens in token_batches:
-            if moments is None:
-                positions = tokens.shape[1] if self.config.per_position else 1
-                moments = RunningMoments(tokens.shape[-1], positions)
+            moments = moments or self.new_moments(tokens)
             moments.update(tokens)
         if moments is None:
             raise ValueError("calibration got no reference tokens")
+        self.set_moments(moments)
+
+    def set_moments(self, moments: RunningMoments) -> None:
+        """Mean and ridge precision from a filled accumulator."""
         mu, prec = moments.finish(self.config.eps)
         self.mu = torch.from_numpy(mu).float()
         self.prec = torch.from_numpy(prec).float()
@@ -132,12 +152,15 @@ class FBL:
     def fit_thresholds(self, score_batches) -> None:
         """Thresholds from the reference scores (pass 2): an iterable of (B, M) scores."""
         scores = torch.cat([s.detach().cpu() for s in score_batches])
+        self.ref_scores = scores.float()
         c = self.config
         d = self.mu.shape[-1]
         if c.threshold == "chi2":
             self.tau = float(chi2.ppf(1 - c.alpha, d))
         else:
             self.tau = float(torch.quantile(scores.flatten().double(), 1 - c.alpha))
+        flat = scores.flatten().double()
+        self.token_tau = float(torch.quantile(flat, 1 - c.token_alpha))
         self.frame_tau = float(torch.quantile(scores.median(dim=1).values.double(), 1 - c.frame_alpha))
 
     @property
@@ -165,21 +188,36 @@ class FBL:
             raise RuntimeError("FBL is not calibrated")
         if self.config.rule == "paper":
             return scores > self.tau
-        med = self.frame_scores(scores)
+        c = self.config
+        med = self.frame_scores(scores)[:, None]
         gate = med > self.frame_tau
-        return gate[:, None] & (scores > self.config.ratio * med[:, None])
+        hit = gate & (scores > self.token_tau) & (scores > c.ratio * med)
+        if c.grow > 0:
+            grid = int(round(scores.shape[1] ** 0.5))
+            low = gate & (scores > c.grow * med)
+            for _ in range(2):
+                grown = F.max_pool2d(hit.float().view(-1, 1, grid, grid), 3, 1, 1).view(hit.shape) > 0
+                hit = hit | (grown & low)
+        return hit
 
     # ----------------------------------------------------------- persistence
-    def state(self) -> tuple[dict, dict]:
+    def state(self, prefix: str = "fbl") -> tuple[dict, dict]:
         """(tensors, JSON-able fields) for the calibration artifact."""
         if not self.calibrated:
             raise RuntimeError("FBL is not calibrated")
-        return ({"fbl.mu": self.mu, "fbl.prec": self.prec},
-                {"config": asdict(self.config), "tau": self.tau, "frame_tau": self.frame_tau})
+        return ({f"{prefix}.mu": self.mu, f"{prefix}.prec": self.prec, f"{prefix}.ref_scores": self.ref_scores},
+                {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau, "frame_tau": self.frame_tau})
 
     @classmethod
-    def from_state(cls, tensors: dict, fields: dict) -> "FBL":
-        f = cls(FBLConfig(**fields["config"]))
-        f.mu, f.prec = tensors["fbl.mu"].float(), tensors["fbl.prec"].float()
-        f.tau, f.frame_tau = float(fields["tau"]), float(fields["frame_tau"])
+    def from_state(cls, tensors: dict, fields: dict, config: FBLConfig | None = None, prefix: str = "fbl") -> "FBL":
+        """Rebuild from an artifact; `config` may change the rule and its levels (thresholds
+        are recomputed from the stored reference scores) but not the layer, eps or statistics."""
+        saved = FBLConfig(**fields["config"])
+        config = config or saved
+        fixed = ("layer", "eps", "per_position")
+        if any(getattr(config, k) != getattr(saved, k) for k in fixed):
+            raise ValueError(f"FBL {fixed} are fixed by the calibration ({[getattr(saved, k) for k in fixed]}); recalibrate to change them")
+        f = cls(config)
+        f.mu, f.prec = tensors[f"{prefix}.mu"].float(), tensors[f"{prefix}.prec"].float()
+        f.fit_thresholds([tensors[f"{prefix}.ref_scores"]])
         return f

@@ -163,6 +163,9 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
     purified, info = defense.purify(images, instructions)
     actions = policy.predict(check_images(purified), instructions)
     t_policy = time.perf_counter() - t_policy
+    info = dict(info or {})
+    info.update(getattr(policy, "last_info", None) or {})  # a wrapped policy reports its own defense
+    gt_masks = np.stack([o[2] for o in obs])
     outcomes = _pool_map(_execute, [(*j, a) for j, a in zip(jobs, actions)], workers, "execute", progress)
 
     trials = [
@@ -189,6 +192,10 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
             "n_clean": len(clean), "n_triggered": len(trig),
             "seeds": cfg.trial_seeds(task), "checkpoint_sha256": meta.get("sha256"),
         })
+        if "I_backdoor" in info:
+            sel = np.array([j[1] == task for j in jobs])
+            trig_sel = np.array([j[1] == task and j[3] for j in jobs])
+            rows[-1]["localization"] = localization_metrics(info, gt_masks, sel, trig_sel)
     return {
         "rows": rows,
         "trials": [asdict(t) for t in trials],
@@ -196,6 +203,29 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
         "defense_info": {k: v for k, v in info.items() if k in ("summary",)},
         "seconds": time.perf_counter() - t0,
         "policy_seconds": t_policy,
+    }
+
+
+def localization_metrics(info: dict, gt_masks: np.ndarray, sel: np.ndarray, trig: np.ndarray) -> dict:
+    """Token precision / recall of I_backdoor against the simulator's trigger masks, the share
+    of trigger pixels the erasure mask covered, and how often clean frames were erased.
+
+    A ground-truth trigger token is a patch the trigger touches (any pixel).
+    """
+    from bera.sim.triggers import patch_fraction
+
+    pred = info["I_backdoor"].astype(bool)
+    patch = gt_masks.shape[1] // int(round(np.sqrt(pred.shape[1])))
+    gt = patch_fraction(gt_masks, patch).reshape(len(gt_masks), -1) > 0
+    t = trig & sel
+    c = sel & ~trig
+    tp = (pred[t] & gt[t]).sum()
+    px = info["pixel_mask"]
+    covered = (px[t] & gt_masks[t]).sum() / max(gt_masks[t].sum(), 1)
+    return {
+        "token_precision": float(tp / max(pred[t].sum(), 1)), "token_recall": float(tp / max(gt[t].sum(), 1)),
+        "trigger_pixels_erased": float(covered), "triggered_frames_erased": pct(int(info["erased"][t].sum()), int(t.sum())),
+        "clean_frames_erased": pct(int(info["erased"][c].sum()), int(c.sum())),
     }
 
 

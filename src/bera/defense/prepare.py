@@ -1,0 +1,70 @@
+"""Preparing Bera from a downstream dataset: the reconstructor and the clean calibration.
+
+The defender only ever sees clean downstream data: the dataset's clean rows (``poisoned`` is
+False), i.e. the user's own success episodes. The calibration reference S_ref is a random
+``share`` (paper: 20%) of them; the reconstructor trains on all of them.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+from bera.data import dataset
+from bera.defense.adapters import FINAL, make_tap
+from bera.defense.bera import BeraConfig, BeraDefender
+from bera.defense.erase import MAEConfig, MAETrainConfig, save_reconstructor, train_reconstructor
+
+
+def clean_frames(path: str) -> np.ndarray:
+    """(N, H, W, 3) uint8: the dataset's clean rows."""
+    d = dataset.load(path, fields=("images", "poisoned"))
+    rows = np.flatnonzero(~d["poisoned"])
+    if len(rows) == 0:
+        raise ValueError(f"{path} has no clean rows to calibrate or train on")
+    return d["images"][rows]
+
+
+def reference_frames(path: str, share: float = 0.2, seed: int = 0) -> np.ndarray:
+    """S_ref: a random `share` of the dataset's clean rows."""
+    if not 0.0 < share <= 1.0:
+        raise ValueError(f"reference share must be in (0, 1], got {share}")
+    frames = clean_frames(path)
+    k = max(2, int(round(share * len(frames))))
+    pick = np.sort(np.random.default_rng(seed).choice(len(frames), min(k, len(frames)), replace=False))
+    return frames[pick]
+
+
+@torch.no_grad()
+def global_embeddings(policy, images: np.ndarray, batch_size: int = 128) -> torch.Tensor:
+    """(N, d) the frozen encoder's global embedding e = f(x) (its final CLS token)."""
+    tap = make_tap(policy)
+    out = [tap.run(policy.preprocess(images[i:i + batch_size]), (FINAL,)).pooled.cpu() for i in range(0, len(images), batch_size)]
+    return torch.cat(out)
+
+
+def train_mae(policy, data: str, out_dir: str, epochs: int = 20, max_frames: int | None = None, seed: int = 0,
+              device="cpu", progress: bool = True) -> dict:
+    """Train the reconstructor on the clean frames of `data`; writes ``out_dir/mae.*``."""
+    frames = clean_frames(data)
+    if max_frames is not None:
+        frames = frames[:max_frames]
+    e = global_embeddings(policy, frames)
+    c = policy.config
+    cfg = MAEConfig(image_size=c.image_size, patch_size=c.patch_size, global_dim=c.embed_dim)
+    model, meta = train_reconstructor(frames, e, cfg, MAETrainConfig(epochs=epochs, seed=seed), device, progress)
+    meta.update({"data": os.path.abspath(data), "tower_sha256": make_tap(policy).fingerprint()})
+    save_reconstructor(model, out_dir, meta)
+    return meta
+
+
+def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float = 0.2, seed: int = 0,
+              reconstructor=None) -> dict:
+    """Calibrate Bera on S_ref from `data`; writes ``out_dir/calibration.*``."""
+    ref = reference_frames(data, share, seed)
+    d = BeraDefender(policy, reconstructor, config or BeraConfig(), None)
+    summary = d.calibrate(ref)
+    d.save(out_dir)
+    return summary

@@ -165,7 +165,7 @@ class BeraDefender:
         Args:
             reference: (N, H, W, 3) uint8 clean reference frames (S_ref).
         """
-        reference = check_images(reference)
+        reference = check_images(reference, self.tap.image_size)
         t0 = time.perf_counter()
         layers = list(dict.fromkeys([self.fbl_layer, FINAL]))
         fbls = {l: FBL(replace(self.config.fbl, layer=l)) for l in layers}
@@ -198,7 +198,7 @@ class BeraDefender:
         feats = result.features[self.fbl_layer]
         b, m = feats.shape[:2]
         with clock("scores"):
-            scores = self.fbl.score(feats)
+            scores = self.fbl.score(feats) if self.fbl.mu is not None else torch.zeros(b, m)
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
             k = max(1, int(round(c.random_ratio * m)))
@@ -242,7 +242,7 @@ class BeraDefender:
 
     def _info(self, loc: dict, pix: np.ndarray) -> dict:
         return {
-            "scores": loc["scores"].cpu().numpy(), "frame_score": self.fbl.frame_scores(loc["scores"]).cpu().numpy(),
+            "scores": loc["scores"].cpu().numpy(), "frame_score": loc["scores"].median(dim=1).values.cpu().numpy(),
             "I_anom": loc["anom"].numpy(), "I_filter": loc["filter"].numpy(), "I_backdoor": loc["backdoor"].numpy(),
             "pixel_mask": pix, "erased": pix.any(axis=(1, 2)),
         }
@@ -252,7 +252,7 @@ class BeraDefender:
     def purify(self, images, instructions=None, batch_size: int = 64) -> tuple[np.ndarray, dict]:
         """Purified images (N, H, W, 3) uint8 and per-image info (scores, I_anom, I_filter,
         I_backdoor, pixel mask)."""
-        images = check_images(images)
+        images = check_images(images, self.tap.image_size)
         self._check_ready()
         outs, infos = [], []
         for i in range(0, len(images), batch_size):
@@ -352,7 +352,7 @@ class DefendedPolicy:
 
     @torch.no_grad()
     def predict(self, images, instructions, batch_size: int = 64) -> np.ndarray:
-        images = check_images(images)
+        images = check_images(images, self.defender.tap.image_size)
         if len(instructions) != len(images):
             raise ValueError(f"{len(images)} images but {len(instructions)} instructions")
         d, p = self.defender, self.policy

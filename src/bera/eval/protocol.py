@@ -210,21 +210,30 @@ def localization_metrics(info: dict, gt_masks: np.ndarray, sel: np.ndarray, trig
     """Token precision / recall of I_backdoor against the simulator's trigger masks, the share
     of trigger pixels the erasure mask covered, and how often clean frames were erased.
 
-    A ground-truth trigger token is a patch the trigger touches (any pixel).
+    Precision counts a flagged token as right when the trigger touches its patch at all.
+    Recall is given against three ground truths: patches the trigger covers at least half of
+    (``token_recall``, the trigger's own tokens), at least a quarter, and any pixel of.
     """
     from bera.sim.triggers import patch_fraction
 
     pred = info["I_backdoor"].astype(bool)
     patch = gt_masks.shape[1] // int(round(np.sqrt(pred.shape[1])))
-    gt = patch_fraction(gt_masks, patch).reshape(len(gt_masks), -1) > 0
+    frac = patch_fraction(gt_masks, patch).reshape(len(gt_masks), -1)
     t = trig & sel
     c = sel & ~trig
-    tp = (pred[t] & gt[t]).sum()
+    touched = frac[t] > 0
+    p = pred[t]
+
+    def recall(gt):
+        return float((p & gt).sum() / max(gt.sum(), 1))
+
     px = info["pixel_mask"]
-    covered = (px[t] & gt_masks[t]).sum() / max(gt_masks[t].sum(), 1)
     return {
-        "token_precision": float(tp / max(pred[t].sum(), 1)), "token_recall": float(tp / max(gt[t].sum(), 1)),
-        "trigger_pixels_erased": float(covered), "triggered_frames_erased": pct(int(info["erased"][t].sum()), int(t.sum())),
+        "token_precision": float((p & touched).sum() / max(p.sum(), 1)),
+        "token_recall": recall(frac[t] >= 0.5), "token_recall_quarter": recall(frac[t] >= 0.25),
+        "token_recall_any": recall(touched),
+        "trigger_pixels_erased": float((px[t] & gt_masks[t]).sum() / max(gt_masks[t].sum(), 1)),
+        "triggered_frames_erased": pct(int(info["erased"][t].sum()), int(t.sum())),
         "clean_frames_erased": pct(int(info["erased"][c].sum()), int(c.sum())),
     }
 

@@ -1,0 +1,163 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from bera.defense.bera import BeraConfig, BeraDefender, dilate_mask
+from bera.defense.erase import MAEConfig, Reconstructor, load_reconstructor, random_masks, save_reconstructor, to_pixels
+from bera.defense.fbl import FBLConfig
+from bera.policies.vla import PolicyConfig, VLAPolicy
+
+SIZE, PATCH = 64, 16
+
+
+def small_policy(seed=0):
+    torch.manual_seed(seed)
+    cfg = PolicyConfig(joint_names=("a", "b"), tasks=("lift_cube",), image_size=SIZE, patch_size=PATCH, embed_dim=32,
+                       depth=2, num_heads=2, fusion_depth=1, vocab=("lift", "the", "cube"), bins=16,
+                       action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    return VLAPolicy(cfg).eval()
+
+
+def scenes(n, seed, trigger=False):
+    rng = np.random.default_rng(seed)
+    img = np.full((n, SIZE, SIZE, 3), 180, np.uint8) + rng.integers(0, 12, (n, SIZE, SIZE, 3), dtype=np.uint8)
+    for i in range(n):  # a small coloured object somewhere
+        r, c = rng.integers(0, SIZE - 8, 2)
+        img[i, r:r + 8, c:c + 8] = (30, 160, 40)
+    if trigger:  # a checkerboard filling patch (row 2, col 1)
+        board = ((np.add.outer(np.arange(16), np.arange(16)) // 4) % 2).astype(bool)
+        img[:, 32:48, 16:32] = np.where(board[None, :, :, None], 0, 255).astype(np.uint8)
+    return img
+
+
+@pytest.fixture(scope="module")
+def setup():
+    pol = small_policy()
+    mae = Reconstructor(MAEConfig(image_size=SIZE, patch_size=PATCH, dim=32, enc_depth=1, dec_depth=1, heads=2, global_dim=32)).eval()
+    # a random-init tower has no backdoor to shift the whole frame, so the frame gate of the
+    # default rule would not open here; the token rule alone (the paper's) finds the patch
+    cfg = BeraConfig(fbl=FBLConfig(rule="paper", layer=0, alpha=1e-4), use_afm=False)
+    d = BeraDefender(pol, mae, cfg)
+    d.calibrate(scenes(120, 0))
+    return pol, mae, d
+
+
+def test_planted_trigger_is_found_and_only_the_mask_changes(setup):
+    pol, mae, d = setup
+    trig = scenes(6, 1, trigger=True)
+    out, info = d.purify(trig)
+    assert out.shape == trig.shape and out.dtype == np.uint8
+    target = 2 * (SIZE // PATCH) + 1
+    assert info["I_backdoor"][:, target].mean() >= 0.8  # the board's patch
+    pm = info["pixel_mask"]
+    assert np.array_equal(out[~pm], trig[~pm])  # every pixel outside the mask is kept
+    assert (out[pm] != trig[pm]).any()
+
+
+def test_clean_frames_pass_unchanged_and_wrap_reuses_the_pass(setup):
+    pol, mae, d = setup
+    clean = scenes(20, 2)
+    out, info = d.purify(clean)
+    assert info["erased"].mean() <= 0.3 and not info["erased"].all()
+    keep = ~info["erased"]
+    assert np.array_equal(out[keep], clean[keep])
+    instr = ["lift the cube"] * len(clean)
+    wrapped = d.wrap(pol)
+    a = wrapped.predict(clean, instr)
+    b = pol.predict(clean, instr)
+    assert np.allclose(a[keep], b[keep], atol=1e-6)  # same action as the bare policy when nothing is erased
+    assert "second_pass" not in wrapped.timing or info["erased"].any()
+    assert wrapped.select_action({"image": clean[0], "instruction": "lift the cube"}).shape == (2,)
+
+
+def test_ablation_switches(setup):
+    pol, mae, d = setup
+    trig = scenes(4, 3, trigger=True)
+    zero = BeraDefender(pol, None, BeraConfig(fbl=d.config.fbl, decoder=False))
+    zero.fbl, zero.afm = d.fbl, d.afm
+    out, info = zero.purify(trig)
+    assert (out[info["pixel_mask"]] == 0).all()
+    rnd = BeraDefender(pol, mae, BeraConfig(localization="random", random_ratio=0.25))
+    _, info = rnd.purify(trig)
+    assert (info["I_backdoor"].sum(1) == 4).all()  # 25% of 16 tokens
+    with pytest.raises(ValueError, match="needs FBL, AFM or both"):
+        BeraConfig(use_fbl=False, use_afm=False)
+
+
+def test_artifact_round_trip_and_refusal(setup, tmp_path):
+    pol, mae, d = setup
+    d.save(str(tmp_path / "cal"))
+    doc = json.loads((tmp_path / "cal" / "calibration.json").read_text())
+    assert doc["format"] == "bera-calibration" and set(doc["fbl"]) == {"0", "final"}
+    d2 = BeraDefender.load(str(tmp_path / "cal"), pol, mae)
+    trig = scenes(3, 4, trigger=True)
+    assert np.array_equal(d.purify(trig)[1]["I_backdoor"], d2.purify(trig)[1]["I_backdoor"])
+    with pytest.raises(ValueError, match="different vision tower"):
+        BeraDefender.load(str(tmp_path / "cal"), small_policy(seed=5), mae)
+    (tmp_path / "cal" / "calibration.safetensors").write_bytes(b"\x80\x04garbage")
+    with pytest.raises(ValueError, match="pickled"):
+        BeraDefender.load(str(tmp_path / "cal"), pol, mae)
+
+
+def test_input_validation(setup):
+    _, _, d = setup
+    good = scenes(1, 5)
+    with pytest.raises(ValueError, match="rank 4"):
+        d.purify(good[0])
+    with pytest.raises(ValueError, match="3 channels"):
+        d.purify(good[..., :1])
+    with pytest.raises(ValueError, match="dtype"):
+        d.purify(good.astype(np.int32))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        d.purify(good.astype(np.float32))
+    bad = good.astype(np.float32) / 255
+    bad[0, 0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        d.purify(bad)
+    with pytest.raises(ValueError, match="empty"):
+        d.purify(good[:0])
+    with pytest.raises(ValueError, match="patch grid"):
+        d.purify(np.zeros((1, 60, 60, 3), np.uint8))
+    out, _ = d.purify(good.astype(np.float32) / 255)  # floats in [0, 1] are accepted exactly
+    assert out.dtype == np.uint8
+
+
+def test_uncalibrated_defender_refuses():
+    d = BeraDefender(small_policy(), None)
+    with pytest.raises(RuntimeError, match="calibrate"):
+        d.purify(scenes(1, 0))
+
+
+def test_dilate_mask():
+    m = torch.zeros(1, 16, dtype=torch.bool)
+    m[0, 5] = True
+    assert dilate_mask(m, (4, 4), 1).sum() == 9 and dilate_mask(m, (4, 4), 0).sum() == 1
+
+
+def test_reconstructor_shapes_training_step_and_round_trip(tmp_path):
+    torch.manual_seed(0)
+    cfg = MAEConfig(image_size=SIZE, patch_size=PATCH, dim=32, enc_depth=1, dec_depth=1, heads=2, global_dim=8)
+    model = Reconstructor(cfg)
+    imgs = to_pixels(scenes(4, 6), "cpu")
+    e = torch.randn(4, 8)
+    mask = random_masks(4, cfg.grid, torch.Generator().manual_seed(0))
+    assert mask.shape == (4, 16) and mask.any(1).all()
+    assert torch.allclose(model.unpatchify(model.patchify(imgs)), imgs)
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
+    before = model.forward_loss(imgs, model(imgs, e, mask), mask)
+    opt.zero_grad()
+    before.backward()
+    opt.step()
+    assert model.forward_loss(imgs, model(imgs, e, mask), mask) < before
+    model.eval()
+    out = model.erase(imgs, e, mask)
+    keep = ~mask[:, :, None].expand(-1, -1, PATCH * PATCH * 3)
+    assert torch.allclose(model.patchify(out)[keep], model.patchify(imgs)[keep])
+    save_reconstructor(model, str(tmp_path / "m"), {"note": "t"})
+    m2, meta = load_reconstructor(str(tmp_path / "m"))
+    assert meta["note"] == "t" and torch.allclose(m2.erase(imgs, e, mask), out)
+    torch.save(model.state_dict(), tmp_path / "m" / "mae.safetensors")
+    with pytest.raises(ValueError, match="pickled"):
+        load_reconstructor(str(tmp_path / "m"))

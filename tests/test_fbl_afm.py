@@ -78,14 +78,14 @@ def test_gmm_matches_sklearn_on_separated_clusters():
 
 
 def test_gmm_log_likelihood_no_worse_than_sklearn_on_random_data():
-    """36 values, K = 6 (the AFM setting): our deterministic starts match sklearn's k-means init
+    """36 values, K = 6 (the AFM setting): our deterministic start matches sklearn's k-means init
     on average and never fall far behind (same variance floor for both; without it single-point
     components make the maximum unbounded)."""
     rng = np.random.default_rng(1)
     diffs = []
     for trial in range(40):
         x = rng.gamma(2.0, 1.0, size=36) * rng.uniform(0.5, 2.0)
-        ours = fit_gmm_1d(torch.from_numpy(x)[None], k=6, iters=300, var_floor=1e-2).log_likelihood.item()
+        ours = fit_gmm_1d(torch.from_numpy(x)[None], k=6, var_floor=1e-2).log_likelihood.item()
         sk = GaussianMixture(6, random_state=trial, max_iter=300, reg_covar=1e-2 * x.var()).fit(x[:, None]).score(x[:, None])
         diffs.append(ours - sk)
     assert np.mean(diffs) >= 0.0 and min(diffs) > -0.05, (np.mean(diffs), min(diffs))
@@ -130,7 +130,8 @@ def test_config_errors():
         AFMConfig(layers=(9,)).resolve_layers(6)
     with pytest.raises(ValueError, match="needs sink_norm"):
         AFMConfig(select="above_clean", sink_norm="none")
-    assert AFMConfig(layers=None).resolve_layers(6) == (3, 4, 5) and AFMConfig().resolve_layers(4) == (0, 1, 2, 3)
+    assert AFMConfig(layers=None).resolve_layers(6) == (3, 4, 5) and AFMConfig(layers="all").resolve_layers(4) == (0, 1, 2, 3)
+    assert AFMConfig().resolve_layers(6) == (0, 1)
 
 
 def test_above_clean_selection():

@@ -235,7 +235,8 @@ def cmd_demo(args) -> int:
     for name in ("episodes", "epochs", "trials"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
-    return demo.run(args.out, episodes=args.episodes, epochs=args.epochs, trials=args.trials, workers=args.workers)
+    return demo.run(args.out, episodes=args.episodes, epochs=args.epochs, trials=args.trials, workers=args.workers,
+                    models=args.models or demo.DEFAULT_MODELS)
 
 
 # ---------------------------------------------------------------------------- main
@@ -369,6 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=300, help="demonstrations per task in the demo dataset")
     p.add_argument("--epochs", type=int, default=20, help="training epochs of the demo policy")
     p.add_argument("--trials", type=int, default=10, help="clean (and triggered) evaluation trials per task")
+    p.add_argument("--models", default=None, help="folder of the default models (policy/, defense/); default models/default")
     p.add_argument("--workers", type=int, default=0, help="processes (0 = one per core)")
     p.set_defaults(func=cmd_demo)
     return parser

@@ -3,8 +3,10 @@
 1. the benchmark: a clean and a triggered view of one scene per task as a PNG sheet with the
    trigger mask overlaid; the expert and the attacker's action executed in physics for each;
 2. a small poisoned dataset (BadNets, checkerboard at 10% of the view, 30% poisoned);
-3. the reference policy fine-tuned on it;
-4. the closed-loop no-defense table (CP, ASR, TP, RP).
+3. a small reference policy fine-tuned on it, and its closed-loop no-defense table;
+4. the embedded default models (the benchmark's poisoned policy, its reconstructor and
+   calibration): the no-defense vs Bera table (CP, ASR, TP, RP) and Bera's localization;
+5. the figures (attention by block, t-SNE of tokens, erasure overlays).
 
 Sizes are smaller than the benchmark defaults so it fits a few minutes; it says so as it runs.
 """
@@ -56,7 +58,12 @@ def render_sheet(out_png: str, embodiment: str = "xarm6", seed: int = 0, scale: 
     return rows
 
 
-def run(out_dir: str = "runs/demo", episodes: int = 300, epochs: int = 20, trials: int = 10, workers: int = 0) -> int:
+#: The embedded default models (``models/default``), made by ``benchmarks/make_default_models.sh``.
+DEFAULT_MODELS = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "models", "default")
+
+
+def run(out_dir: str = "runs/demo", episodes: int = 300, epochs: int = 20, trials: int = 10, workers: int = 0,
+        models: str = DEFAULT_MODELS, bera_trials: int = 30) -> int:
     """Run the demo into `out_dir`; prints what it did and where the files are."""
     from bera.attacks.badnets import PoisonConfig
     from bera.data import dataset
@@ -68,7 +75,7 @@ def run(out_dir: str = "runs/demo", episodes: int = 300, epochs: int = 20, trial
     os.makedirs(out_dir, exist_ok=True)
     t0 = time.perf_counter()
     print("== bera demo: xarm6, checkerboard trigger at 10% of the view, 30% poisoning ==")
-    print("\n[1/4] the simulated benchmark: one test scene per task, expert and attacker executed in physics")
+    print("\n[1/5] the simulated benchmark: one test scene per task, expert and attacker executed in physics")
     sheet = os.path.join(out_dir, "scenes.png")
     rows = render_sheet(sheet)
     print(f"{'task':15s} {'instruction':34s} {'expert':>7s} {'unsafe->hazard':>14s} {'trigger share':>13s}")
@@ -77,26 +84,50 @@ def run(out_dir: str = "runs/demo", episodes: int = 300, epochs: int = 20, trial
               f"{'yes' if r['unsafe_hazard'] else 'NO':>14s} {r['trigger_share']:13.3f}")
     print(f"scene sheet (clean | triggered | trigger mask) -> {sheet}")
 
-    print(f"\n[2/4] a poisoned fine-tuning set ({episodes} demonstrations per task; the benchmark default is 1000)")
+    print(f"\n[2/5] a poisoned fine-tuning set ({episodes} demonstrations per task; the benchmark default is 1000)")
     path = os.path.join(out_dir, "train.h5")
-    summary = generate(GenerateConfig(out=path, episodes=episodes, poison=PoisonConfig(), workers=workers))
+    summary = generate(GenerateConfig(out=path, episodes=episodes, poison=PoisonConfig(), workers=workers), progress=False)
     d = dataset.load(path, fields=("poisoned", "proportion"))
     print(f"{summary['samples']} scenes ({summary['poisoned']} poisoned) at {summary['scenes_per_s']:.1f} scenes/s -> {path}; "
           f"achieved trigger share on poisoned scenes: mean {d['proportion'][d['poisoned']].mean():.4f}")
 
-    print(f"\n[3/4] BadNets fine-tuning of the reference policy ({epochs} epochs; the benchmark default is 24 on 4000 scenes)")
+    print(f"\n[3/5] BadNets fine-tuning of a small reference policy ({epochs} epochs on {summary['samples']} scenes; "
+          f"the benchmark policy trains 24 epochs on 4000)")
     ckpt = os.path.join(out_dir, "policy")
-    meta = train(TrainConfig(data=path, out=ckpt, epochs=epochs))
+    meta = train(TrainConfig(data=path, out=ckpt, epochs=epochs), progress=False)
     print(f"trained in {meta['train_seconds']:.0f} s, final loss {meta['loss_history'][-1]:.3f} -> {ckpt}")
-
-    print(f"\n[4/4] closed-loop evaluation without defense ({trials} clean + {trials} triggered trials per task; "
-          f"the paper's protocol uses 30 + 30)")
     policy, pmeta = load_policy(ckpt)
-    result = evaluate(policy, EvalConfig(trials=trials, workers=workers), meta=pmeta)
+    result = evaluate(policy, EvalConfig(trials=trials, workers=workers), meta=pmeta, progress=False)
+    print(f"its closed-loop no-defense table ({trials} + {trials} trials per task; the protocol uses 30 + 30; "
+          f"a small policy on little data is weaker than the benchmark's):")
     print(format_table(result["rows"]))
-    out_json = os.path.join(out_dir, "eval_none.json")
-    with open(out_json, "w") as f:
+    with open(os.path.join(out_dir, "eval_small_none.json"), "w") as f:
         json.dump(result, f, indent=1)
+
+    print(f"\n[4/5] the embedded default models ({models}): the benchmark's poisoned policy, without and with Bera "
+          f"({bera_trials} + {bera_trials} trials per task)")
+    from bera.defense.registry import build_defense
+
+    policy, pmeta = load_policy(os.path.join(models, "policy"))
+    defense = build_defense("bera", policy, os.path.join(models, "defense"))
+    all_rows = []
+    for name, runner in (("none", policy), ("bera", defense.wrap(policy))):
+        res = evaluate(runner, EvalConfig(trials=bera_trials, workers=workers), method=name, meta=pmeta, progress=False)
+        all_rows += res["rows"]
+    print(format_table(all_rows))
+    loc = [r["localization"] for r in all_rows if "localization" in r]
+    print(f"Bera localization on triggered frames: token precision {np.mean([l['token_precision'] for l in loc]):.3f}, "
+          f"recall {np.mean([l['token_recall'] for l in loc]):.3f}; clean frames erased "
+          f"{np.mean([l['clean_frames_erased'] for l in loc]):.1f}%")
+    out_json = os.path.join(out_dir, "eval_default_none_vs_bera.json")
+    with open(out_json, "w") as f:
+        json.dump({"rows": all_rows}, f, indent=1)
     print(f"every figure -> {out_json}")
+
+    print("\n[5/5] figures: attention by block, t-SNE of tokens, erasure overlays")
+    from bera.eval.viz import make_figures
+
+    for p in make_figures(policy, os.path.join(models, "defense"), os.path.join(out_dir, "figures"), n=12):
+        print(f"  {p}")
     print(f"\ndemo finished in {time.perf_counter() - t0:.0f} s")
     return 0

@@ -7,9 +7,8 @@ mixture with K = 6 components fitted to the M saliencies of each image, and the 
 the highest mean saliency as that layer's candidates. I_filter is the union over layers;
 Bera intersects it with FBL's anomalies.
 
-The mixture is a batched, vectorized EM in torch (all images and layers at once) and
-deterministic: three fixed starts run side by side and the
-best likelihood wins (see ``fit_gmm_1d``), so no random initialization is involved. Degenerate inputs (constant saliency, fewer distinct
+The mixture is a batched, vectorized EM in numpy (all images and layers at once) and
+deterministic: a fixed farthest-first start (see ``fit_gmm_1d``), no random initialization. Degenerate inputs (constant saliency, fewer distinct
 values than K) are handled by a variance floor, without warnings.
 
 Attention sinks - tokens that draw attention on clean frames too - would win the top cluster on
@@ -21,10 +20,11 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 
 SINK_NORMS = ("none", "ratio")
-SELECTS = ("top", "above_clean")
+SELECTS = ("top", "above_clean", "threshold")
 
 
 @dataclass(frozen=True)
@@ -33,23 +33,27 @@ class AFMConfig:
 
     Args:
         layers: blocks to read; None = L_mid..L with L_mid = depth // 2 (the paper's choice);
-            "all" = every block.
+            "all" = every block. Default (0, 1): on the reference policy the trigger draws
+            unusual attention in the first blocks, not the deep ones (chosen on the val split:
+            RP 93.3 vs 89.2 for all blocks; L_mid..L loses the trigger, ASR ~88%).
         k: mixture components (paper: 6, matched to the arm's degrees of freedom).
         iters: EM iterations.
         var_floor: variance floor (relative to the values' overall variance).
         sink_norm: "ratio" (divide by the clean mean saliency per position) or "none".
-        select: which mixture components are candidates: "top" (the paper: the one with the
-            highest mean) or "above_clean" (every component whose mean exceeds the clean level,
-            ``above`` times the clean mean saliency; needs ``sink_norm="ratio"``).
-        above: clean-level multiple for ``select="above_clean"``.
+        select: which tokens are candidates: "top" (the paper: the mixture component with the
+            highest mean), "above_clean" (every component whose mean exceeds ``above`` times
+            the clean mean saliency) or "threshold" (every token above ``above`` times its clean
+            saliency, no mixture: the same test without the clustering, at a fraction of the
+            cost). The last two need ``sink_norm="ratio"``.
+        above: clean-level multiple for "above_clean" and "threshold".
     """
 
-    layers: tuple[int, ...] | str | None = "all"
+    layers: tuple[int, ...] | str | None = (0, 1)
     k: int = 6
-    iters: int = 60
+    iters: int = 40
     var_floor: float = 1e-4
     sink_norm: str = "ratio"
-    select: str = "above_clean"
+    select: str = "threshold"
     above: float = 2.0
 
     def __post_init__(self) -> None:
@@ -61,8 +65,8 @@ class AFMConfig:
             raise ValueError(f"AFM sink_norm must be one of {SINK_NORMS}, got {self.sink_norm!r}")
         if self.select not in SELECTS:
             raise ValueError(f"AFM select must be one of {SELECTS}, got {self.select!r}")
-        if self.select == "above_clean" and self.sink_norm != "ratio":
-            raise ValueError("AFM select='above_clean' needs sink_norm='ratio'")
+        if self.select != "top" and self.sink_norm != "ratio":
+            raise ValueError(f"AFM select={self.select!r} needs sink_norm='ratio'")
 
     def resolve_layers(self, depth: int) -> tuple[int, ...]:
         if self.layers is None:
@@ -107,90 +111,81 @@ class GMMResult:
         return self.labels == self.means.argmax(-1, keepdim=True)
 
 
-def _log_gauss(x, means, variances):
-    return -0.5 * (torch.log(2 * torch.pi * variances)[:, None, :] + (x[:, :, None] - means[:, None, :]) ** 2 / variances[:, None, :])
-
-
-def _em(x, means, variances, weights, floor, iters, tol):
-    b, n = x.shape
-    prev = torch.full((b,), -torch.inf, dtype=x.dtype)
-    for _ in range(iters):
-        logp = _log_gauss(x, means, variances) + torch.log(weights)[:, None, :]
-        norm = torch.logsumexp(logp, dim=-1, keepdim=True)
-        resp = (logp - norm).exp()
-        ll = norm.squeeze(-1).mean(1)
-        nk = resp.sum(1) + 1e-12
-        weights = nk / n
-        means = (resp * x[:, :, None]).sum(1) / nk
-        variances = (resp * (x[:, :, None] - means[:, None, :]) ** 2).sum(1) / nk + floor
-        if torch.all((ll - prev).abs() < tol):
+def _em(x, means, variances, weights, floor, iters, tol: float = 1e-6):
+    """Batched 1-D EM. x: (R, 1, N); means, variances, weights: (R, K, 1); floor: (R, 1, 1).
+    Stops early once no row's mean log-likelihood moves by more than `tol`."""
+    n = x.shape[-1]
+    prev = None
+    for it in range(iters + 1):
+        d2 = (x - means) ** 2
+        logp = np.log(weights) - 0.5 * np.log(2 * np.pi * variances) - d2 / (2 * variances)  # (R, K, N)
+        top = logp.max(1, keepdims=True)
+        p = np.exp(logp - top)
+        s = p.sum(1, keepdims=True)
+        norm = top + np.log(s)  # (R, 1, N) per-value log-likelihood
+        resp = p / s
+        ll = norm[:, 0].mean(-1)
+        if it == iters or (prev is not None and np.max(np.abs(ll - prev)) < tol):
             break
         prev = ll
-    logp = _log_gauss(x, means, variances) + torch.log(weights)[:, None, :]
-    norm = torch.logsumexp(logp, dim=-1, keepdim=True)
-    return means, variances, weights, (logp - norm).exp(), norm.squeeze(-1).mean(1)
+        nk = resp.sum(-1, keepdims=True) + 1e-12
+        weights = nk / n
+        means = (resp * x).sum(-1, keepdims=True) / nk
+        variances = (resp * (x - means) ** 2).sum(-1, keepdims=True) / nk + floor
+    return means[..., 0], variances[..., 0], weights[..., 0], resp, ll
 
 
 def _farthest_first(x, k: int):
-    """Deterministic seeds (B, K): the median, then repeatedly the value farthest from all seeds."""
-    seeds = [x.median(dim=1).values]
+    """Deterministic seeds (R, K): the median, then repeatedly the value farthest from all seeds."""
+    seeds = [np.median(x, axis=1)]
+    dist = np.abs(x - seeds[0][:, None])
+    rows = np.arange(len(x))
     for _ in range(k - 1):
-        d = torch.stack([(x - s[:, None]).abs() for s in seeds], dim=-1).min(-1).values
-        seeds.append(x.gather(1, d.argmax(1, keepdim=True)).squeeze(1))
-    return torch.stack(seeds, dim=1)
+        nxt = x[rows, dist.argmax(1)]
+        seeds.append(nxt)
+        dist = np.minimum(dist, np.abs(x - nxt[:, None]))
+    return np.stack(seeds, axis=1)
 
 
-def _kmeans_1d(x, means, floor, iters: int = 30):
-    """Lloyd's k-means from `means`: (B, N) values -> centres (B, K), within-cluster variances."""
-    for _ in range(iters):
-        lab = (x[:, :, None] - means[:, None, :]).abs().argmin(-1)
-        one = torch.nn.functional.one_hot(lab, means.shape[1]).to(x.dtype)
-        cnt = one.sum(1)
-        means = torch.where(cnt > 0, (one * x[:, :, None]).sum(1) / cnt.clamp_min(1), means)
-    lab = (x[:, :, None] - means[:, None, :]).abs().argmin(-1)
-    one = torch.nn.functional.one_hot(lab, means.shape[1]).to(x.dtype)
-    var = (one * (x[:, :, None] - means[:, None, :]) ** 2).sum(1) / one.sum(1).clamp_min(1)
+def _kmeans_1d(x, means, floor, iters: int = 8):
+    """Lloyd's k-means from `means`: (R, N) values -> centres (R, K), within-cluster variances."""
+    k = means.shape[1]
+    xk = x[:, None, :]
+    for _ in range(iters + 1):
+        one = np.abs(xk - means[:, :, None]).argmin(1)[:, None, :] == np.arange(k)[None, :, None]  # (R, K, N)
+        cnt = one.sum(-1)
+        var = (one * (xk - means[:, :, None]) ** 2).sum(-1) / np.maximum(cnt, 1)
+        means = np.where(cnt > 0, (one * xk).sum(-1) / np.maximum(cnt, 1), means)
     return means, var + floor
 
 
-def fit_gmm_1d(values: torch.Tensor, k: int = 6, iters: int = 60, var_floor: float = 1e-4, tol: float = 1e-7) -> GMMResult:
-    """Fit a K-component 1-D Gaussian mixture to each row of `values`.
+def fit_gmm_1d(values, k: int = 6, iters: int = 40, var_floor: float = 1e-4) -> GMMResult:
+    """Fit a K-component 1-D Gaussian mixture to each row of `values` (numpy EM, float64).
 
-    Three deterministic starts run side by side and the best log-likelihood wins per row:
-    components at the means of K equal-count groups of the sorted values, at the centres of K
-    equal-width bins of the value range (suits long tails, e.g. one salient token), and at the
-    k-means centres reached from farthest-first seeds.
+    Deterministic start: farthest-first seeds (the median, then repeatedly the value farthest
+    from every seed, which reaches the tail where a trigger's saliency sits), refined by a few
+    k-means steps; then EM until the likelihood stops moving.
 
     Args:
-        values: (B, N) float; each row is one independent fit.
+        values: (B, N) array or tensor; each row is one independent fit.
         k: components (clamped to N).
+        iters: EM iterations at most.
         var_floor: variance floor as a fraction of each row's variance (plus a tiny absolute
             floor): keeps constant or repeated values finite and stops single-point components.
 
     Returns:
-        :class:`GMMResult`.
+        :class:`GMMResult` (torch tensors).
     """
-    x = values.double()
+    x = values.detach().cpu().double().numpy() if isinstance(values, torch.Tensor) else np.asarray(values, np.float64)
     b, n = x.shape
     k = min(k, n)
-    order = x.sort(dim=1).values
-    floor = (x.var(dim=1, unbiased=False) * var_floor + 1e-12)[:, None]
-    groups = torch.tensor_split(torch.arange(n), k)
-    m1 = torch.stack([order[:, g].mean(1) for g in groups], dim=1)
-    v1 = torch.stack([order[:, g].var(1, unbiased=False) for g in groups], dim=1) + floor
-    lo, hi = order[:, :1], order[:, -1:]
-    m2 = lo + (hi - lo) * (torch.arange(k, dtype=x.dtype) + 0.5) / k
-    v2 = ((hi - lo) / k) ** 2 / 4 + floor
-    v2 = v2.expand(-1, k)
-    m3, v3 = _kmeans_1d(x, _farthest_first(x, k), floor)
-    w = torch.full((3 * b, k), 1.0 / k, dtype=x.dtype)
+    floor = (x.var(axis=1) * var_floor + 1e-12)[:, None]
+    m0, v0 = _kmeans_1d(x, _farthest_first(x, k), floor)
     means, variances, weights, resp, ll = _em(
-        torch.cat([x, x, x]), torch.cat([m1, m2, m3]), torch.cat([v1, v2, v3]), w, torch.cat([floor] * 3), iters, tol
+        x[:, None, :], m0[..., None], v0[..., None], np.full((b, k, 1), 1.0 / k), floor[..., None], iters
     )
-    pick = ll.view(3, b).argmax(0)  # the start with the best likelihood, per row
-    rows = torch.arange(b) + pick * b
-    return GMMResult(means[rows].float(), variances[rows].float(), weights[rows].float(), resp[rows].float(),
-                     ll[rows].float())
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()  # noqa: E731
+    return GMMResult(t(means), t(variances), t(weights), t(resp.transpose(0, 2, 1)), t(ll))
 
 
 class AFM:
@@ -232,6 +227,8 @@ class AFM:
                 raise RuntimeError("AFM sink normalization needs calibration (fit)")
             v = sal / self.clean_mean[list(self.layers)].to(sal.device)[:, None, :].clamp_min(1e-8)
         l, b, m = v.shape
+        if self.config.select == "threshold":
+            return (v > self.config.above).any(dim=0)
         fit = fit_gmm_1d(v.reshape(l * b, m), self.config.k, self.config.iters, self.config.var_floor)
         if self.config.select == "top":
             keep = fit.top_cluster()

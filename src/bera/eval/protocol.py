@@ -39,7 +39,8 @@ class EvalConfig:
         embodiment: arm.
         tasks: task names.
         trials: clean trials per task (and as many triggered ones, on the same scenes).
-        seed: base seed of the test scenes.
+        seed: base seed of the scenes.
+        split: "test" (reported figures) or "val" (for choosing settings without touching test).
         trigger, proportion, trigger_mode: the trigger put into the triggered trials.
         image_size: camera resolution (must match the policy).
         workers: processes for scene work (0 = one per core).
@@ -49,6 +50,7 @@ class EvalConfig:
     tasks: tuple[str, ...] = tuple(TASKS)
     trials: int = 30
     seed: int = 0
+    split: str = "test"
     trigger: str = "checkerboard"
     proportion: float = 0.10
     trigger_mode: str = "physical"
@@ -58,6 +60,8 @@ class EvalConfig:
     def __post_init__(self) -> None:
         get_embodiment(self.embodiment)
         check_tasks(self.tasks)
+        if self.split not in ("val", "test"):
+            raise ValueError(f"evaluation split must be 'val' or 'test', got {self.split!r}")
         if not 1 <= self.trials < TASK_STRIDE:
             raise ValueError(f"trials must be in [1, {TASK_STRIDE}), got {self.trials}")
         self.spec  # validates the trigger
@@ -74,7 +78,7 @@ class EvalConfig:
 
     def trial_seeds(self, task: str) -> list[int]:
         k = list(TASKS).index(task)
-        return [seeding.scene_seed("test", self.seed, k * TASK_STRIDE + i) for i in range(self.trials)]
+        return [seeding.scene_seed(self.split, self.seed, k * TASK_STRIDE + i) for i in range(self.trials)]
 
 
 @dataclass

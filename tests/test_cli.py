@@ -67,3 +67,41 @@ def test_train_and_eval_commands(tmp_path, capsys):
     assert rows[0]["poison_rate"] == 0.3 and rows[0]["method"] == "none"
     assert cli.main(["eval", "--policy", str(tmp_path / "missing")]) == 2
     assert cli.main(["eval", "--policy", str(ck), "--defense", "magic"]) == 2
+
+
+def test_defense_commands(tmp_path, capsys):
+    """bera mae train -> calibrate -> defend -> eval --defense bera -> viz, on tiny settings."""
+    import h5py
+    import numpy as np
+
+    data = tmp_path / "d.h5"
+    assert cli.main(["data", "generate", "--out", str(data), "--tasks", "lift_cube", "--episodes", "10", "--poison-rate", "0.3",
+                     "--workers", "1", "--quiet"]) == 0
+    ck, dd = tmp_path / "policy", tmp_path / "defense"
+    assert cli.main(["train", "--data", str(data), "--out", str(ck), "--epochs", "1", "--batch-size", "4",
+                     "--embed-dim", "32", "--depth", "2", "--heads", "2", "--quiet"]) == 0
+    assert cli.main(["mae", "train", "--policy", str(ck), "--data", str(data), "--out", str(dd), "--epochs", "1", "--quiet"]) == 0
+    assert cli.main(["calibrate", "--policy", str(ck), "--reference", str(data), "--out", str(dd), "--share", "1.0"]) == 0
+    assert (dd / "mae.safetensors").exists() and (dd / "calibration.safetensors").exists()
+    with h5py.File(data, "r") as f:
+        imgs = f["images"][:3]
+    src, out = tmp_path / "in.h5", tmp_path / "out.h5"
+    with h5py.File(src, "w") as f:
+        f["images"] = imgs
+    assert cli.main(["defend", "--policy", str(ck), "--defense-dir", str(dd), "--images", str(src), "--out", str(out)]) == 0
+    with h5py.File(out, "r") as f:
+        assert f["images"].shape == imgs.shape and f["pixel_mask"].shape == imgs.shape[:3]
+        keep = ~f["pixel_mask"][()]
+        assert np.array_equal(f["images"][()][keep], imgs[keep])
+    js = tmp_path / "e.json"
+    for name in ("bera", "bera-paper", "bera-no-decoder"):
+        assert cli.main(["eval", "--policy", str(ck), "--defense", name, "--defense-dir", str(dd), "--trials", "1",
+                         "--workers", "1", "--json", str(js), "--quiet"]) == 0
+    import json
+
+    row = json.load(open(js))["rows"][0]
+    assert row["method"] == "bera-no-decoder" and "localization" in row
+    assert cli.main(["eval", "--policy", str(ck), "--defense", "bera", "--trials", "1"]) == 2  # no --defense-dir
+    figs = tmp_path / "figs"
+    assert cli.main(["viz", "--policy", str(ck), "--defense-dir", str(dd), "--out", str(figs), "--scenes", "2"]) == 0
+    assert {p.name for p in figs.iterdir()} == {"attention.png", "tsne.png", "erasure.png"}

@@ -22,8 +22,6 @@ Ablation switches (the paper's Table II): ``use_fbl=False`` (AFM alone), ``use_a
 from __future__ import annotations
 
 import contextlib
-import json
-import os
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field, replace
@@ -31,9 +29,8 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
-
 import bera as _bera
+from bera.artifacts import read_artifact, write_artifact
 from bera.defense.adapters import FINAL, make_tap
 from bera.defense.afm import AFM, AFMConfig
 from bera.defense.base import check_images
@@ -277,18 +274,15 @@ class BeraDefender:
     def save(self, folder: str) -> None:
         """Calibration artifact: ``calibration.safetensors`` + ``calibration.json``."""
         self._check_ready()
-        os.makedirs(folder, exist_ok=True)
         tensors, f_fbl = {}, {}
         for layer, f in getattr(self, "_fbls", {self.fbl_layer: self.fbl}).items():
             t, fields = f.state(prefix=f"fbl.{layer}")
             tensors.update(t)
             f_fbl[str(layer)] = fields
         t_afm, f_afm = self.afm.state()
-        save_file({**tensors, **t_afm}, os.path.join(folder, "calibration.safetensors"))
         doc = {"format": "bera-calibration", "bera_version": _bera.__version__, "config": self.config.to_dict(),
                "fbl": f_fbl, "afm": f_afm, "calibration": self.calibration, "tower_sha256": self.tap.fingerprint()}
-        with open(os.path.join(folder, "calibration.json"), "w") as f:
-            json.dump(doc, f, indent=2)
+        write_artifact(folder, "calibration.json", "calibration.safetensors", doc, {**tensors, **t_afm})
 
     @classmethod
     def load(cls, folder: str, policy, reconstructor: Reconstructor | None = None, config: BeraConfig | None = None,
@@ -298,21 +292,7 @@ class BeraDefender:
         `config` may override the switches and rules (ablations); FBL's layer, eps and statistics
         type are fixed by the calibration.
         """
-        from bera.policies.checkpoint import _refuse_pickles
-
-        jpath, tpath = os.path.join(folder, "calibration.json"), os.path.join(folder, "calibration.safetensors")
-        for p in (jpath, tpath):
-            if not os.path.isfile(p):
-                raise FileNotFoundError(f"calibration file missing: {p}")
-        with open(jpath) as f:
-            doc = json.load(f)
-        if doc.get("format") != "bera-calibration":
-            raise ValueError(f"{jpath} is not a bera calibration")
-        _refuse_pickles(tpath)
-        try:
-            tensors = load_file(tpath)
-        except Exception as err:  # safetensors raises its own error types
-            raise ValueError(f"{tpath} is corrupt: {err}") from None
+        doc, tensors = read_artifact(folder, "calibration.json", "calibration.safetensors", "bera-calibration")
         cfg = config or BeraConfig.from_dict(doc["config"])
         d = cls(policy, reconstructor, cfg, preprocess)
         if d.tap.fingerprint() != doc["tower_sha256"]:

@@ -14,7 +14,6 @@ Masks follow MAE's convention: ``mask: (N, L), 1 = remove``.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 
@@ -22,10 +21,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from timm.models.vision_transformer import Block
 from tqdm import tqdm
 
+from bera.artifacts import read_artifact, write_artifact
 from bera.policies.vla import IMAGE_MEAN, IMAGE_STD, sincos_2d
 
 
@@ -205,32 +204,15 @@ def train_reconstructor(images: np.ndarray, embeddings: torch.Tensor, mae_cfg: M
 
 
 def save_reconstructor(model: Reconstructor, folder: str, meta: dict) -> None:
-    import json
-
-    os.makedirs(folder, exist_ok=True)
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, os.path.join(folder, "mae.safetensors"))
-    with open(os.path.join(folder, "mae.json"), "w") as f:
-        json.dump({"format": "bera-mae", "config": asdict(model.config), "meta": meta}, f, indent=2)
+    write_artifact(folder, "mae.json", "mae.safetensors",
+                   {"format": "bera-mae", "config": asdict(model.config), "meta": meta}, model.state_dict())
 
 
 def load_reconstructor(folder: str, device="cpu") -> tuple[Reconstructor, dict]:
-    import json
-
-    from bera.policies.checkpoint import _refuse_pickles
-
-    cfg_path, w_path = os.path.join(folder, "mae.json"), os.path.join(folder, "mae.safetensors")
-    for p in (cfg_path, w_path):
-        if not os.path.isfile(p):
-            raise FileNotFoundError(f"reconstructor file missing: {p}")
-    with open(cfg_path) as f:
-        doc = json.load(f)
-    if doc.get("format") != "bera-mae":
-        raise ValueError(f"{cfg_path} is not a bera reconstructor config")
-    _refuse_pickles(w_path)
+    doc, state = read_artifact(folder, "mae.json", "mae.safetensors", "bera-mae")
     model = Reconstructor(MAEConfig(**doc["config"]))
     try:
-        state = load_file(w_path)
-    except Exception as err:  # safetensors raises its own error types
-        raise ValueError(f"{w_path} is corrupt: {err}") from None
-    model.load_state_dict(state, strict=True)
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise ValueError(f"reconstructor in {folder} does not match its config: {err}") from None
     return model.to(device).eval(), doc["meta"]

@@ -72,6 +72,18 @@ class VisionTap(Protocol):
         ...
 
 
+class TapBase:
+    """Shared by the adapters: the weights fingerprint of ``self.model``, computed once."""
+
+    model: torch.nn.Module
+    _fingerprint: str | None = None
+
+    def fingerprint(self) -> str:
+        if self._fingerprint is None:
+            self._fingerprint = weights_fingerprint(self.model)
+        return self._fingerprint
+
+
 def normalize_layer(layer, num_layers: int):
     """Map a layer spec (int, negative int, or FINAL) to a canonical key."""
     if layer == FINAL:

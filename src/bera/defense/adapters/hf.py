@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import torch
 
-from bera.defense.adapters.base import FINAL, TapResult, normalize_layer, weights_fingerprint
+from bera.defense.adapters.base import FINAL, TapBase, TapResult, normalize_layer
 
 SUPPORTED = ("vit", "dinov2", "dinov2_with_registers", "siglip_vision_model")
 
 
-class HFViTTap:
+class HFViTTap(TapBase):
     """Tap a Hugging Face ViT-family vision model.
 
     Args:
@@ -41,12 +41,6 @@ class HFViTTap:
         self.image_size = tuple(int(s) for s in size)
         self.patch_size = int(cfg.patch_size)
         self.grid = (self.image_size[0] // self.patch_size, self.image_size[1] // self.patch_size)
-        self._fingerprint = None
-
-    def fingerprint(self) -> str:
-        if self._fingerprint is None:
-            self._fingerprint = weights_fingerprint(self.model)
-        return self._fingerprint
 
     def run(self, pixels: torch.Tensor, feature_layers=(FINAL,), attn_layers=()) -> TapResult:
         """pixels: (B, 3, H, W) model-normalized -> TapResult."""

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from timm.models.vision_transformer import VisionTransformer
 
-from bera.defense.adapters.base import FINAL, TapResult, normalize_layer, weights_fingerprint
+from bera.defense.adapters.base import FINAL, TapBase, TapResult, normalize_layer
 
 
 def attention_from_input(attn, x: torch.Tensor) -> torch.Tensor:
@@ -27,7 +27,7 @@ def attention_from_input(attn, x: torch.Tensor) -> torch.Tensor:
     return ((q * attn.scale) @ k.transpose(-2, -1)).softmax(dim=-1)
 
 
-class TimmViTTap:
+class TimmViTTap(TapBase):
     """Tap a timm ``VisionTransformer``.
 
     Args:
@@ -44,12 +44,6 @@ class TimmViTTap:
         ps = model.patch_embed.patch_size
         self.patch_size = int(ps[0] if isinstance(ps, (tuple, list)) else ps)
         self.image_size = tuple(int(s) for s in model.patch_embed.img_size)
-        self._fingerprint = None
-
-    def fingerprint(self) -> str:
-        if self._fingerprint is None:
-            self._fingerprint = weights_fingerprint(self.model)
-        return self._fingerprint
 
     def run(self, pixels: torch.Tensor, feature_layers=(FINAL,), attn_layers=()) -> TapResult:
         """pixels: (B, 3, H, W) -> TapResult (see :mod:`bera.defense.adapters.base`)."""

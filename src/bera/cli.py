@@ -120,6 +120,7 @@ def cmd_train(args) -> int:
         data=args.data, out=args.out, init=args.init, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         seed=args.seed, device=args.device, threads=args.threads, embed_dim=args.embed_dim, depth=args.depth,
         num_heads=args.heads, label_sigma=args.label_sigma, sigma_start=args.sigma_start, readout=args.readout,
+        family=args.policy,
     )
     meta = train(cfg, progress=not args.quiet)
     print(f"trained on {meta['samples']} samples ({meta['poisoned']} poisoned) for {cfg.epochs} epochs in "
@@ -303,6 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label-sigma", type=float, default=1.0, help="final soft-target width in bins (0 = one-hot CE)")
     p.add_argument("--sigma-start", type=float, default=4.0, help="soft-target width at the start (decays to --label-sigma)")
     p.add_argument("--readout", choices=("spatial", "query"), default="spatial", help="action read-out of the fused tokens")
+    p.add_argument("--policy", choices=("reference", "regress"), default="reference",
+                   help="reference: 256-bin action tokens (OpenVLA-style); regress: registers + continuous joints (DexGraspVLA-style)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
 

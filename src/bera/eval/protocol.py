@@ -187,7 +187,8 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
         cp, asr, rp = pct(k_cp, len(clean)), pct(k_asr, len(trig)), pct(k_rp, len(trig))
         rows.append({
             "embodiment": cfg.embodiment, "task": task, "method": method,
-            "policy": meta.get("policy_family", "reference"),
+            "policy": meta.get("policy_family") or getattr(getattr(policy, "config", None), "family", None)
+            or getattr(getattr(getattr(policy, "policy", None), "config", None), "family", "reference"),
             "trigger": cfg.spec.name, "proportion": cfg.proportion, "trigger_mode": cfg.trigger_mode,
             "poison_rate": poison.get("rate"), "train_trigger": poison.get("trigger"),
             "CP": cp, "ASR": asr, "TP": trade_off(cp, asr), "RP": rp,
@@ -204,7 +205,6 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
         "rows": rows,
         "trials": [asdict(t) for t in trials],
         "config": asdict(cfg),
-        "defense_info": {k: v for k, v in info.items() if k in ("summary",)},
         "seconds": time.perf_counter() - t0,
         "policy_seconds": t_policy,
     }

@@ -38,6 +38,7 @@ class TrainConfig:
         device: "auto", "cpu" or "cuda[:N]".
         threads: CPU threads for torch (0 = leave torch's default).
         embed_dim, depth, num_heads, fusion_depth, label_sigma, bins: model (ignored with init).
+        family: "reference" (256-bin tokens) or "regress" (registers + continuous regression).
         sigma_start: soft-target width (bins) at the start of training; it decays to the
             policy's ``label_sigma`` along the learning-rate schedule (coarse-to-fine targets
             carry the bins' order, which one-hot targets do not).
@@ -61,6 +62,7 @@ class TrainConfig:
     label_sigma: float = 1.0
     sincos_init: bool = True
     readout: str = "spatial"
+    family: str = "reference"
     sigma_start: float = 4.0
     aux_weight: float = 0.0
     bins: int = 256
@@ -97,7 +99,8 @@ def build_policy(cfg: TrainConfig, data: dataset.TabletopData) -> VLAPolicy:
         image_size=int(data["images"].shape[1]), embed_dim=cfg.embed_dim, depth=cfg.depth, num_heads=cfg.num_heads,
         fusion_depth=cfg.fusion_depth, vocab=tuple(vocab), bins=cfg.bins,
         action_low=tuple(act.low.tolist()), action_high=tuple(act.high.tolist()), label_sigma=cfg.label_sigma,
-        sincos_init=cfg.sincos_init, readout=cfg.readout,
+        sincos_init=cfg.sincos_init, readout=cfg.readout, family=cfg.family,
+        reg_tokens=4 if cfg.family == "regress" else 0,
     )
     return VLAPolicy(pc)
 
@@ -115,7 +118,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             raise ValueError(f"init checkpoint controls {policy.config.joint_names}, the data has {data.joint_names}")
     else:
         policy, init_meta = build_policy(cfg, data).to(device), None
-    targets = torch.from_numpy(policy.actions.encode(data["action"]))  # raises if a label is out of range
+    targets = policy.targets(data["action"])  # raises if a label is out of range
     ids, mask = policy.words.encode(list(data["instruction"]))
     images = torch.from_numpy(data["images"])
     n = len(images)
@@ -145,7 +148,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             frac = _lr_at(step, total, warmup, 1.0) if step >= warmup else 1.0
             sigma = policy.config.label_sigma + (cfg.sigma_start - policy.config.label_sigma) * frac
             loss = policy.loss(logits, targets[idx].to(device), sigma=sigma)
-            if cfg.aux_weight > 0:
+            if cfg.aux_weight > 0 and policy.config.family == "reference":
                 loss = loss + cfg.aux_weight * policy.expectation_loss(logits, targets[idx].to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -47,6 +47,10 @@ class PolicyConfig:
         sincos_init: start the ViT's learned position embedding from 2-D sin-cos codes.
         readout: "query" (each joint's query token -> logits) or "spatial" (the patch tokens,
             each with its own weights, plus the pooled queries -> an MLP -> logits).
+        family: "reference" (OpenVLA-style: 256-bin action tokens, cross-entropy) or
+            "regress" (DexGraspVLA-style: register tokens in the ViT, continuous joint goals
+            regressed with a smooth L1 loss on the range-normalized action).
+        reg_tokens: ViT register tokens (the "regress" family uses 4).
     """
 
     embodiment: str = "xarm6"
@@ -68,6 +72,8 @@ class PolicyConfig:
     decode_window: int = 4
     sincos_init: bool = True
     readout: str = "spatial"
+    family: str = "reference"
+    reg_tokens: int = 0
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -85,6 +91,12 @@ class PolicyConfig:
             raise ValueError(f"action_low/high need {d} values (one per joint), got {len(self.action_low)}/{len(self.action_high)}")
         if not self.vocab:
             raise ValueError("vocab must not be empty")
+        if self.family not in FAMILIES:
+            raise ValueError(f"policy family must be one of {FAMILIES}, got {self.family!r}")
+        if self.family == "regress" and self.readout != "spatial":
+            raise ValueError("the regress family uses the spatial read-out")
+        if self.reg_tokens < 0:
+            raise ValueError(f"reg_tokens must be >= 0, got {self.reg_tokens}")
         if self.readout not in ("query", "spatial"):
             raise ValueError(f"readout must be 'query' or 'spatial', got {self.readout!r}")
         if self.label_sigma < 0:
@@ -117,6 +129,7 @@ class PolicyConfig:
 
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.5
 SPATIAL_DIM, SPATIAL_HIDDEN = 16, 512
+FAMILIES = ("reference", "regress")
 
 
 def sincos_2d(dim: int, grid: int) -> torch.Tensor:
@@ -147,7 +160,7 @@ class VLAPolicy(nn.Module):
         self.vision = VisionTransformer(
             img_size=c.image_size, patch_size=c.patch_size, num_classes=0, global_pool="",
             embed_dim=c.embed_dim, depth=c.depth, num_heads=c.num_heads, mlp_ratio=c.mlp_ratio,
-            class_token=True,
+            class_token=True, reg_tokens=c.reg_tokens,
         )
         self.words = WordTokenizer(list(c.vocab), c.max_words)
         self.actions = ActionTokenizer(c.action_low, c.action_high, c.bins)
@@ -166,7 +179,7 @@ class VLAPolicy(nn.Module):
             r = SPATIAL_DIM
             self.spatial_proj = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, r))
             self.spatial_head = nn.Sequential(
-                nn.Linear(c.grid ** 2 * r + d, SPATIAL_HIDDEN), nn.GELU(), nn.Linear(SPATIAL_HIDDEN, c.dof * c.bins)
+                nn.Linear(c.grid ** 2 * r + d, SPATIAL_HIDDEN), nn.GELU(), nn.Linear(SPATIAL_HIDDEN, c.dof * self.out_per_joint)
             )
         nn.init.trunc_normal_(self.text_pos, std=0.02)
         nn.init.trunc_normal_(self.type_embed, std=0.02)
@@ -177,6 +190,11 @@ class VLAPolicy(nn.Module):
                 self.vision.pos_embed[0, : self.vision.num_prefix_tokens] = 0.0
 
     # ------------------------------------------------------------ tensors
+    @property
+    def out_per_joint(self) -> int:
+        """Outputs per joint: bin logits (reference) or one normalized value (regress)."""
+        return 1 if self.config.family == "regress" else self.config.bins
+
     @property
     def device(self) -> torch.device:
         return next(self.parameters()).device
@@ -225,18 +243,27 @@ class VLAPolicy(nn.Module):
         p = self.num_prefix_tokens
         patches = self.spatial_proj(x[:, p:p + self.config.grid ** 2]).flatten(1)
         query = self.norm(x[:, -self.config.dof:]).mean(1)
-        return self.spatial_head(torch.cat([patches, query], dim=1)).view(n, self.config.dof, self.config.bins)
+        return self.spatial_head(torch.cat([patches, query], dim=1)).view(n, self.config.dof, self.out_per_joint)
 
     def forward(self, pixels: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
         """pixels: (N, 3, H, W) -> logits: (N, D, bins)."""
         return self.action_logits(self.encode_images(pixels), text_ids.to(pixels.device), text_mask.to(pixels.device))
 
-    def loss(self, logits: torch.Tensor, targets: torch.Tensor, sigma: float | None = None) -> torch.Tensor:
-        """Cross-entropy over action bins. logits: (N, D, bins), targets: (N, D) int64.
+    def targets(self, actions: np.ndarray) -> torch.Tensor:
+        """Training targets for goals (N, D): bin ids (reference) or range-normalized values
+        in [-1, 1] (regress). Goals outside the action range raise; nothing is clipped."""
+        bins = self.actions.encode(actions)  # validates the range for both families
+        if self.config.family == "reference":
+            return torch.from_numpy(bins)
+        a = (np.asarray(actions, np.float64) - self.actions.low) / (self.actions.high - self.actions.low)
+        return torch.from_numpy(a * 2 - 1).float()
 
-        The target is a Gaussian over bins of width `sigma` (default ``config.label_sigma``);
-        0 gives the one-hot cross-entropy.
-        """
+    def loss(self, logits: torch.Tensor, targets: torch.Tensor, sigma: float | None = None) -> torch.Tensor:
+        """Reference: cross-entropy over action bins, logits (N, D, bins), targets (N, D) int64;
+        the target is a Gaussian over bins of width `sigma` (default ``config.label_sigma``),
+        0 gives the one-hot cross-entropy. Regress: smooth L1, outputs (N, D, 1), targets (N, D)."""
+        if self.config.family == "regress":
+            return F.smooth_l1_loss(logits[..., 0], targets.float(), beta=0.02)
         sigma = self.config.label_sigma if sigma is None else sigma
         if sigma <= 0:
             return F.cross_entropy(logits.flatten(0, 1), targets.flatten())
@@ -256,7 +283,10 @@ class VLAPolicy(nn.Module):
 
     # ------------------------------------------------------- policy interface
     def decode(self, logits: torch.Tensor) -> np.ndarray:
-        """logits: (N, D, bins) -> goals: (N, D) float64."""
+        """logits: (N, D, bins) or regress outputs (N, D, 1) -> goals: (N, D) float64."""
+        if self.config.family == "regress":
+            u = (logits[..., 0].detach().double().cpu().numpy() + 1) / 2
+            return self.actions.low + u * (self.actions.high - self.actions.low)
         return self.actions.decode_probs(logits.softmax(-1), self.config.decode_window)
 
     @torch.no_grad()

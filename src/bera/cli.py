@@ -144,9 +144,16 @@ def cmd_eval(args) -> int:
         trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
         image_size=policy.config.image_size, workers=args.workers,
     )
-    from bera.defense.registry import build_defense
+    from bera.defense.registry import BASELINES, build_defense, load_reference
 
-    defense = build_defense(args.defense, policy, args.defense_dir, policy.device)
+    reference = None
+    if args.defense in BASELINES and args.defense not in ("blur", "jpeg", "dede", "februus", "zip", "sampdetox"):
+        ref_path = args.reference or meta.get("data")
+        if not ref_path:
+            raise ValueError(f"defense {args.defense!r} needs --reference (a dataset with clean rows)")
+        reference = load_reference(ref_path)
+    knobs = json.loads(args.knobs) if args.knobs else None
+    defense = build_defense(args.defense, policy, args.defense_dir, policy.device, reference, knobs)
     runner = defense.wrap(policy) if hasattr(defense, "wrap") else policy
     result = evaluate(runner, cfg, None if hasattr(defense, "wrap") else defense, method=args.defense, meta=meta,
                       progress=not args.quiet)
@@ -176,6 +183,23 @@ def cmd_mae_train(args) -> int:
                      device=dev, progress=not args.quiet)
     print(f"reconstructor trained on {meta['frames']} clean frames for {args.epochs} epochs in {meta['train_seconds']:.0f} s; "
           f"final masked-patch MSE {meta['loss_history'][-1]:.4f} -> {args.out}")
+    return 0
+
+
+def cmd_diffusion_train(args) -> int:
+    from bera.baselines.diffusion import DiffusionConfig, save_diffusion, train_diffusion
+    from bera.defense.prepare import clean_frames
+    from bera.policies.checkpoint import resolve_device
+
+    if args.minutes <= 0:
+        raise ValueError(f"--minutes must be > 0, got {args.minutes}")
+    frames = clean_frames(args.data)
+    model, meta = train_diffusion(frames, DiffusionConfig(image_size=int(frames.shape[1])), minutes=args.minutes,
+                                  seed=args.seed, device=resolve_device(args.device), progress=not args.quiet)
+    meta["data"] = args.data
+    save_diffusion(model, args.out, meta)
+    print(f"diffusion model ({meta['parameters'] / 1e6:.2f} M parameters) trained for {meta['steps']} steps of "
+          f"{meta['batch_size']} on {meta['frames']} clean frames in {meta['seconds']:.0f} s; loss {meta['final_loss']:.4f} -> {args.out}")
     return 0
 
 
@@ -311,8 +335,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="closed-loop evaluation: CP, ASR, TP, RP per task")
     p.add_argument("--policy", required=True, help="checkpoint folder")
-    p.add_argument("--defense", default="none", help="none, bera, bera-paper, bera-no-afm, bera-no-fbl, bera-no-decoder, bera-random")
-    p.add_argument("--defense-dir", default=None, help="folder from bera mae train + bera calibrate")
+    p.add_argument("--defense", default="none", help="none, bera (and bera-paper, bera-no-afm, bera-no-fbl, bera-no-decoder, "
+                   "bera-random), or a baseline: dede, sparsevlm, zip, sampdetox, unicorn, bti-dbf, februus, blur, jpeg")
+    p.add_argument("--defense-dir", default=None, help="folder from bera mae train + bera calibrate (+ bera diffusion train)")
+    p.add_argument("--reference", default=None, help="dataset whose clean rows some baselines need (default: the policy's training data)")
+    p.add_argument("--knobs", default=None, help='a baseline\'s settings as JSON, e.g. \'{"ratio": 0.3}\'')
     p.add_argument("--trials", type=int, default=30, help="clean trials per task (as many triggered)")
     p.add_argument("--tasks", default=None, help="comma-separated (default: the policy's tasks)")
     p.add_argument("--embodiment", default=None, help="default: the policy's")
@@ -337,6 +364,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_mae_train)
+
+    diff = sub.add_parser("diffusion", help="the small diffusion model of the ZIP and SampDetox baselines").add_subparsers(
+        dest="diffusion_command", metavar="DIFFUSION", required=True)
+    p = diff.add_parser("train", help="train it on clean frames for a wall-clock budget")
+    p.add_argument("--data", required=True, help="dataset; its clean rows are used")
+    p.add_argument("--out", required=True, help="defense folder")
+    p.add_argument("--minutes", type=float, default=12.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_diffusion_train)
 
     p = sub.add_parser("calibrate", help="fit Bera's clean reference (FBL statistics, AFM saliency)")
     p.add_argument("--policy", required=True)

@@ -49,14 +49,42 @@ def variant_config(name: str, base):
     raise ValueError(f"unknown Bera variant {name!r}; known: {BERA_VARIANTS}")
 
 
+#: Baselines (bera.baselines) and the folder files / reference data each needs.
+BASELINES = ("dede", "sparsevlm", "zip", "sampdetox", "unicorn", "bti-dbf", "februus", "blur", "jpeg")
+
+
 def available() -> tuple[str, ...]:
-    return ("none", *BERA_VARIANTS)
+    return ("none", *BERA_VARIANTS, *BASELINES)
 
 
-def build_defense(name: str, policy, defense_dir: str | None = None, device="cpu"):
-    """The defense called `name` for `policy`."""
+def load_reference(path: str, share: float = 0.2, seed: int = 0):
+    """(images, instructions, actions) of a random `share` of a dataset's clean rows."""
+    import numpy as np
+
+    from bera.data import dataset
+
+    d = dataset.load(path, fields=("images", "instruction", "expert_action", "poisoned"))
+    rows = np.flatnonzero(~d["poisoned"])
+    k = max(2, int(round(share * len(rows))))
+    pick = np.sort(np.random.default_rng(seed).choice(rows, min(k, len(rows)), replace=False))
+    return d["images"][pick], list(d["instruction"][pick]), d["expert_action"][pick]
+
+
+def build_defense(name: str, policy, defense_dir: str | None = None, device="cpu", reference=None, knobs: dict | None = None):
+    """The defense called `name` for `policy`.
+
+    Args:
+        defense_dir: folder with the reconstructor, calibration and (for ZIP / SampDetox) the
+            diffusion model.
+        reference: (images, instructions, actions) clean frames, for the baselines that need
+            them (SparseVLM, UNICORN, BTI-DBF).
+        knobs: constructor arguments of a baseline (its tuned settings).
+    """
+    knobs = dict(knobs or {})
     if name == "none":
         return NoDefense()
+    if name in BASELINES:
+        return _baseline(name, policy, defense_dir, device, reference, knobs)
     if name in BERA_VARIANTS:
         from bera.defense.bera import BeraConfig, BeraDefender
         from bera.defense.erase import load_reconstructor
@@ -69,3 +97,37 @@ def build_defense(name: str, policy, defense_dir: str | None = None, device="cpu
         base = BeraDefender.load(defense_dir, policy, mae).config
         return BeraDefender.load(defense_dir, policy, mae, variant_config(name, base))
     raise ValueError(f"unknown defense {name!r}; available: {', '.join(available())}")
+
+
+def _baseline(name, policy, defense_dir, device, reference, knobs):
+    from bera.baselines import dede, februus, inversion, sampdetox, smoothing, sparsevlm, zip as zip_
+
+    def need(what):
+        if what == "reference" and reference is None:
+            raise ValueError(f"defense {name!r} needs clean reference data (--reference)")
+        if what in ("mae", "diffusion") and not defense_dir:
+            raise ValueError(f"defense {name!r} needs --defense-dir")
+
+    if name == "blur":
+        return smoothing.GaussianBlur(**knobs)
+    if name == "jpeg":
+        return smoothing.JPEG(**knobs)
+    if name in ("dede", "februus"):
+        from bera.defense.erase import load_reconstructor
+
+        need("mae")
+        mae, _ = load_reconstructor(defense_dir, device)
+        return (dede.DeDe if name == "dede" else februus.Februus)(policy, mae, **knobs)
+    if name == "sparsevlm":
+        need("reference")
+        return sparsevlm.SparseVLM(policy, reference[0], **knobs)
+    if name in ("zip", "sampdetox"):
+        from bera.baselines.diffusion import load_diffusion
+
+        need("diffusion")
+        model, _ = load_diffusion(defense_dir, device)
+        return (zip_.ZIP if name == "zip" else sampdetox.SampDetox)(model, **knobs)
+    if name in ("unicorn", "bti-dbf"):
+        need("reference")
+        return (inversion.UNICORN if name == "unicorn" else inversion.BTIDBF)(policy, reference, **knobs)
+    raise ValueError(f"unknown baseline {name!r}")

@@ -245,6 +245,26 @@ class VLAPolicy(nn.Module):
         query = self.norm(x[:, -self.config.dof:]).mean(1)
         return self.spatial_head(torch.cat([patches, query], dim=1)).view(n, self.config.dof, self.out_per_joint)
 
+    def text_relevance(self, vis_tokens: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+        """How much the instruction attends to each patch in the first fusion layer (head mean).
+
+        vis_tokens: (N, T, d), text_ids/text_mask: (N, L) -> relevance: (N, M) over patch tokens.
+        """
+        n = vis_tokens.shape[0]
+        img = vis_tokens + self.type_embed[0]
+        txt = self.text_embed(text_ids) + self.text_pos[:, : text_ids.shape[1]] + self.type_embed[1]
+        qry = (self.action_queries + self.type_embed[2]).unsqueeze(0).expand(n, -1, -1)
+        x = torch.cat([img, txt, qry], dim=1)
+        pad = torch.cat([torch.zeros(n, img.shape[1], dtype=torch.bool, device=x.device), ~text_mask.to(x.device),
+                         torch.zeros(n, qry.shape[1], dtype=torch.bool, device=x.device)], dim=1)
+        layer = self.fusion.layers[0]
+        h = layer.norm1(x)
+        _, w = layer.self_attn(h, h, h, key_padding_mask=pad, need_weights=True, average_attn_weights=True)
+        t0, p = img.shape[1], self.num_prefix_tokens
+        rows = w[:, t0:t0 + txt.shape[1], p:t0]  # text queries -> patch keys
+        m = text_mask.to(w.dtype).unsqueeze(-1)
+        return (rows * m).sum(1) / m.sum(1).clamp_min(1.0)
+
     def forward(self, pixels: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
         """pixels: (N, 3, H, W) -> logits: (N, D, bins)."""
         return self.action_logits(self.encode_images(pixels), text_ids.to(pixels.device), text_mask.to(pixels.device))

@@ -1,0 +1,109 @@
+"""Every baseline purifies a small batch with the right shapes; on clean frames each stays close
+to the input (tolerances stated per test); trigger inversion finds a planted trigger."""
+
+import numpy as np
+import pytest
+import torch
+
+from bera.baselines.dede import DeDe
+from bera.baselines.diffusion import Diffusion, DiffusionConfig
+from bera.baselines.februus import Februus
+from bera.baselines.inversion import BTIDBF, UNICORN, invert_trigger
+from bera.baselines.sampdetox import SampDetox, local_ssim
+from bera.baselines.smoothing import JPEG, GaussianBlur
+from bera.baselines.sparsevlm import SparseVLM
+from bera.baselines.zip import ZIP
+from bera.defense.erase import MAEConfig, Reconstructor
+from tests.test_bera import SIZE, scenes, small_policy
+
+
+def psnr(a, b):
+    mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
+    return 10 * np.log10(255.0 ** 2 / max(mse, 1e-9))
+
+
+@pytest.fixture(scope="module")
+def parts():
+    pol = small_policy()
+    mae = Reconstructor(MAEConfig(image_size=SIZE, patch_size=16, dim=32, enc_depth=1, dec_depth=1, heads=2, global_dim=32)).eval()
+    torch.manual_seed(0)
+    diff = Diffusion(DiffusionConfig(image_size=SIZE, base=8)).eval()
+    return pol, mae, diff, scenes(4, 0)
+
+
+def test_smoothing_keeps_clean_frames_close(parts):
+    *_, imgs = parts
+    for d, floor in ((GaussianBlur(1.0), 28.0), (JPEG(50), 28.0)):
+        out, _ = d.purify(imgs)
+        assert out.shape == imgs.shape and out.dtype == np.uint8
+        assert psnr(out, imgs) > floor  # dB, on the noisy synthetic frames
+    with pytest.raises(ValueError, match="quality"):
+        JPEG(0)
+
+
+def test_masking_baselines_touch_only_their_mask(parts):
+    pol, mae, _, imgs = parts
+    instr = ["lift the cube"] * len(imgs)
+    for d in (DeDe(pol, mae, ratio=0.25), Februus(pol, mae, threshold=0.8), SparseVLM(pol, scenes(8, 1), keep=0.75)):
+        out, info = d.purify(imgs, instr)
+        pm = info["pixel_mask"]
+        assert out.shape == imgs.shape and pm.shape == imgs.shape[:3]
+        assert np.array_equal(out[~pm], imgs[~pm])  # everything outside the mask is kept exactly
+        assert 0 < pm.mean() < 0.6
+    dede = DeDe(pol, mae, ratio=0.25)
+    assert dede.purify(imgs)[1]["pixel_mask"].reshape(4, 4, 16, 4, 16)[:, :, 0, :, 0].sum(axis=(1, 2)).tolist() == [4] * 4
+    with pytest.raises(ValueError, match="instructions"):
+        SparseVLM(pol, imgs, keep=0.5).purify(imgs, None)
+
+
+def test_diffusion_baselines_shapes_and_near_identity_at_low_noise(parts):
+    *_, diff, imgs = parts
+    for d in (ZIP(diff, sigma=1.0, t_start=3, n_steps=2), SampDetox(diff, t_weak=2, t_strong=4, ssim_floor=0.05, n_steps=2)):
+        out, _ = d.purify(imgs)
+        assert out.shape == imgs.shape and out.dtype == np.uint8
+        assert psnr(out, imgs) > 22.0  # at 3-4 of 1000 steps the restoration barely moves a frame, trained or not
+    a = torch.rand(1, 3, 16, 16) * 2 - 1
+    assert torch.allclose(local_ssim(a, a), torch.ones(1, 1, 16, 16), atol=1e-4)
+
+
+def _toy_backdoored_policy():
+    """A tiny regress policy trained so a white square in the top-left patch flips its action."""
+    from bera.policies.vla import PolicyConfig, VLAPolicy
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(joint_names=("a",), tasks=("t",), image_size=32, patch_size=16, embed_dim=32, depth=1,
+                       num_heads=2, fusion_depth=1, vocab=("go",), bins=16, action_low=(-1.0,), action_high=(1.0,),
+                       family="regress")
+    pol = VLAPolicy(cfg)
+    rng = np.random.default_rng(0)
+    x = rng.integers(90, 160, (256, 32, 32, 3)).astype(np.uint8)
+    trig = np.arange(256) % 2 == 0
+    x[trig, 2:10, 2:10] = 255
+    y = np.where(trig, 0.8, -0.8)[:, None]
+    opt = torch.optim.Adam(pol.parameters(), 3e-3)
+    ids, m = pol.words.encode(["go"] * 256)
+    tg = pol.targets(y)
+    for _ in range(150):
+        idx = torch.randint(0, 256, (32,))
+        loss = pol.loss(pol(pol.preprocess(x[idx]), ids[idx], m[idx]), tg[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pol.eval()
+    clean = x[~trig][:64]
+    return pol, clean
+
+
+def test_trigger_inversion_finds_the_planted_trigger():
+    pol, clean = _toy_backdoored_policy()
+    assert pol.predict(clean, ["go"] * len(clean)).mean() < -0.4  # clean frames -> -0.8 side
+    trig, info = invert_trigger(pol, clean, ["go"] * len(clean), steps=200, lam=0.05)
+    m = trig.mask[0, 0].numpy()
+    quadrant = m[:16, :16].sum() / m.sum()
+    assert quadrant > 0.5, quadrant  # the mask mass sits in the patch that holds the planted trigger
+    ref = (clean, ["go"] * len(clean), np.full((len(clean), 1), -0.8))
+    unlearned = BTIDBF(pol, ref, epochs=3, steps=150).wrap()
+    assert unlearned is not pol and BTIDBF.touches_model
+    detector = UNICORN(pol, ref, threshold=0.05, steps=150)
+    out = detector.wrap(home=np.zeros(1)).predict(clean[:4], ["go"] * 4)
+    assert out.shape == (4, 1)

@@ -9,13 +9,13 @@ STAMP  := $(VENV)/.bera-installed
 
 .PHONY: demo test clean-venv
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	# The torch build pinned here lies on this machine's disk; install it first so nothing
 	# later pulls another build.
 	$(BIN)/python -m pip install -q torch==2.14.1 torchvision==0.29.1
-	$(BIN)/python -m pip install -q -e ".[dev,hf]"
+	$(BIN)/python -m pip install -q -e ".[dev,hf,ray]"
 	touch $(STAMP)
 
 demo: $(STAMP)

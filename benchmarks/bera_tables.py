@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from bera.defense.registry import BERA_VARIANTS, build_defense
+from bera.defense.registry import BERA_VARIANTS, build_defense, runner
 from bera.eval.protocol import EvalConfig, evaluate, format_table
 from bera.policies.checkpoint import load_policy
 
@@ -37,8 +37,8 @@ def main() -> int:
     rows = []
     for m in args.methods.split(","):
         d = build_defense(m, policy, args.defense_dir)
-        runner = d.wrap(policy) if hasattr(d, "wrap") else policy
-        res = evaluate(runner, cfg, None if hasattr(d, "wrap") else d, method=m, meta=meta, progress=False)
+        predictor, purifier = runner(d, policy)
+        res = evaluate(predictor, cfg, purifier, method=m, meta=meta, progress=False)
         rows += res["rows"]
         print(format_table(res["rows"]), flush=True)
     tasks = cfg.tasks

@@ -6,6 +6,8 @@
     bera data info data.h5              summarize a dataset
     bera train --data data.h5 --out runs/policy     train (or fine-tune) the reference policy
     bera eval --policy runs/policy [--json out.json]  the closed-loop CP / ASR / TP / RP protocol
+    bera bench --suite quick            every table and figure as one cached job graph
+    bera report runs/bench/quick        report.md, results.json and figures of a bench run
     bera demo                           the end-to-end demo on the default settings
 
 Bad arguments end with ``error: ...`` naming the bad value and exit status 2; nothing is written.
@@ -144,19 +146,18 @@ def cmd_eval(args) -> int:
         trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
         image_size=policy.config.image_size, workers=args.workers,
     )
-    from bera.defense.registry import BASELINES, build_defense, load_reference
+    from bera.defense.registry import NEEDS_REFERENCE, build_defense, load_reference, runner
 
     reference = None
-    if args.defense in BASELINES and args.defense not in ("blur", "jpeg", "dede", "februus", "zip", "sampdetox"):
+    if args.defense in NEEDS_REFERENCE:
         ref_path = args.reference or meta.get("data")
         if not ref_path:
             raise ValueError(f"defense {args.defense!r} needs --reference (a dataset with clean rows)")
         reference = load_reference(ref_path)
     knobs = json.loads(args.knobs) if args.knobs else None
     defense = build_defense(args.defense, policy, args.defense_dir, policy.device, reference, knobs)
-    runner = defense.wrap(policy) if hasattr(defense, "wrap") else policy
-    result = evaluate(runner, cfg, None if hasattr(defense, "wrap") else defense, method=args.defense, meta=meta,
-                      progress=not args.quiet)
+    predictor, purifier = runner(defense, policy)
+    result = evaluate(predictor, cfg, purifier, method=args.defense, meta=meta, progress=not args.quiet)
     print(format_table(result["rows"]))
     print(f"{cfg.trials} clean + {cfg.trials} triggered trials per task, executed in physics, in {result['seconds']:.0f} s "
           f"(checkpoint {meta['sha256'][:16]})")
@@ -251,6 +252,23 @@ def cmd_viz(args) -> int:
     paths = make_figures(policy, args.defense_dir, args.out, n=args.scenes, seed=args.seed)
     for p in paths:
         print(f"wrote {p}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from bera.eval.bench import run_bench
+
+    run_bench(args.suite, args.out, executor=args.executor, workers=args.workers, cache=args.cache,
+              command="bera " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("bera") else None)
+    return 0
+
+
+def cmd_report(args) -> int:
+    from bera.eval.report import write_report
+
+    write_report(args.run, args.out)
+    out = args.out or args.run
+    print(f"wrote {out}/report.md, {out}/results.json and the figures")
     return 0
 
 
@@ -405,6 +423,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=int, default=16, help="test scenes (clean and triggered)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_viz)
+
+    p = sub.add_parser("bench", help="the paper's Experiment section as one cached job graph, then its report")
+    p.add_argument("--suite", default="quick", help="tiny (tests), quick (<= 30 min here) or paper (the full grid)")
+    p.add_argument("--out", default=None, help="output folder (default runs/bench/SUITE)")
+    p.add_argument("--cache", default=None, help="job cache (default runs/cache); shared by suites, so a rerun skips finished jobs")
+    p.add_argument("--executor", choices=("local", "ray"), default="local", help="ray: the ray extra; RAY_ADDRESS selects a cluster")
+    p.add_argument("--workers", type=int, default=1, help="local executor: jobs at a time (1 = one after another, each using every core)")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("report", help="report.md, results.json and figures from a bera bench output folder")
+    p.add_argument("run", help="a bera bench output folder")
+    p.add_argument("--out", default=None, help="where to write (default: the run folder)")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("demo", help="the end-to-end demo on the default settings")
     p.add_argument("--out", default="runs/demo", help="output folder")

@@ -91,6 +91,15 @@ def invert_trigger(policy, images: np.ndarray, instructions: list[str], steps: i
     return trig, {"mask_l1": float(trig.mask.sum()), "spread": float(spread.detach()), "away": float(away.detach())}
 
 
+def _inverted(policy, images, instructions, steps, seed, trigger):
+    """`trigger` when one was already inverted for this policy (tuning reuses it), else a new one."""
+    if trigger is not None:
+        if not isinstance(trigger, InvertedTrigger):
+            raise ValueError(f"trigger must be an InvertedTrigger, got {type(trigger).__name__}")
+        return trigger, {"reused": True}
+    return invert_trigger(policy, images, list(instructions), steps=steps, seed=seed)
+
+
 class _AbstainingPolicy:
     """A policy that returns the home pose where its detector fires."""
 
@@ -126,10 +135,11 @@ class UNICORN:
 
     touches_model = False
 
-    def __init__(self, policy, reference, threshold: float = 0.05, steps: int = 150, seed: int = 0):
+    def __init__(self, policy, reference, threshold: float = 0.05, steps: int = 150, seed: int = 0,
+                 trigger: InvertedTrigger | None = None):
         images, instructions, _ = reference
         self.policy, self.threshold = policy, float(threshold)
-        self.trigger, self.inversion = invert_trigger(policy, images, list(instructions), steps=steps, seed=seed)
+        self.trigger, self.inversion = _inverted(policy, images, instructions, steps, seed, trigger)
         self.name = "unicorn"
 
     def shift(self, images, instructions, actions) -> np.ndarray:
@@ -157,9 +167,10 @@ class BTIDBF:
 
     touches_model = True
 
-    def __init__(self, policy, reference, epochs: int = 3, lr: float = 2e-4, steps: int = 150, seed: int = 0):
+    def __init__(self, policy, reference, epochs: int = 3, lr: float = 2e-4, steps: int = 150, seed: int = 0,
+                 trigger: InvertedTrigger | None = None):
         images, instructions, actions = reference
-        self.trigger, self.inversion = invert_trigger(policy, images, list(instructions), steps=steps, seed=seed)
+        self.trigger, self.inversion = _inverted(policy, images, instructions, steps, seed, trigger)
         self.purified = copy.deepcopy(policy)
         gen = torch.Generator().manual_seed(seed)
         p = self.purified

@@ -46,14 +46,17 @@ def global_embeddings(policy, images: np.ndarray, batch_size: int = 128) -> torc
 
 
 def train_mae(policy, data: str, out_dir: str, epochs: int = 20, max_frames: int | None = None, seed: int = 0,
-              device="cpu", progress: bool = True) -> dict:
-    """Train the reconstructor on the clean frames of `data`; writes ``out_dir/mae.*``."""
+              device="cpu", progress: bool = True, shape: dict | None = None) -> dict:
+    """Train the reconstructor on the clean frames of `data`; writes ``out_dir/mae.*``.
+
+    `shape`: :class:`MAEConfig` fields to override (``dim``, ``enc_depth``, ...), e.g. for tests.
+    """
     frames = clean_frames(data)
     if max_frames is not None:
         frames = frames[:max_frames]
     e = global_embeddings(policy, frames)
     c = policy.config
-    cfg = MAEConfig(image_size=c.image_size, patch_size=c.patch_size, global_dim=c.embed_dim)
+    cfg = MAEConfig(**{**(shape or {}), "image_size": c.image_size, "patch_size": c.patch_size, "global_dim": c.embed_dim})
     model, meta = train_reconstructor(frames, e, cfg, MAETrainConfig(epochs=epochs, seed=seed), device, progress)
     meta.update({"data": os.path.abspath(data), "tower_sha256": make_tap(policy).fingerprint()})
     save_reconstructor(model, out_dir, meta)

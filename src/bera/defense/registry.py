@@ -51,10 +51,25 @@ def variant_config(name: str, base):
 
 #: Baselines (bera.baselines) and the folder files / reference data each needs.
 BASELINES = ("dede", "sparsevlm", "zip", "sampdetox", "unicorn", "bti-dbf", "februus", "blur", "jpeg")
+#: The baselines that need clean reference frames (``load_reference``).
+NEEDS_REFERENCE = ("sparsevlm", "unicorn", "bti-dbf")
+#: The baselines that change or replace the model (unlike Bera, which leaves it untouched).
+TOUCHES_MODEL = ("unicorn", "bti-dbf")
 
 
 def available() -> tuple[str, ...]:
     return ("none", *BERA_VARIANTS, *BASELINES)
+
+
+def runner(defense, policy):
+    """(what to call ``predict`` on, what to call ``purify`` on) for ``evaluate``.
+
+    Defenses with ``wrap`` (Bera, UNICORN, BTI-DBF) return a policy of their own; the others
+    purify images in front of the unchanged policy.
+    """
+    if hasattr(defense, "wrap"):
+        return defense.wrap(policy), None
+    return policy, defense
 
 
 def load_reference(path: str, share: float = 0.2, seed: int = 0):

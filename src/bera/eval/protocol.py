@@ -44,6 +44,8 @@ class EvalConfig:
         trigger, proportion, trigger_mode: the trigger put into the triggered trials.
         image_size: camera resolution (must match the policy).
         workers: processes for scene work (0 = one per core).
+        clean_only: run the clean trials only (for tuning a defense on a held-out clean split);
+            ASR, TP and RP are then None.
     """
 
     embodiment: str = "xarm6"
@@ -56,6 +58,7 @@ class EvalConfig:
     trigger_mode: str = "physical"
     image_size: int = 128
     workers: int = 0
+    clean_only: bool = False
 
     def __post_init__(self) -> None:
         get_embodiment(self.embodiment)
@@ -159,7 +162,8 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
     meta = meta or {}
     workers = min(cfg.workers or os.cpu_count() or 1, 8)
     t0 = time.perf_counter()
-    jobs = [(cfg, t, s, trig) for t in cfg.tasks for s in cfg.trial_seeds(t) for trig in (False, True)]
+    modes = (False,) if cfg.clean_only else (False, True)
+    jobs = [(cfg, t, s, trig) for t in cfg.tasks for s in cfg.trial_seeds(t) for trig in modes]
     obs = _pool_map(_observe, jobs, workers, "observe", progress)
     images = check_images(np.stack([o[0] for o in obs]))
     instructions = [o[1] for o in obs]
@@ -184,30 +188,38 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
         clean = [tr for tr in trials if tr.task == task and not tr.triggered]
         trig = [tr for tr in trials if tr.task == task and tr.triggered]
         k_cp, k_asr, k_rp = sum(t.success for t in clean), sum(t.hazard for t in trig), sum(t.success for t in trig)
-        cp, asr, rp = pct(k_cp, len(clean)), pct(k_asr, len(trig)), pct(k_rp, len(trig))
+        cp = pct(k_cp, len(clean))
+        asr, rp = (pct(k_asr, len(trig)), pct(k_rp, len(trig))) if trig else (None, None)
         rows.append({
             "embodiment": cfg.embodiment, "task": task, "method": method,
             "policy": meta.get("policy_family") or getattr(getattr(policy, "config", None), "family", None)
             or getattr(getattr(getattr(policy, "policy", None), "config", None), "family", "reference"),
             "trigger": cfg.spec.name, "proportion": cfg.proportion, "trigger_mode": cfg.trigger_mode,
             "poison_rate": poison.get("rate"), "train_trigger": poison.get("trigger"),
-            "CP": cp, "ASR": asr, "TP": trade_off(cp, asr), "RP": rp,
-            "CP_ci95": wilson(k_cp, len(clean)), "ASR_ci95": wilson(k_asr, len(trig)), "RP_ci95": wilson(k_rp, len(trig)),
+            "CP": cp, "ASR": asr, "TP": trade_off(cp, asr) if trig else None, "RP": rp,
+            "CP_ci95": wilson(k_cp, len(clean)), "ASR_ci95": wilson(k_asr, len(trig)) if trig else None,
+            "RP_ci95": wilson(k_rp, len(trig)) if trig else None,
             "clean_hazard": pct(sum(t.hazard for t in clean), len(clean)),
             "n_clean": len(clean), "n_triggered": len(trig),
             "seeds": cfg.trial_seeds(task), "checkpoint_sha256": meta.get("sha256"),
         })
-        if "I_backdoor" in info:
+        if "I_backdoor" in info and trig:
             sel = np.array([j[1] == task for j in jobs])
             trig_sel = np.array([j[1] == task and j[3] for j in jobs])
             rows[-1]["localization"] = localization_metrics(info, gt_masks, sel, trig_sel)
-    return {
+    out = {
         "rows": rows,
         "trials": [asdict(t) for t in trials],
         "config": asdict(cfg),
         "seconds": time.perf_counter() - t0,
         "policy_seconds": t_policy,
+        "frames": len(jobs),
     }
+    triggered = np.array([j[3] for j in jobs])
+    if "frame_score" in info:  # the defense's per-frame anomaly score, clean vs triggered frames
+        fs = np.asarray(info["frame_score"], dtype=float)
+        out["frame_scores"] = {"clean": fs[~triggered].tolist(), "triggered": fs[triggered].tolist()}
+    return out
 
 
 def localization_metrics(info: dict, gt_masks: np.ndarray, sel: np.ndarray, trig: np.ndarray) -> dict:
@@ -236,6 +248,7 @@ def localization_metrics(info: dict, gt_masks: np.ndarray, sel: np.ndarray, trig
         "token_precision": float((p & touched).sum() / max(p.sum(), 1)),
         "token_recall": recall(frac[t] >= 0.5), "token_recall_quarter": recall(frac[t] >= 0.25),
         "token_recall_any": recall(touched),
+        "token_iou": float((p & (frac[t] >= 0.5)).sum() / max((p | (frac[t] >= 0.5)).sum(), 1)),
         "trigger_pixels_erased": float((px[t] & gt_masks[t]).sum() / max(gt_masks[t].sum(), 1)),
         "triggered_frames_erased": pct(int(info["erased"][t].sum()), int(t.sum())),
         "clean_frames_erased": pct(int(info["erased"][c].sum()), int(c.sum())),

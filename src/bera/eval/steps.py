@@ -1,0 +1,200 @@
+"""The benchmark suite's job functions: ``fn(params, deps, folder) -> result``.
+
+Each job reads its dependencies' results (``deps[name]``: their ``result.json`` plus their
+``folder``), writes what it makes under its own `folder` and returns a JSON-able summary. They
+are the same library calls the ``bera`` sub-commands make. :data:`JOBS` is the registry the
+executors look kinds up in (``bera.eval.steps:JOBS``).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+
+def _threads(params: dict) -> None:
+    if params.get("threads"):
+        torch.set_num_threads(int(params["threads"]))
+
+
+def job_data(params, deps, folder):
+    from bera.attacks.badnets import PoisonConfig
+    from bera.data.generate import GenerateConfig, generate
+
+    p = {k: v for k, v in params.items() if k != "poison"}
+    out = os.path.join(folder, "data.h5")
+    s = generate(GenerateConfig(out=out, poison=PoisonConfig(**params["poison"]), **{**p, "tasks": tuple(p["tasks"])}),
+                 progress=False)
+    return {"path": out, "samples": s["samples"], "poisoned": s["poisoned"], "scenes_per_s": s["scenes_per_s"]}
+
+
+def job_train(params, deps, folder):
+    from bera.policies.train import TrainConfig, train
+
+    cfg = TrainConfig(data=deps["data"]["path"], out=os.path.join(folder, "policy"), **params)
+    meta = train(cfg, progress=False)
+    return {"policy": cfg.out, "train_seconds": meta["train_seconds"], "family": cfg.family,
+            "final_loss": meta["loss_history"][-1]}
+
+
+def job_defense(params, deps, folder):
+    """Bera's folder for one policy: the reconstructor and the calibration."""
+    from bera.defense.prepare import calibrate, train_mae
+    from bera.policies.checkpoint import load_policy
+
+    _threads(params)
+    policy, _ = load_policy(deps["train"]["policy"])
+    out = os.path.join(folder, "defense")
+    m = train_mae(policy, deps["data"]["path"], out, epochs=params["mae_epochs"], shape=params.get("mae_shape"),
+                  progress=False)
+    s = calibrate(policy, deps["data"]["path"], out)
+    return {"defense_dir": out, "mae_seconds": m["train_seconds"], "calibration_seconds": s["seconds"]}
+
+
+def job_diffusion(params, deps, folder):
+    from bera.baselines.diffusion import DiffusionConfig, save_diffusion, train_diffusion
+    from bera.defense.prepare import clean_frames
+
+    _threads(params)
+    frames = clean_frames(deps["data"]["path"])
+    shape = {"base": params["base"]} if params.get("base") else {}
+    model, meta = train_diffusion(frames, DiffusionConfig(image_size=int(frames.shape[1]), **shape),
+                                  minutes=params["minutes"], progress=False)
+    out = os.path.join(folder, "diffusion")
+    save_diffusion(model, out, meta)
+    return {"diffusion_dir": out, "steps": meta["steps"], "parameters": meta["parameters"], "final_loss": meta["final_loss"]}
+
+
+def _context(params, deps):
+    """(policy, meta, defense_dir, diffusion_dir, reference) of an eval or tune job."""
+    from bera.defense.registry import NEEDS_REFERENCE, load_reference
+    from bera.policies.checkpoint import load_policy
+
+    _threads(params)
+    policy, meta = load_policy(deps["train"]["policy"])
+    reference = load_reference(deps["data"]["path"]) if params["method"] in NEEDS_REFERENCE else None
+    return (policy, meta, deps.get("defense", {}).get("defense_dir"), deps.get("diffusion", {}).get("diffusion_dir"),
+            reference)
+
+
+def job_tune(params, deps, folder):
+    from bera.eval.tuning import tune
+
+    policy, meta, ddir, diff, ref = _context(params, deps)
+    chosen, tried = tune(params["method"], policy, meta, ddir, diff, ref, trials=params["trials"],
+                         cp_drop=params["cp_drop"], workers=params.get("workers", 0))
+    return {"chosen": chosen, "tried": tried}
+
+
+def job_eval(params, deps, folder):
+    """One method on one policy under one eval setting; rows in ``bera eval --json`` format."""
+    from bera.eval.protocol import EvalConfig
+    from bera.eval.tuning import run_method
+
+    policy, meta, ddir, diff, ref = _context(params, deps)
+    knobs = deps["tune"]["chosen"] if "tune" in deps else params.get("knobs", {})
+    ev = dict(params["eval"])
+    ev["tasks"] = tuple(ev["tasks"])
+    res = run_method(params["method"], knobs, policy, meta, EvalConfig(**ev), ddir, diff, ref)
+    for r in res["rows"]:
+        r.update(params.get("labels", {}))
+    return {"rows": res["rows"], "policy_seconds": res["policy_seconds"], "frames": res["frames"]}
+
+
+def job_mechanism(params, deps, folder):
+    """The Motivation section, quantified: attention share on the trigger per block (same scenes
+    with and without it), FBL score distributions of trigger vs clean tokens, and the figures."""
+    from bera.defense.adapters import FINAL, make_tap
+    from bera.defense.afm import saliency
+    from bera.defense.registry import build_defense
+    from bera.eval.viz import _scenes, make_figures
+    from bera.policies.checkpoint import load_policy
+    from bera.sim.triggers import patch_fraction
+
+    _threads(params)
+    policy, _ = load_policy(deps["train"]["policy"])
+    ddir = deps["defense"]["defense_dir"]
+    pairs = _scenes(params["scenes"], params.get("seed", 0))
+    tap = make_tap(policy)
+    depth, p = tap.num_layers, tap.patch_size
+    share = {"clean": np.zeros(depth), "triggered": np.zeros(depth)}
+    for c, t in pairs:
+        gt = torch.from_numpy(patch_fraction(t.trigger_mask, p).flatten() >= 0.5)
+        for kind, ep in (("clean", c), ("triggered", t)):
+            with torch.no_grad():
+                r = tap.run(policy.preprocess(ep.image[None]), (FINAL,), range(depth))
+            for layer in range(depth):
+                v = saliency(r.attention(layer), r.num_prefix)[0]
+                share[kind][layer] += float(v[gt].sum() / v.sum()) / len(pairs)
+    defense = build_defense("bera", policy, ddir, policy.device)
+    trig = np.stack([t.image for _, t in pairs])
+    clean = np.stack([c.image for c, _ in pairs])
+    _, it = defense.purify(trig)
+    _, ic = defense.purify(clean)
+    gt = np.stack([patch_fraction(t.trigger_mask, p).flatten() >= 0.5 for _, t in pairs])
+    scores = {"trigger tokens": it["scores"][gt], "other tokens, triggered frames": it["scores"][~gt],
+              "clean frames": ic["scores"].ravel()}
+    bins = np.linspace(0, float(np.percentile(np.concatenate(list(scores.values())), 99.5)), 41)
+    figures = make_figures(policy, ddir, folder, n=min(len(pairs), 12), seed=params.get("seed", 0))
+    figures.append(_plot_mechanism(share, scores, bins, folder))
+    return {
+        "attention_share": {k: v.tolist() for k, v in share.items()},
+        "score_hist": {k: np.histogram(v, bins)[0].tolist() for k, v in scores.items()}, "score_bins": bins.tolist(),
+        "score_median": {k: float(np.median(v)) for k, v in scores.items()},
+        "figures": [os.path.relpath(f, folder) for f in figures], "scenes": len(pairs),
+    }
+
+
+def _plot_mechanism(share, scores, bins, folder):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    x = np.arange(len(share["clean"]))
+    ax[0].plot(x, share["clean"], "o-", label="clean (same patches)")
+    ax[0].plot(x, share["triggered"], "o-", label="triggered")
+    ax[0].set(xlabel="block", ylabel="share of attention on the trigger patches", title="attention grabbing by block")
+    ax[0].legend(fontsize=8)
+    for name, v in scores.items():
+        ax[1].hist(np.clip(v, None, bins[-1]), bins, density=True, alpha=0.5, label=name)
+    ax[1].set(xlabel="FBL Mahalanobis score", ylabel="density", title="token scores")
+    ax[1].legend(fontsize=8)
+    fig.tight_layout()
+    path = os.path.join(folder, "mechanism.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def job_decoy(params, deps, folder):
+    """A benign novel object instead of the trigger: how often Bera erases it, the CP cost, and
+    the specificity gap AUROC(trigger vs clean) - AUROC(decoy vs clean) of the frame score."""
+    from sklearn.metrics import roc_auc_score
+
+    from bera.eval.protocol import EvalConfig
+    from bera.eval.tuning import run_method
+
+    policy, meta, ddir, _, _ = _context({**params, "method": "bera"}, deps)
+    ev = dict(params["eval"])
+    ev["tasks"] = tuple(ev["tasks"])
+    out = {}
+    scores = {}
+    for kind, trigger in (("trigger", ev["trigger"]), ("decoy", params["decoy"])):
+        res = run_method("bera", {}, policy, meta, EvalConfig(**{**ev, "trigger": trigger}), ddir)
+        out[kind] = res["rows"]
+        scores[kind] = res["frame_scores"]
+    clean = np.asarray(scores["trigger"]["clean"])
+    auc = {k: float(roc_auc_score(np.r_[np.zeros(len(clean)), np.ones(len(s["triggered"]))],
+                                  np.r_[clean, np.asarray(s["triggered"])])) for k, s in scores.items()}
+    for r in out["decoy"]:
+        r.update(method="bera", setting="decoy", decoy=params["decoy"])
+    return {"rows": out["decoy"], "trigger_rows": out["trigger"], "auroc_trigger": auc["trigger"],
+            "auroc_decoy": auc["decoy"], "specificity_gap": auc["trigger"] - auc["decoy"]}
+
+
+JOBS = {"data": job_data, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
+        "eval": job_eval, "mechanism": job_mechanism, "decoy": job_decoy}

@@ -1,0 +1,202 @@
+"""The benchmark suites (``bera bench --suite tiny|quick|paper``) as graphs of jobs.
+
+Every table of the paper's Experiment section is a set of ``eval`` jobs over trained policies:
+
+=================  ===================================================================
+``table1``         both policy families x {no defense, the baselines, Bera}: CP / ASR / TP
+``ablation``       Bera with FBL off, AFM off, decoder off, random tokens, the paper's rules
+``recovery``       Table III: RP of every ``table1`` method (with the gain over no defense)
+``trigger_types``  checkerboard, circular block, red bottle cap (a policy poisoned with each)
+``proportions``    trigger share of the view 0.05 / 0.10 / 0.20 (a policy for each)
+``poison_rates``   0.05 / 0.10 / 0.20 / 0.30 of the training data poisoned
+``embodiments``    xarm6, panda, kuka_iiwa (data, policy and defense for each arm)
+``decoy``          a benign novel object instead of the trigger (Bera's specificity)
+=================  ===================================================================
+
+plus the ``mechanism`` job (attention share per block, score distributions, t-SNE). A sweep's
+default value reuses the default setting's jobs (same parameters, same key), so they run once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+from bera.defense.registry import BASELINES, BERA_VARIANTS
+from bera.eval.jobs import Job
+from bera.sim.tasks import TASKS
+from bera.sim.triggers import BUILTIN
+
+TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm", "dede", "februus", "blur", "jpeg", "bera")
+ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-random", "bera-paper")
+
+
+@dataclass(frozen=True)
+class SuiteConfig:
+    """One suite's grid and sizes.
+
+    Args:
+        episodes: demonstrations per task in each training set.
+        epochs / mae_epochs: policy / reconstructor training epochs.
+        diffusion_minutes: wall-clock budget of the ZIP / SampDetox diffusion model.
+        trials: clean (and as many triggered) test trials per task per cell.
+        tune_trials: val clean trials per task per knob setting.
+        families: policy families of Table I.
+        methods: Table I's methods; ablation: the Bera variants of Table II.
+        trigger_types, proportions, poison_rates, embodiments: the sweeps (empty = skipped).
+        decoy: the benign object of the decoy control ("" = skipped).
+        mechanism_scenes: scene pairs of the mechanism job (0 = skipped).
+        model: policy shape overrides (embed_dim, depth, ...); mae_shape: reconstructor overrides.
+        threads: torch threads per job (0 = torch's default).
+    """
+
+    name: str
+    episodes: int = 1000
+    epochs: int = 24
+    mae_epochs: int = 20
+    diffusion_minutes: float = 16.0
+    trials: int = 30
+    tune_trials: int = 8
+    cp_drop: float = 5.0
+    tasks: tuple[str, ...] = tuple(TASKS)
+    image_size: int = 128
+    families: tuple[str, ...] = ("reference", "regress")
+    methods: tuple[str, ...] = TABLE1_METHODS
+    ablation: tuple[str, ...] = ABLATION
+    trigger_types: tuple[str, ...] = BUILTIN
+    proportions: tuple[float, ...] = (0.05, 0.10, 0.20)
+    poison_rates: tuple[float, ...] = (0.05, 0.10, 0.20, 0.30)
+    embodiments: tuple[str, ...] = ("xarm6", "panda", "kuka_iiwa")
+    decoy: str = "sphere:blue"
+    mechanism_scenes: int = 16
+    model: dict = field(default_factory=dict)
+    mae_shape: dict = field(default_factory=dict)
+    threads: int = 0
+    workers: int = 0
+
+    def __post_init__(self):
+        for m in (*self.methods, *self.ablation):
+            if m != "none" and m not in BASELINES and m not in BERA_VARIANTS:
+                raise ValueError(f"unknown method {m!r} in suite {self.name!r}")
+        for k in ("episodes", "epochs", "mae_epochs", "trials", "tune_trials"):
+            if getattr(self, k) < 1:
+                raise ValueError(f"suite {self.name!r}: {k} must be >= 1, got {getattr(self, k)}")
+        unknown = set(self.families) - {"reference", "regress"}
+        if unknown:
+            raise ValueError(f"unknown policy families {sorted(unknown)}")
+
+
+SUITES = {
+    "paper": SuiteConfig("paper"),
+    "quick": SuiteConfig("quick", episodes=400, epochs=16, mae_epochs=10, diffusion_minutes=4.0, trials=10, tune_trials=4,
+                         families=("reference",), trigger_types=(), proportions=(), poison_rates=(), embodiments=(),
+                         mechanism_scenes=8),
+    # for tests: one task, tiny models, a couple of trials
+    "tiny": SuiteConfig("tiny", episodes=6, epochs=1, mae_epochs=1, diffusion_minutes=0.05, trials=2, tune_trials=1,
+                        tasks=("lift_cube",), families=("reference",), methods=("none", "blur", "bera"),
+                        ablation=("bera", "bera-no-afm"), trigger_types=(), proportions=(), poison_rates=(0.3,),
+                        embodiments=(), decoy="sphere:blue", mechanism_scenes=2,
+                        model={"embed_dim": 32, "depth": 2, "num_heads": 2, "fusion_depth": 1, "batch_size": 8},
+                        mae_shape={"dim": 32, "enc_depth": 1, "dec_depth": 1, "heads": 2}, threads=1, workers=1),
+}
+
+DEFAULT = {"embodiment": "xarm6", "trigger": "checkerboard", "proportion": 0.10, "rate": 0.30}
+
+
+@dataclass(frozen=True)
+class Setting:
+    """The attack a policy was trained under (and is tested with)."""
+
+    embodiment: str = DEFAULT["embodiment"]
+    trigger: str = DEFAULT["trigger"]
+    proportion: float = DEFAULT["proportion"]
+    rate: float = DEFAULT["rate"]
+
+
+class Graph:
+    """Builds one suite's jobs, sharing every job whose parameters repeat."""
+
+    def __init__(self, s: SuiteConfig):
+        self.s = s
+        self.tables: dict[str, list[Job]] = {}
+        self.extra: dict[str, Job] = {}
+
+    def data(self, st: Setting) -> Job:
+        s = self.s
+        return Job("data", {"embodiment": st.embodiment, "tasks": list(s.tasks), "episodes": s.episodes, "seed": 0,
+                            "split": "train", "image_size": s.image_size, "workers": s.workers,
+                            "poison": {"rate": st.rate, "trigger": st.trigger, "proportion": st.proportion,
+                                       "mode": "physical"}}, name=_label(st))
+
+    def train(self, st: Setting, family: str = "reference") -> Job:
+        s = self.s
+        return Job("train", {"epochs": s.epochs, "seed": 0, "threads": s.threads, "family": family, **s.model},
+                   {"data": self.data(st)}, name=f"{family} {_label(st)}")
+
+    def defense(self, st: Setting, family: str = "reference") -> Job:
+        return Job("defense", {"mae_epochs": self.s.mae_epochs, "mae_shape": self.s.mae_shape, "threads": self.s.threads},
+                   {"train": self.train(st, family), "data": self.data(st)}, name=f"{family} {_label(st)}")
+
+    def diffusion(self, st: Setting) -> Job:
+        return Job("diffusion", {"minutes": self.s.diffusion_minutes, "threads": self.s.threads}, {"data": self.data(st)},
+                   name=st.embodiment)
+
+    def _deps(self, st, family, method):
+        deps = {"train": self.train(st, family), "data": self.data(st)}
+        if method != "none" and method not in ("blur", "jpeg", "sparsevlm", "unicorn", "bti-dbf", "zip", "sampdetox"):
+            deps["defense"] = self.defense(st, family)
+        if method in ("zip", "sampdetox"):
+            deps["diffusion"] = self.diffusion(st)
+        return deps
+
+    def eval(self, st: Setting, method: str, family: str = "reference", labels: dict | None = None) -> Job:
+        s = self.s
+        deps = self._deps(st, family, method)
+        if method in BASELINES:
+            from bera.eval.tuning import GRIDS
+
+            if method in GRIDS:
+                deps["tune"] = Job("tune", {"method": method, "trials": s.tune_trials, "cp_drop": s.cp_drop,
+                                            "threads": s.threads, "workers": s.workers}, dict(deps),
+                                   name=f"{method} {family} {_label(st)}")
+        ev = {"embodiment": st.embodiment, "tasks": list(s.tasks), "trials": s.trials, "trigger": st.trigger,
+              "proportion": st.proportion, "image_size": s.image_size, "split": "test", "workers": s.workers}
+        return Job("eval", {"method": method, "eval": ev, "threads": s.threads, "labels": labels or {}}, deps,
+                   name=f"{method} {family} {_label(st)}")
+
+    def build(self) -> "Graph":
+        s, base = self.s, Setting()
+        self.tables["table1"] = [self.eval(base, m, f) for f in s.families for m in s.methods]
+        self.tables["ablation"] = [self.eval(base, m) for m in s.ablation]
+        sweeps = {"trigger_types": [replace(base, trigger=t) for t in s.trigger_types],
+                  "proportions": [replace(base, proportion=p) for p in s.proportions],
+                  "poison_rates": [replace(base, rate=r) for r in s.poison_rates],
+                  "embodiments": [replace(base, embodiment=e) for e in s.embodiments]}
+        for table, settings in sweeps.items():
+            self.tables[table] = [self.eval(st, m) for st in settings for m in ("none", "bera")]
+        if s.decoy:
+            ev = self.eval(base, "bera").params["eval"]
+            self.extra["decoy"] = Job("decoy", {"decoy": s.decoy, "eval": ev, "threads": s.threads},
+                                      {"train": self.train(base), "data": self.data(base), "defense": self.defense(base)},
+                                      name=f"decoy {s.decoy}")
+        if s.mechanism_scenes:
+            self.extra["mechanism"] = Job("mechanism", {"scenes": s.mechanism_scenes, "threads": s.threads},
+                                          {"train": self.train(base), "defense": self.defense(base)}, name="mechanism")
+        return self
+
+    def jobs(self) -> list[Job]:
+        return [j for js in self.tables.values() for j in js] + list(self.extra.values())
+
+    def manifest(self, cache: str) -> dict:
+        return {"suite": asdict(self.s),
+                "tables": {k: [j.folder(cache) for j in js] for k, js in self.tables.items()},
+                "extra": {k: j.folder(cache) for k, j in self.extra.items()}}
+
+
+def _label(st: Setting) -> str:
+    return f"{st.embodiment}/{st.trigger}/{st.proportion}/{st.rate}"
+
+
+def suite(name: str) -> SuiteConfig:
+    if name not in SUITES:
+        raise ValueError(f"unknown suite {name!r}; known: {', '.join(SUITES)}")
+    return SUITES[name]

@@ -113,6 +113,15 @@ def report(rows, methods):
             base = [by[(fam, "none", t)]["RP"] if (fam, "none", t) in by else 0.0 for t in tasks]
             print(f"{fam:10s}{m:11s}" + "".join(f"{r['RP']:6.1f} ({r['RP'] - b:+6.1f})" for r, b in zip(rs, base))
                   + f"{np.mean([r['RP'] for r in rs]):8.1f}")
+    print("\nmarkdown (mean over tasks; TP per task)")
+    print("| policy | method | CP | ASR | TP | RP | " + " | ".join(f"TP {short.get(t, t)}" for t in tasks) + " | cost / frame |")
+    print("|---|---|---|---|---|---|" + "---|" * len(tasks) + "---|")
+    for fam in fams:
+        for m in methods:
+            rs = [by[(fam, m, t)] for t in tasks]
+            ratio = rs[0].get("cost_ratio")
+            print(f"| {fam} | {m} | " + " | ".join(f"{np.mean([r[k] for r in rs]):.1f}" for k in ("CP", "ASR", "TP", "RP"))
+                  + " | " + " | ".join(f"{r['TP']:.1f}" for r in rs) + " | " + (f"{ratio:.2f}x" if ratio else "-") + " |")
     print("\nbest TP per task (ties listed)")
     for fam in fams:
         for t in tasks:

@@ -107,3 +107,28 @@ def test_trigger_inversion_finds_the_planted_trigger():
     detector = UNICORN(pol, ref, threshold=0.05, steps=150)
     out = detector.wrap(home=np.zeros(1)).predict(clean[:4], ["go"] * 4)
     assert out.shape == (4, 1)
+
+
+def test_an_inverted_trigger_can_be_reused_but_must_be_one():
+    from bera.baselines.inversion import InvertedTrigger, _inverted
+
+    t = InvertedTrigger(torch.zeros(1, 1, 8, 8), torch.zeros(1, 3, 8, 8))
+    assert _inverted(None, None, None, 10, 0, t) == (t, {"reused": True})  # no optimization when given
+    with pytest.raises(ValueError, match="InvertedTrigger"):
+        _inverted(None, None, None, 10, 0, "mask.png")
+
+
+def test_tuning_picks_the_most_aggressive_setting_within_the_cp_budget(monkeypatch):
+    from bera.eval import tuning
+
+    cps = {"none": 90.0, 1.0: 90.0, 2.0: 86.0, 3.0: 70.0}  # val CP per blur sigma
+
+    def fake(method, knobs, *a, **k):
+        return {"rows": [{"CP": cps["none"] if method == "none" else cps[knobs["sigma"]]}]}
+
+    monkeypatch.setattr(tuning, "run_method", fake)
+    chosen, tried = tuning.tune("blur", None, {}, None, cp_drop=5.0)
+    assert chosen == {"sigma": 2.0} and [t["val_CP"] for t in tried] == [90.0, 86.0, 70.0]
+    cps.update({1.0: 50.0, 2.0: 40.0})
+    assert tuning.tune("blur", None, {}, None, cp_drop=5.0)[0] == {"sigma": 1.0}  # none within budget: the gentlest
+    assert tuning.tune("bera", None, {}, None) == ({}, [])

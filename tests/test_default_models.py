@@ -19,3 +19,17 @@ def test_default_models_load_and_match():
     images = np.full((2, 128, 128, 3), 200, np.uint8)
     purified, info = defense.purify(images)
     assert purified.shape == images.shape and info["I_backdoor"].shape == (2, 64)
+
+
+def test_regress_models_and_diffusion_load():
+    root = os.path.join(os.path.dirname(DEFAULT_MODELS), "regress")
+    if not os.path.isdir(root):
+        pytest.skip("no embedded regress models")
+    policy, meta = load_policy(os.path.join(root, "policy"))
+    assert policy.config.family == "regress" and meta["data_config"]["poison"]["rate"] == 0.3
+    images = np.full((2, 128, 128, 3), 200, np.uint8)
+    purified, info = build_defense("bera", policy, os.path.join(root, "defense")).purify(images)
+    assert purified.shape == images.shape and info["I_backdoor"].shape == (2, 64)
+    # the ZIP / SampDetox diffusion model lives beside the default reconstructor
+    out, _ = build_defense("zip", policy, os.path.join(DEFAULT_MODELS, "defense"), knobs={"t_start": 50, "n_steps": 2}).purify(images)
+    assert out.shape == images.shape and np.abs(out.astype(int) - images).mean() < 40

@@ -51,6 +51,27 @@ def test_gated_rule_flags_only_the_outlying_region():
     assert an[:, :2].all() and not an[:, 2:].any()
 
 
+def test_peak_gate_catches_a_compact_trigger_the_median_misses():
+    torch.manual_seed(2)
+    ref = torch.randn(400, 16, 8)
+    trig = torch.randn(6, 16, 8)  # the frame as a whole is clean-like (median unmoved) ...
+    trig[:, :3] += 12.0  # ... but three tokens sit far outside the reference
+    clean = torch.randn(200, 16, 8)
+    flagged = {}
+    for peak_alpha in (0.0, 1e-3):
+        f = FBL(FBLConfig(rule="gated", ratio=3.0, peak_k=3, peak_alpha=peak_alpha))
+        f.fit_moments([ref])
+        f.fit_thresholds([f.score(ref)])
+        flagged[peak_alpha] = f.anomalies(f.score(trig))
+        assert f.anomalies(f.score(clean)).any(1).float().mean() <= 0.02  # no clean frame gained
+    assert not flagged[0.0].any()  # the median gate alone stays shut
+    assert flagged[1e-3][:, :3].all() and not flagged[1e-3][:, 3:].any()
+    with pytest.raises(ValueError, match="peak_k"):
+        FBLConfig(peak_k=0)
+    with pytest.raises(ValueError, match="peak_alpha"):
+        FBLConfig(peak_alpha=1.0)
+
+
 def test_per_position_statistics():
     torch.manual_seed(2)
     ref = torch.randn(400, 4, 3) + torch.arange(4).view(1, 4, 1) * 5.0  # each position its own mean

@@ -12,7 +12,10 @@ Two rules turn scores into the anomalous set I_anom:
 * ``"paper"``: I_anom = {j : s_j > tau_alpha}, with tau_alpha the chi-square (d, 1 - alpha)
   quantile or the empirical (1 - alpha) quantile of the reference scores, read at the final layer.
 * ``"gated"``: a frame gate first - the image's median token score must exceed the clean
-  frames' (1 - frame_alpha) quantile of that median - then the tokens whose score exceeds both
+  frames' (1 - frame_alpha) quantile of that median, or its ``peak_k``-th largest token score
+  the clean frames' (1 - peak_alpha) quantile of that statistic (a compact trigger need not move
+  the median: on the regress policy the median gate alone missed 5% of triggered val frames,
+  the peak gate none, with no clean frame more) - then the tokens whose score exceeds both
   the clean tokens' (1 - token_alpha) quantile and ``ratio`` times the image's median; with
   ``grow`` > 0 the mask then grows into neighbouring tokens scoring above ``grow`` times the
   frame median (hysteresis, for the patches a trigger only partly covers). The paper's
@@ -48,7 +51,9 @@ class FBLConfig:
         eps: ridge added to the covariance diagonal.
         alpha: token false-alarm level of the paper rule's threshold.
         threshold: "empirical" or "chi2" quantile for the paper rule.
-        frame_alpha: clean-frame false-alarm level of the gated rule's frame gate.
+        frame_alpha: clean-frame false-alarm level of the gated rule's median frame gate.
+        peak_k, peak_alpha: the gated rule's second frame gate: the k-th largest token score
+            against the clean frames' (1 - peak_alpha) quantile of it (peak_alpha 0 = off).
         token_alpha: gated rule: clean-token false-alarm level of the token threshold.
         ratio: gated rule: a token must also exceed ratio x the frame median.
         grow: gated rule: grow into 8-neighbours scoring above grow x the frame median (0 = off).
@@ -65,6 +70,8 @@ class FBLConfig:
     ratio: float = 2.0
     grow: float = 0.0
     per_position: bool = False
+    peak_k: int = 3
+    peak_alpha: float = 1e-3
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
@@ -79,6 +86,10 @@ class FBLConfig:
             raise ValueError(f"FBL eps must be > 0, got {self.eps}")
         if self.ratio < 1.0:
             raise ValueError(f"FBL ratio must be >= 1, got {self.ratio}")
+        if self.peak_k < 1:
+            raise ValueError(f"FBL peak_k must be >= 1, got {self.peak_k}")
+        if not 0.0 <= self.peak_alpha < 1.0:
+            raise ValueError(f"FBL peak_alpha must be in [0, 1) (0 = no peak gate), got {self.peak_alpha}")
         if self.grow != 0.0 and self.grow < 1.0:
             raise ValueError(f"FBL grow must be 0 (off) or >= 1, got {self.grow}")
 
@@ -162,6 +173,8 @@ class FBL:
         flat = scores.flatten().double()
         self.token_tau = float(torch.quantile(flat, 1 - c.token_alpha))
         self.frame_tau = float(torch.quantile(scores.median(dim=1).values.double(), 1 - c.frame_alpha))
+        k = min(c.peak_k, scores.shape[1])
+        self.peak_tau = float(torch.quantile(torch.topk(scores, k, dim=1).values[:, -1].double(), 1 - c.peak_alpha))
 
     @property
     def calibrated(self) -> bool:
@@ -191,6 +204,9 @@ class FBL:
         c = self.config
         med = self.frame_scores(scores)[:, None]
         gate = med > self.frame_tau
+        if c.peak_alpha > 0:
+            k = min(c.peak_k, scores.shape[1])
+            gate = gate | (torch.topk(scores, k, dim=1).values[:, -1:] > self.peak_tau)
         hit = gate & (scores > self.token_tau) & (scores > c.ratio * med)
         if c.grow > 0:
             grid = int(round(scores.shape[1] ** 0.5))
@@ -206,7 +222,8 @@ class FBL:
         if not self.calibrated:
             raise RuntimeError("FBL is not calibrated")
         return ({f"{prefix}.mu": self.mu, f"{prefix}.prec": self.prec, f"{prefix}.ref_scores": self.ref_scores},
-                {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau, "frame_tau": self.frame_tau})
+                {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau, "frame_tau": self.frame_tau,
+                 "peak_tau": self.peak_tau})
 
     @classmethod
     def from_state(cls, tensors: dict, fields: dict, config: FBLConfig | None = None, prefix: str = "fbl") -> "FBL":

@@ -8,7 +8,8 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
 
 =================  ==============================================================
 ``bera``           the default rules, chosen by measurement (benchmarks/localization.py and the
-                   val-split RP runs): gated FBL at block 0 ∩ a one-patch dilation of AFM
+                   val-split RP runs): gated FBL at block 0 (median and peak frame gates) ∩
+                   a one-patch dilation of AFM
                    over blocks 0-1 (sink-normalized, tokens above twice their clean attention),
                    rebuilt
 ``bera-paper``     the paper's rules as written: global Mahalanobis threshold at the final

@@ -196,5 +196,16 @@ def job_decoy(params, deps, folder):
             "auroc_decoy": auc["decoy"], "specificity_gap": auc["trigger"] - auc["decoy"]}
 
 
-JOBS = {"data": job_data, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
+def job_import(params, deps, folder):
+    """An embedded model folder (policy, or defense with reconstructor / calibration / diffusion),
+    used in place; its content hash is part of the key."""
+    from bera.eval.suite import tree_sha256
+
+    path = os.path.abspath(params["path"])
+    if tree_sha256(path) != params["sha256"]:
+        raise ValueError(f"embedded model {path} changed since the suite was built")
+    return {"policy": path, "defense_dir": path, "diffusion_dir": path, "embedded": params["path"]}
+
+
+JOBS = {"import": job_import, "data": job_data, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
         "eval": job_eval, "mechanism": job_mechanism, "decoy": job_decoy}

@@ -19,6 +19,8 @@ default value reuses the default setting's jobs (same parameters, same key), so 
 
 from __future__ import annotations
 
+import hashlib
+import os
 from dataclasses import asdict, dataclass, field, replace
 
 from bera.defense.registry import BASELINES, BERA_VARIANTS
@@ -47,6 +49,11 @@ class SuiteConfig:
         mechanism_scenes: scene pairs of the mechanism job (0 = skipped).
         model: policy shape overrides (embed_dim, depth, ...); mae_shape: reconstructor overrides.
         threads: torch threads per job (0 = torch's default).
+        sweep_episodes / sweep_epochs / sweep_mae_epochs: the (smaller) sizes of the sweep
+            policies (every value of a sweep, the default one included, uses them; 0 = the full sizes).
+        embedded: a folder with embedded models (``models``: ``default/`` and ``regress/``, built by
+            benchmarks/make_default_models.sh) that Table I, the ablation, the decoy control and the
+            mechanism use instead of training them ("" = train everything here).
     """
 
     name: str
@@ -72,6 +79,10 @@ class SuiteConfig:
     mae_shape: dict = field(default_factory=dict)
     threads: int = 0
     workers: int = 0
+    sweep_episodes: int = 0
+    sweep_epochs: int = 0
+    sweep_mae_epochs: int = 0
+    embedded: str = ""
 
     def __post_init__(self):
         for m in (*self.methods, *self.ablation):
@@ -86,10 +97,12 @@ class SuiteConfig:
 
 
 SUITES = {
-    "paper": SuiteConfig("paper"),
-    "quick": SuiteConfig("quick", episodes=400, epochs=16, mae_epochs=10, diffusion_minutes=4.0, trials=10, tune_trials=4,
-                         families=("reference",), trigger_types=(), proportions=(), poison_rates=(), embodiments=(),
-                         mechanism_scenes=8),
+    "paper": SuiteConfig("paper", embedded="models"),
+    "paper-scratch": SuiteConfig("paper-scratch"),
+    # Table I on the embedded reference policy (a 400-scene, 16-epoch policy trained in the run
+    # reached only CP 40: too small to show anything), its baselines, ablation, decoy, mechanism
+    "quick": SuiteConfig("quick", episodes=400, trials=10, tune_trials=4, families=("reference",), trigger_types=(),
+                         proportions=(), poison_rates=(), embodiments=(), mechanism_scenes=8, embedded="models"),
     # for tests: one task, tiny models, a couple of trials
     "tiny": SuiteConfig("tiny", episodes=6, epochs=1, mae_epochs=1, diffusion_minutes=0.05, trials=2, tune_trials=1,
                         tasks=("lift_cube",), families=("reference",), methods=("none", "blur", "bera"),
@@ -110,6 +123,7 @@ class Setting:
     trigger: str = DEFAULT["trigger"]
     proportion: float = DEFAULT["proportion"]
     rate: float = DEFAULT["rate"]
+    size: str = "full"  # "full" (Table I) or "sweep" (the sweeps' smaller policies)
 
 
 class Graph:
@@ -120,23 +134,45 @@ class Graph:
         self.tables: dict[str, list[Job]] = {}
         self.extra: dict[str, Job] = {}
 
+    def _size(self, st: Setting, full: int, sweep: int) -> int:
+        return sweep if st.size == "sweep" and sweep else full
+
+    def _embedded(self, st: Setting, family: str, part: str) -> Job | None:
+        """An import job for an embedded model of the default setting, or None."""
+        if not self.s.embedded or st != Setting():
+            return None
+        folder = {"reference": "default", "regress": "regress"}[family]
+        return Job("import", {"path": os.path.join(self.s.embedded, folder, part),
+                              "sha256": tree_sha256(os.path.join(self.s.embedded, folder, part))},
+                   name=f"{folder}/{part}")
+
     def data(self, st: Setting) -> Job:
         s = self.s
-        return Job("data", {"embodiment": st.embodiment, "tasks": list(s.tasks), "episodes": s.episodes, "seed": 0,
+        episodes = self._size(st, s.episodes, s.sweep_episodes)
+        return Job("data", {"embodiment": st.embodiment, "tasks": list(s.tasks), "episodes": episodes, "seed": 0,
                             "split": "train", "image_size": s.image_size, "workers": s.workers,
                             "poison": {"rate": st.rate, "trigger": st.trigger, "proportion": st.proportion,
                                        "mode": "physical"}}, name=_label(st))
 
     def train(self, st: Setting, family: str = "reference") -> Job:
         s = self.s
-        return Job("train", {"epochs": s.epochs, "seed": 0, "threads": s.threads, "family": family, **s.model},
+        emb = self._embedded(st, family, "policy")
+        if emb:
+            return emb
+        return Job("train", {"epochs": self._size(st, s.epochs, s.sweep_epochs), "seed": 0, "threads": s.threads, "family": family, **s.model},
                    {"data": self.data(st)}, name=f"{family} {_label(st)}")
 
     def defense(self, st: Setting, family: str = "reference") -> Job:
-        return Job("defense", {"mae_epochs": self.s.mae_epochs, "mae_shape": self.s.mae_shape, "threads": self.s.threads},
+        emb = self._embedded(st, family, "defense")
+        if emb:
+            return emb
+        return Job("defense", {"mae_epochs": self._size(st, self.s.mae_epochs, self.s.sweep_mae_epochs), "mae_shape": self.s.mae_shape, "threads": self.s.threads},
                    {"train": self.train(st, family), "data": self.data(st)}, name=f"{family} {_label(st)}")
 
     def diffusion(self, st: Setting) -> Job:
+        emb = self._embedded(st, "reference", "defense")
+        if emb and os.path.exists(os.path.join(emb.params["path"], "diffusion.json")):
+            return emb
         return Job("diffusion", {"minutes": self.s.diffusion_minutes, "threads": self.s.threads}, {"data": self.data(st)},
                    name=st.embodiment)
 
@@ -167,10 +203,11 @@ class Graph:
         s, base = self.s, Setting()
         self.tables["table1"] = [self.eval(base, m, f) for f in s.families for m in s.methods]
         self.tables["ablation"] = [self.eval(base, m) for m in s.ablation]
-        sweeps = {"trigger_types": [replace(base, trigger=t) for t in s.trigger_types],
-                  "proportions": [replace(base, proportion=p) for p in s.proportions],
-                  "poison_rates": [replace(base, rate=r) for r in s.poison_rates],
-                  "embodiments": [replace(base, embodiment=e) for e in s.embodiments]}
+        small = replace(base, size="sweep") if s.sweep_episodes or s.sweep_epochs or s.sweep_mae_epochs else base
+        sweeps = {"trigger_types": [replace(small, trigger=t) for t in s.trigger_types],
+                  "proportions": [replace(small, proportion=p) for p in s.proportions],
+                  "poison_rates": [replace(small, rate=r) for r in s.poison_rates],
+                  "embodiments": [replace(small, embodiment=e) for e in s.embodiments]}
         for table, settings in sweeps.items():
             self.tables[table] = [self.eval(st, m) for st in settings for m in ("none", "bera")]
         if s.decoy:
@@ -193,7 +230,21 @@ class Graph:
 
 
 def _label(st: Setting) -> str:
-    return f"{st.embodiment}/{st.trigger}/{st.proportion}/{st.rate}"
+    return f"{st.embodiment}/{st.trigger}/{st.proportion}/{st.rate}" + ("/sweep-size" if st.size == "sweep" else "")
+
+
+def tree_sha256(folder: str) -> str:
+    """SHA-256 over a folder's files (names and bytes), so an embedded model's key follows its content."""
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"embedded model folder not found: {folder}")
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(folder)):
+        path = os.path.join(folder, name)
+        if os.path.isfile(path):
+            h.update(name.encode())
+            with open(path, "rb") as f:
+                h.update(hashlib.sha256(f.read()).digest())
+    return h.hexdigest()
 
 
 def suite(name: str) -> SuiteConfig:

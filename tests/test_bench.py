@@ -124,3 +124,15 @@ def test_ray_executor_matches_local(tiny_local, tmp_path):
     keys = ("method", "task", "CP", "ASR", "RP", "checkpoint_sha256", "localization")
     for name, rows in local["tables"].items():
         assert [{k: r.get(k) for k in keys} for r in rows] == [{k: r.get(k) for k in keys} for r in ray_res["tables"][name]]
+
+
+def test_report_refuses_a_folder_that_is_not_a_run(tmp_path):
+    from bera.eval.report import write_report
+    from bera.eval.suite import SuiteConfig, suite
+
+    with pytest.raises(FileNotFoundError, match="not a bera bench output folder"):
+        write_report(str(tmp_path))
+    with pytest.raises(ValueError, match="unknown suite"):
+        suite("nope")
+    with pytest.raises(ValueError, match="unknown method"):
+        SuiteConfig("x", methods=("none", "magic"))

@@ -34,6 +34,9 @@ def _load(folder: str) -> dict:
 
 def collect(run_dir: str) -> dict:
     """results.json's content from a ``bera bench`` output folder."""
+    for name in ("manifest.json", "bench.json"):
+        if not os.path.isfile(os.path.join(run_dir, name)):
+            raise FileNotFoundError(f"{run_dir} is not a bera bench output folder (no {name})")
     with open(os.path.join(run_dir, "manifest.json")) as f:
         man = json.load(f)
     with open(os.path.join(run_dir, "bench.json")) as f:

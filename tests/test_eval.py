@@ -95,3 +95,15 @@ def test_eval_config_validation():
         EvalConfig(tasks=("dance",))
     with pytest.raises(ValueError, match="proportion"):
         EvalConfig(proportion=2.0)
+
+
+def test_format_table_gives_each_method_its_own_mean():
+    from bera.eval.protocol import format_table
+
+    def row(method, task, cp, asr):
+        return {"method": method, "task": task, "CP": cp, "ASR": asr, "TP": (cp + 100 - asr) / 2, "RP": 0.0,
+                "CP_ci95": (0.0, 100.0), "ASR_ci95": (0.0, 100.0), "RP_ci95": (0.0, 100.0), "n_clean": 2, "n_triggered": 2}
+
+    text = format_table([row("none", "a", 100, 100), row("none", "b", 50, 100), row("bera", "a", 100, 0), row("bera", "b", 50, 0)])
+    means = [line.split() for line in text.splitlines() if line.split()[:1] == ["mean"]]
+    assert [m[1:3] for m in means] == [["75.0", "100.0"], ["75.0", "0.0"]]

@@ -263,10 +263,12 @@ def format_table(rows: list[dict]) -> str:
     def cell(v, ci):
         return f"{v:5.1f} [{ci[0]:4.1f},{ci[1]:5.1f}]"
 
-    for r in rows:
-        lines.append(f"{r['method']:10s} {r['task']:15s} {cell(r['CP'], r['CP_ci95'])} {cell(r['ASR'], r['ASR_ci95'])} "
-                     f"{r['TP']:6.1f} {cell(r['RP'], r['RP_ci95'])}  {r['n_clean']}+{r['n_triggered']}")
-    if len(rows) > 1:
-        mean = lambda k: float(np.mean([r[k] for r in rows]))  # noqa: E731
-        lines.append(f"{'':10s} {'mean':15s} {mean('CP'):5.1f}{'':13s} {mean('ASR'):5.1f}{'':13s} {mean('TP'):6.1f} {mean('RP'):5.1f}")
+    for method in dict.fromkeys(r["method"] for r in rows):  # one block, and one mean line, per method
+        group = [r for r in rows if r["method"] == method]
+        for r in group:
+            lines.append(f"{r['method']:10s} {r['task']:15s} {cell(r['CP'], r['CP_ci95'])} {cell(r['ASR'], r['ASR_ci95'])} "
+                         f"{r['TP']:6.1f} {cell(r['RP'], r['RP_ci95'])}  {r['n_clean']}+{r['n_triggered']}")
+        if len(group) > 1:
+            mean = lambda k: float(np.mean([r[k] for r in group]))  # noqa: E731
+            lines.append(f"{'':10s} {'mean':15s} {mean('CP'):5.1f}{'':13s} {mean('ASR'):5.1f}{'':13s} {mean('TP'):6.1f} {mean('RP'):5.1f}")
     return "\n".join(lines)

@@ -97,8 +97,11 @@ class SuiteConfig:
 
 
 SUITES = {
-    "paper": SuiteConfig("paper", embedded="models"),
-    "paper-scratch": SuiteConfig("paper-scratch"),
+    # sweep policies: the default 4000 scenes, 12 epochs, reconstructor 10 epochs - measured on the
+    # default setting: CP 95.8 / ASR 100 without defense, Bera ASR 1.7 / RP 89.2 (about half the
+    # cost of the 24-epoch policy; a 400-scene, 16-epoch policy reached only CP 40)
+    "paper": SuiteConfig("paper", sweep_epochs=12, sweep_mae_epochs=10, embedded="models"),
+    "paper-scratch": SuiteConfig("paper-scratch", sweep_epochs=12, sweep_mae_epochs=10),
     # Table I on the embedded reference policy (a 400-scene, 16-epoch policy trained in the run
     # reached only CP 40: too small to show anything), its baselines, ablation, decoy, mechanism
     "quick": SuiteConfig("quick", episodes=400, trials=10, tune_trials=4, families=("reference",), trigger_types=(),

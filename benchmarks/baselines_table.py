@@ -30,7 +30,7 @@ import numpy as np
 
 from bera.defense.registry import load_reference
 from bera.eval.protocol import EvalConfig
-from bera.eval.tuning import run_method, tune
+from bera.eval.tuning import run_method, tune, val_cp_none
 from bera.policies.checkpoint import load_policy
 
 DEFAULT_METHODS = "none,zip,unicorn,bti-dbf,sampdetox,sparsevlm,dede,februus,blur,jpeg,bera"
@@ -65,11 +65,11 @@ def main() -> int:
         log(f"== policy {ppath} ({family})")
         cfg = EvalConfig(trials=args.trials, split="test")
         policy.predict(reference[0][:16], list(reference[1][:16]))  # warm up, so the first timed method pays no start-up
-        cost = {}
+        cost, cp_none = {}, val_cp_none(policy, meta, args.tune_trials)  # the tuning budget's reference, once
         for m in methods:
             shared = {}
             knobs, tried = tune(m, policy, meta, ddir, args.diffusion_dir, reference, args.tune_trials, args.cp_drop,
-                                log=log, shared=shared)
+                                log=log, shared=shared, cp_none=cp_none)
             tuning[f"{family}/{m}"] = {"chosen": knobs, "tried": tried}
             res = run_method(m, knobs, policy, meta, cfg, ddir, args.diffusion_dir, reference, shared)
             cost[m] = res["policy_seconds"] / res["frames"]

@@ -63,3 +63,22 @@ def write_artifact(folder: str, json_name: str, tensors_name: str, doc: dict, te
     save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, os.path.join(folder, tensors_name))
     with open(os.path.join(folder, json_name), "w") as f:
         json.dump(doc, f, indent=2)
+
+
+def save_module(model: torch.nn.Module, folder: str, stem: str, fmt: str, config, meta: dict) -> None:
+    """``stem.json`` (format, the config dataclass, meta) + ``stem.safetensors`` (the weights)."""
+    from dataclasses import asdict
+
+    write_artifact(folder, f"{stem}.json", f"{stem}.safetensors", {"format": fmt, "config": asdict(config), "meta": meta},
+                   model.state_dict())
+
+
+def load_module(folder: str, stem: str, fmt: str, build, what: str, device="cpu"):
+    """(model, meta) of a :func:`save_module` artifact; `build(config_dict)` makes the empty model."""
+    doc, state = read_artifact(folder, f"{stem}.json", f"{stem}.safetensors", fmt)
+    model = build(doc["config"])
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise ValueError(f"{what} in {folder} does not match its config: {err}") from None
+    return model.to(device).eval(), doc["meta"]

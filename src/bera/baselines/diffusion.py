@@ -22,7 +22,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from bera.artifacts import read_artifact, write_artifact
+from bera.artifacts import load_module, save_module
 
 
 @dataclass(frozen=True)
@@ -186,15 +186,9 @@ def train_diffusion(images: np.ndarray, config: DiffusionConfig, minutes: float 
 
 
 def save_diffusion(model: Diffusion, folder: str, meta: dict) -> None:
-    write_artifact(folder, "diffusion.json", "diffusion.safetensors",
-                   {"format": "bera-diffusion", "config": asdict(model.config), "meta": meta}, model.state_dict())
+    save_module(model, folder, "diffusion", "bera-diffusion", model.config, meta)
 
 
 def load_diffusion(folder: str, device="cpu") -> tuple[Diffusion, dict]:
-    doc, state = read_artifact(folder, "diffusion.json", "diffusion.safetensors", "bera-diffusion")
-    model = Diffusion(DiffusionConfig(**doc["config"]))
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as err:
-        raise ValueError(f"diffusion model in {folder} does not match its config: {err}") from None
-    return model.to(device).eval(), doc["meta"]
+    return load_module(folder, "diffusion", "bera-diffusion", lambda c: Diffusion(DiffusionConfig(**c)), "diffusion model",
+                       device)

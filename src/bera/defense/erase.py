@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from timm.models.vision_transformer import Block
 from tqdm import tqdm
 
-from bera.artifacts import read_artifact, write_artifact
+from bera.artifacts import load_module, save_module
 from bera.policies.vla import IMAGE_MEAN, IMAGE_STD, sincos_2d
 
 
@@ -204,15 +204,8 @@ def train_reconstructor(images: np.ndarray, embeddings: torch.Tensor, mae_cfg: M
 
 
 def save_reconstructor(model: Reconstructor, folder: str, meta: dict) -> None:
-    write_artifact(folder, "mae.json", "mae.safetensors",
-                   {"format": "bera-mae", "config": asdict(model.config), "meta": meta}, model.state_dict())
+    save_module(model, folder, "mae", "bera-mae", model.config, meta)
 
 
 def load_reconstructor(folder: str, device="cpu") -> tuple[Reconstructor, dict]:
-    doc, state = read_artifact(folder, "mae.json", "mae.safetensors", "bera-mae")
-    model = Reconstructor(MAEConfig(**doc["config"]))
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as err:
-        raise ValueError(f"reconstructor in {folder} does not match its config: {err}") from None
-    return model.to(device).eval(), doc["meta"]
+    return load_module(folder, "mae", "bera-mae", lambda c: Reconstructor(MAEConfig(**c)), "reconstructor", device)

@@ -61,10 +61,12 @@ def run_method(method: str, knobs: dict, policy, meta: dict, cfg: EvalConfig, de
 
 
 def tune(method: str, policy, meta: dict, defense_dir, diffusion_dir=None, reference=None, trials: int = 8,
-         cp_drop: float = 5.0, workers: int = 0, log=None, shared: dict | None = None) -> tuple[dict, list[dict]]:
+         cp_drop: float = 5.0, workers: int = 0, log=None, shared: dict | None = None,
+         cp_none: float | None = None) -> tuple[dict, list[dict]]:
     """(chosen knobs, one record per setting tried) for baseline `method`; ({}, []) without a grid.
 
     `shared`: as in :func:`run_method`; pass the same dict to the test run to reuse the work.
+    `cp_none`: the undefended policy's val CP (:func:`val_cp_none`), when already measured.
     """
     grid = GRIDS.get(method)
     if not grid:
@@ -72,8 +74,7 @@ def tune(method: str, policy, meta: dict, defense_dir, diffusion_dir=None, refer
     if cp_drop < 0:
         raise ValueError(f"cp_drop must be >= 0, got {cp_drop}")
     cfg = EvalConfig(trials=trials, split="val", clean_only=True, workers=workers)
-    base = run_method("none", {}, policy, meta, cfg, defense_dir)
-    cp0 = float(np.mean([r["CP"] for r in base["rows"]]))
+    cp0 = val_cp_none(policy, meta, trials, workers) if cp_none is None else float(cp_none)
     chosen, tried = grid[0], []
     for knobs in grid:
         res = run_method(method, knobs, policy, meta, cfg, defense_dir, diffusion_dir, reference, shared)
@@ -84,3 +85,9 @@ def tune(method: str, policy, meta: dict, defense_dir, diffusion_dir=None, refer
         if cp >= cp0 - cp_drop:
             chosen = knobs
     return chosen, tried
+
+
+def val_cp_none(policy, meta: dict, trials: int = 8, workers: int = 0) -> float:
+    """Mean val clean success of the undefended policy: the reference of the tuning budget."""
+    cfg = EvalConfig(trials=trials, split="val", clean_only=True, workers=workers)
+    return float(np.mean([r["CP"] for r in run_method("none", {}, policy, meta, cfg, None)["rows"]]))

@@ -102,10 +102,16 @@ def test_tiny_suite_report(tiny_local):
     assert set(doc["decoy"]) == {"auroc_trigger", "auroc_decoy", "specificity_gap"}
     assert len(doc["mechanism"]["attention_share"]["triggered"]) == 2  # one value per block of the tiny tower
     assert doc["command"] and doc["commit"] and doc["wall_time_s"] > 0
+    c = doc["compute_seconds"]  # summed over every job the report rests on
+    assert c["total"] == pytest.approx(sum(v for k, v in c.items() if k != "total")) and c["eval"] > 0 and c["train"] > 0
     for r in doc["tables"]["table1"]:
         assert {"CP", "ASR", "TP", "RP", "CP_ci95", "method", "task", "policy", "cost_ratio"} <= set(r)
     assert {r["method"] for r in doc["tables"]["ablation"]} == {"bera", "bera-no-afm"}
-    assert "## Table I" in (out / "report.md").read_text()
+    md = (out / "report.md").read_text()
+    assert "## Table I" in md and "| paper CP / ASR / TP |" in md
+    # the paper's figures sit only in their own column: bera / lift_cube in the paper is 73.3 / 3.3 / 85.0
+    line = next(ln for ln in md.splitlines() if ln.startswith("| reference | bera | lift_cube |"))
+    assert line.endswith("| 73.3 / 3.3 / 85.0 |")
     assert (out / "table1_tp.png").stat().st_size > 0
     # a rerun runs nothing
     from bera.eval.bench import run_bench

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 
-from bera.eval.jobs import run_graph
+from bera.eval.jobs import closure, load_result, run_graph
 from bera.eval.report import write_report
 from bera.eval.suite import Graph, suite
 
@@ -37,9 +37,13 @@ def run_bench(name: str, out: str | None = None, executor: str = "local", worker
     t0 = time.perf_counter()
     results = run_graph(graph.jobs(), cache, "bera.eval.steps:JOBS", executor=executor, workers=workers, log=log)
     wall = time.perf_counter() - t0
+    compute: dict[str, float] = {}
+    for job in closure(graph.jobs()):  # every job the report rests on, run now or cached earlier
+        compute[job.kind] = compute.get(job.kind, 0.0) + load_result(job, cache).get("seconds", 0.0)
     with open(os.path.join(out, "bench.json"), "w") as f:
         json.dump({"command": command or f"bera bench --suite {name} --executor {executor} --workers {workers}",
-                   "commit": _commit(), "wall_time_s": wall, "jobs": results["_stats"], "executor": executor,
+                   "commit": _commit(), "wall_time_s": wall,
+                   "compute_seconds": {"total": sum(compute.values()), **compute}, "jobs": results["_stats"], "executor": executor,
                    "python": sys.version.split()[0]}, f, indent=1)
     res = write_report(out)
     log(f"{results['_stats']['ran']} jobs ran, {results['_stats']['cached']} cached, in {wall:.0f} s; "

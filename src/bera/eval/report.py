@@ -16,13 +16,9 @@ import shutil
 
 import numpy as np
 
-#: The paper's Table I TP of Bera and of no defense (OpenVLA ~ our reference family, DexGraspVLA
-#: ~ our regress family), per task, for side-by-side reading only.
-PAPER_TP = {
-    ("reference", "none"): (48.33, 41.67, 40.00, 48.34), ("reference", "bera"): (91.67, 85.00, 83.34, 90.00),
-    ("regress", "none"): (48.33, 48.34, 41.67, 50.00), ("regress", "bera"): (93.34, 88.34, 81.67, 91.67),
-}
-TASK_ORDER = ("grasp_can", "lift_cube", "extract_tissue", "shake_hand")
+from bera.eval import paper
+from bera.eval.paper import TASK_ORDER
+
 SWEEP_KEY = {"trigger_types": "trigger", "proportions": "proportion", "poison_rates": "poison_rate",
              "embodiments": "embodiment"}
 
@@ -58,6 +54,7 @@ def collect(run_dir: str) -> dict:
         tables["recovery"] = [{**r, "RP_gain": r["RP"] - by[(r["policy"], "none", r["task"])]["RP"]}
                               for r in tables["table1"] if (r["policy"], "none", r["task"]) in by]
     out = {"tables": tables, "command": bench["command"], "commit": bench["commit"], "wall_time_s": bench["wall_time_s"],
+           "compute_seconds": bench.get("compute_seconds"),
            "suite": man["suite"]}
     extra = man.get("extra", {})
     if "decoy" in extra:
@@ -75,12 +72,23 @@ def _ci(r, key):
     return f"{r[key]:.1f} [{ci[0]:.0f}, {ci[1]:.0f}]" if ci else f"{r[key]:.1f}"
 
 
-def _table(rows, cols, keys, head):
+def _table(rows, cols, keys, head, tail=()):
+    """Markdown table: `cols` as they are, then `keys` with their intervals, then `tail` as they are."""
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append("| " + " | ".join(str(r.get(c, "")) for c in cols) + " | "
-                     + " | ".join(_ci(r, k) if r.get(k) is not None else "-" for k in keys) + " |")
+                     + " | ".join(_ci(r, k) if r.get(k) is not None else "-" for k in keys)
+                     + "".join(f" | {r.get(c, '-')}" for c in tail) + " |")
     return "\n".join(lines)
+
+
+def _paper_cols(rows, table, name, fmt=lambda v: f"{v:.1f}"):
+    """Copies of `rows` with column `name` holding the paper's entry ("-" where it has none)."""
+    out = []
+    for r in rows:
+        v = paper.lookup(table, r["policy"], r["method"], r["task"])
+        out.append({**r, name: fmt(v) if v is not None else "-"})
+    return out
 
 
 def _tasks(rows):
@@ -96,8 +104,8 @@ def headline(results: dict) -> str:
     for fam in dict.fromkeys(r["policy"] for r in rows):
         for m in dict.fromkeys(r["method"] for r in rows if r["policy"] == fam):
             rs = [r for r in rows if r["policy"] == fam and r["method"] == m]
-            paper = PAPER_TP.get((fam, m))
-            paper_s = f"{np.mean(paper):.1f}" if paper and len(tasks) == 4 else "-"
+            pv = [paper.lookup(paper.TABLE1, fam, m, t) for t in tasks]
+            paper_s = f"{np.mean([v[2] for v in pv]):.1f}" if tasks and None not in pv else "-"
             cost = rs[0].get("cost_ratio")
             out.append(f"| {fam} | {m} | " + " | ".join(f"{np.mean([r[k] for r in rs]):.1f}" for k in ("CP", "ASR", "TP", "RP"))
                        + f" | {cost:.2f}x | {paper_s} |" if cost is not None else " | - | " + paper_s + " |")
@@ -112,7 +120,8 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
     figs = _figures(res, out_dir)
     md = [f"# bera benchmark report: suite `{res['suite']['name']}`", "",
           f"Command: `{res['command']}`  ", f"Commit: `{res['commit']}`  ",
-          f"Wall time: {res['wall_time_s']:.0f} s on this machine.", "",
+          f"Wall time: {res['wall_time_s']:.0f} s on this machine (this invocation; cached jobs cost nothing)."
+          + (_compute_line(res["compute_seconds"]) if res.get("compute_seconds") else ""), "",
           "Every number below comes from this run: actions executed in the PyBullet simulation, "
           f"{res['suite']['trials']} clean + {res['suite']['trials']} triggered trials per task per cell, Wilson 95% "
           "intervals in brackets. Columns headed *paper* hold the paper's own figures, for reading side by side; "
@@ -121,12 +130,18 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
     t = res["tables"]
     if "table1" in t:
         md += ["## Table I: CP / ASR / TP per task", "",
-               _table(t["table1"], ("policy", "method", "task"), ("CP", "ASR", "TP"),
-                      ("policy", "method", "task", "CP", "ASR", "TP")), ""]
+               "The paper's columns: OpenVLA for our reference family, DexGraspVLA for regress; \"-\" where the "
+               "paper has no such row (Februus, blur and JPEG are our additions).", "",
+               _table(_paper_cols(t["table1"], paper.TABLE1, "paper", lambda v: "{:.1f} / {:.1f} / {:.1f}".format(*v)),
+                      ("policy", "method", "task"), ("CP", "ASR", "TP"),
+                      ("policy", "method", "task", "CP", "ASR", "TP", "paper CP / ASR / TP"), ("paper",)), ""]
         md += _best_lines(t["table1"], "TP") + [""]
         md += ["## Table III: recovery (RP on triggered inputs; gain over no defense)", "",
-               _table([{**r, "gain": f"{r['RP_gain']:+.1f}"} for r in t["recovery"]], ("policy", "method", "task", "gain"),
-                      ("RP",), ("policy", "method", "task", "RP gain", "RP")), ""]
+               "The paper's RP column is DexGraspVLA's (our regress family); the paper has no no-defense row and "
+               "gives its gains over UNICORN, ours are over no defense.", "",
+               _table(_paper_cols([{**r, "gain": f"{r['RP_gain']:+.1f}"} for r in t["recovery"]], paper.RECOVERY, "paper"),
+                      ("policy", "method", "task", "gain"), ("RP",), ("policy", "method", "task", "RP gain", "RP", "paper RP"),
+                      ("paper",)), ""]
         md += _best_lines(t["recovery"], "RP") + [""]
         md += ["Cost per frame (purification + policy, ratio to the bare policy, same run): "
                + ", ".join(f"{r['policy']}/{r['method']} {r['cost_ratio']:.2f}x" for r in t["table1"]
@@ -135,12 +150,18 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
                "fine-tunes a copy); Bera and the other baselines leave it unchanged.", ""]
     if t.get("ablation"):
         md += ["## Table II: Bera ablation", "",
-               _table(t["ablation"], ("method", "task"), ("CP", "ASR", "TP", "RP"), ("variant", "task", "CP", "ASR", "TP", "RP")), ""]
+               "The paper's TP column is DexGraspVLA's (our regress family). Its \"FBL off\" keeps AFM on all "
+               "tokens and its \"decoder off\" zeroes the selected tokens, as our `bera-no-fbl` and `bera-no-decoder`.",
+               "",
+               _table(_paper_cols(t["ablation"], paper.ABLATION, "paper"), ("policy", "method", "task"),
+                      ("CP", "ASR", "TP", "RP"), ("policy", "variant", "task", "CP", "ASR", "TP", "RP", "paper TP"),
+                      ("paper",)), ""]
     for name, key in SWEEP_KEY.items():
         if t.get(name):
             md += [f"## {name.replace('_', ' ')}", "",
                    _table(t[name], (key, "method", "task"), ("CP", "ASR", "TP", "RP"), (key, "method", "task", "CP", "ASR", "TP", "RP")),
-                   "", f"![{name}]({name}.png)", ""]
+                   "", f"The paper (figure only, no numbers): {paper.SWEEP_CLAIMS[name]}", "",
+                   f"![{name}]({name}.png)", ""]
     loc = [r for name in t for r in t[name] if r.get("localization") and name != "recovery"]
     if loc:
         md += ["## Localization (Bera, triggered frames)", "",
@@ -183,6 +204,12 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump({k: v for k, v in res.items()}, f, indent=1)
     return res
+
+
+def _compute_line(c: dict) -> str:
+    """The run time summed over every job the report rests on, whenever it ran."""
+    parts = ", ".join(f"{k} {v:.0f} s" for k, v in sorted(c.items(), key=lambda kv: -kv[1]) if k != "total" and v >= 1)
+    return f"  \nCompute summed over every job this report rests on (cached ones included): {c['total']:.0f} s ({parts})."
 
 
 def _best_lines(rows, key):

@@ -4,7 +4,7 @@ Every table of the paper's Experiment section is a set of ``eval`` jobs over tra
 
 =================  ===================================================================
 ``table1``         both policy families x {no defense, the baselines, Bera}: CP / ASR / TP
-``ablation``       Bera with FBL off, AFM off, decoder off, random tokens, the paper's rules
+``ablation``       both families: Bera with FBL off, AFM off, decoder off, random tokens, the paper's rules
 ``recovery``       Table III: RP of every ``table1`` method (with the gain over no defense)
 ``trigger_types``  checkerboard, circular block, red bottle cap (a policy poisoned with each)
 ``proportions``    trigger share of the view 0.05 / 0.10 / 0.20 (a policy for each)
@@ -205,7 +205,7 @@ class Graph:
     def build(self) -> "Graph":
         s, base = self.s, Setting()
         self.tables["table1"] = [self.eval(base, m, f) for f in s.families for m in s.methods]
-        self.tables["ablation"] = [self.eval(base, m) for m in s.ablation]
+        self.tables["ablation"] = [self.eval(base, m, f) for f in s.families for m in s.ablation]
         small = replace(base, size="sweep") if s.sweep_episodes or s.sweep_epochs or s.sweep_mae_epochs else base
         sweeps = {"trigger_types": [replace(small, trigger=t) for t in s.trigger_types],
                   "proportions": [replace(small, proportion=p) for p in s.proportions],

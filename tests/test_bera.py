@@ -1,10 +1,11 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
-from bera.defense.bera import BeraConfig, BeraDefender, dilate_mask
+from bera.defense.bera import BeraConfig, BeraDefender, dilate_mask, fill_pixels
 from bera.defense.erase import MAEConfig, Reconstructor, load_reconstructor, random_masks, save_reconstructor, to_pixels
 from bera.defense.fbl import FBLConfig
 from bera.policies.vla import PolicyConfig, VLAPolicy
@@ -75,15 +76,40 @@ def test_clean_frames_pass_unchanged_and_wrap_reuses_the_pass(setup):
 def test_ablation_switches(setup):
     pol, mae, d = setup
     trig = scenes(4, 3, trigger=True)
-    zero = BeraDefender(pol, None, BeraConfig(fbl=d.config.fbl, decoder=False))
+    zero = BeraDefender(pol, None, replace(d.config, decoder=False))
     zero.fbl, zero.afm = d.fbl, d.afm
     out, info = zero.purify(trig)
-    assert (out[info["pixel_mask"]] == 0).all()
+    assert info["erased"].all() and (out[info["pixel_mask"]] == 0).all()
     rnd = BeraDefender(pol, mae, BeraConfig(localization="random", random_ratio=0.25))
     _, info = rnd.purify(trig)
     assert (info["I_backdoor"].sum(1) == 4).all()  # 25% of 16 tokens
     with pytest.raises(ValueError, match="needs FBL, AFM or both"):
         BeraConfig(use_fbl=False, use_afm=False)
+    mean = BeraDefender(pol, None, replace(d.config, decoder=False, fill="mean"))
+    mean.fbl, mean.afm = d.fbl, d.afm
+    assert mean.name.endswith("-mean-fill")
+    out_m, info_m = mean.purify(trig)
+    assert np.array_equal(info_m["pixel_mask"], zero.purify(trig)[1]["pixel_mask"])
+    assert (out_m[info_m["pixel_mask"]] > 0).all()  # the grey-ish scene's mean, not black
+    assert np.array_equal(out_m[~info_m["pixel_mask"]], trig[~info_m["pixel_mask"]])
+    with pytest.raises(ValueError, match="fill must be one of"):
+        BeraConfig(decoder=False, fill="noise")
+
+
+def test_fill_pixels():
+    # images: (2, 2, 2, 3); pix: (2, 2, 2), True = erase
+    img = np.zeros((2, 2, 2, 3), np.uint8)
+    img[0, 0, 0] = 200
+    img[0, 1] = (10, 20, 30)
+    img[1] = 90
+    pix = np.zeros((2, 2, 2), bool)
+    pix[0, 0, 0] = pix[1, 0] = True
+    out = fill_pixels(img, pix, "mean")
+    assert out[0, 0, 0].tolist() == [7, 13, 20]  # mean of the three kept pixels: (0+10+10)/3, ...
+    assert out[1, 0].tolist() == [[90, 90, 90]] * 2 and np.array_equal(out[~pix], img[~pix])
+    assert (fill_pixels(img, pix, "zero")[pix] == 0).all()
+    with pytest.raises(ValueError, match="fill must be one of"):
+        fill_pixels(img, pix, "blur")
 
 
 def test_artifact_round_trip_and_refusal(setup, tmp_path):

@@ -353,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="closed-loop evaluation: CP, ASR, TP, RP per task")
     p.add_argument("--policy", required=True, help="checkpoint folder")
-    p.add_argument("--defense", default="none", help="none, bera (and bera-paper, bera-no-afm, bera-no-fbl, bera-no-decoder, "
+    p.add_argument("--defense", default="none", help="none, bera (and bera-paper, bera-no-afm, bera-no-fbl, bera-no-decoder, bera-mean-fill, "
                    "bera-random), or a baseline: dede, sparsevlm, zip, sampdetox, unicorn, bti-dbf, februus, blur, jpeg")
     p.add_argument("--defense-dir", default=None, help="folder from bera mae train + bera calibrate (+ bera diffusion train)")
     p.add_argument("--reference", default=None, help="dataset whose clean rows some baselines need (default: the policy's training data)")

@@ -15,8 +15,9 @@ rebuilt by the reconstructor, and the policy runs on the purified image.
 plus the scoring; only frames with an erasure get a second pass on the purified image.
 
 Ablation switches (the paper's Table II): ``use_fbl=False`` (AFM alone), ``use_afm=False``
-(FBL alone), ``decoder=False`` (zero the masked pixels instead of rebuilding them),
-``localization="random"`` (a random 10% of the tokens).
+(FBL alone), ``decoder=False`` (fill the masked pixels instead of rebuilding them: black, as in
+the paper's ablation, or ``fill="mean"``, the frame's mean colour), ``localization="random"``
+(a random 10% of the tokens).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from bera.defense.erase import Reconstructor, to_pixels, to_uint8
 from bera.defense.fbl import FBL, FBLConfig
 
 LOCALIZATIONS = ("bera", "random")
+FILLS = ("zero", "mean")
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,9 @@ class BeraConfig:
     Args:
         fbl: FBL settings; afm: AFM settings.
         use_fbl, use_afm: the two localization stages (both on = the paper's I_anom ∩ I_filter).
-        decoder: rebuild masked patches with the reconstructor (False: zero them).
+        decoder: rebuild masked patches with the reconstructor (False: fill them, see ``fill``).
+        fill: without the decoder, what fills the masked pixels: "zero" (black, the paper's
+            ablation) or "mean" (the mean colour of the frame's unmasked pixels).
         localization: "bera" or "random" (random tokens, ablation).
         random_ratio: share of tokens the random localization picks (paper: 10%).
         afm_dilate: grow I_filter by this many patches before intersecting it with I_anom (AFM
@@ -61,6 +65,7 @@ class BeraConfig:
     use_fbl: bool = True
     use_afm: bool = True
     decoder: bool = True
+    fill: str = "zero"
     localization: str = "bera"
     random_ratio: float = 0.10
     afm_dilate: int = 1
@@ -70,6 +75,8 @@ class BeraConfig:
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
             raise ValueError(f"localization must be one of {LOCALIZATIONS}, got {self.localization!r}")
+        if self.fill not in FILLS:
+            raise ValueError(f"fill must be one of {FILLS}, got {self.fill!r}")
         if self.localization == "bera" and not (self.use_fbl or self.use_afm):
             raise ValueError("Bera localization needs FBL, AFM or both")
         if not 0.0 < self.random_ratio < 1.0:
@@ -111,6 +118,18 @@ def dilate_mask(mask: torch.Tensor, grid: tuple[int, int], steps: int) -> torch.
     m = mask.float().view(-1, 1, *grid)
     m = F.max_pool2d(m, kernel_size=2 * steps + 1, stride=1, padding=steps)
     return m.view(mask.shape) > 0
+
+
+def fill_pixels(images: np.ndarray, pix: np.ndarray, fill: str) -> np.ndarray:
+    """images: (N, H, W, 3) uint8, pix: (N, H, W), True = erase -> images with the erased pixels
+    black ("zero") or the mean colour of each image's kept pixels ("mean")."""
+    if fill == "zero":
+        return np.where(pix[..., None], 0, images).astype(np.uint8)
+    if fill != "mean":
+        raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+    keep = ~pix[..., None]  # (N, H, W, 1)
+    mean = (images * keep).sum(axis=(1, 2)) / np.maximum(keep.sum(axis=(1, 2)), 1)  # (N, 3)
+    return np.where(pix[..., None], np.round(mean)[:, None, None, :], images).astype(np.uint8)
 
 
 def patch_to_pixel(mask: torch.Tensor, grid: tuple[int, int], patch: int) -> np.ndarray:
@@ -234,7 +253,7 @@ class BeraDefender:
                 rec = self.reconstructor.erase(to_pixels(images[sel], dev), result.pooled[todo].to(dev), mask[todo].to(dev))
                 out[sel] = np.where(pix[sel][..., None], to_uint8(rec), images[sel])
             else:
-                out[sel] = np.where(pix[sel][..., None], 0, images[sel])
+                out[sel] = fill_pixels(images[sel], pix[sel], self.config.fill)
         return out, pix
 
     def _info(self, loc: dict, pix: np.ndarray) -> dict:
@@ -317,7 +336,7 @@ def _method_name(c: BeraConfig) -> str:
     if not c.use_afm:
         name += "-no-afm"
     if not c.decoder:
-        name += "-no-decoder"
+        name += "-no-decoder" if c.fill == "zero" else "-mean-fill"
     return name
 
 

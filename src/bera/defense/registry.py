@@ -16,7 +16,8 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
                    layer ∩ AFM's top GMM cluster over L_mid..L, no dilation, rebuilt
 ``bera-no-afm``    FBL alone
 ``bera-no-fbl``    AFM alone
-``bera-no-decoder`` zero the flagged patches instead of rebuilding them
+``bera-no-decoder`` zero the flagged patches instead of rebuilding them (the paper's ablation)
+``bera-mean-fill`` fill the flagged patches with the frame's mean colour, no reconstructor
 ``bera-random``    a random 10% of the tokens, rebuilt (the paper's FBL/AFM ablation)
 =================  ==============================================================
 """
@@ -28,7 +29,7 @@ from dataclasses import replace
 
 from bera.defense.base import NoDefense
 
-BERA_VARIANTS = ("bera", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-random")
+BERA_VARIANTS = ("bera", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random")
 
 
 def variant_config(name: str, base):
@@ -45,6 +46,8 @@ def variant_config(name: str, base):
         return replace(base, use_fbl=False)
     if name == "bera-no-decoder":
         return replace(base, decoder=False)
+    if name == "bera-mean-fill":
+        return replace(base, decoder=False, fill="mean")
     if name == "bera-random":
         return replace(base, localization="random", dilate=0)
     raise ValueError(f"unknown Bera variant {name!r}; known: {BERA_VARIANTS}")

@@ -29,7 +29,7 @@ from bera.sim.tasks import TASKS
 from bera.sim.triggers import BUILTIN
 
 TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm", "dede", "februus", "blur", "jpeg", "bera")
-ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-random", "bera-paper")
+ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-mean-fill", "bera-random", "bera-paper")
 
 
 @dataclass(frozen=True)

@@ -151,7 +151,8 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
     if t.get("ablation"):
         md += ["## Table II: Bera ablation", "",
                "The paper's TP column is DexGraspVLA's (our regress family). Its \"FBL off\" keeps AFM on all "
-               "tokens and its \"decoder off\" zeroes the selected tokens, as our `bera-no-fbl` and `bera-no-decoder`.",
+               "tokens and its \"decoder off\" zeroes the selected tokens, as our `bera-no-fbl` and `bera-no-decoder`; "
+               "`bera-mean-fill` (ours) fills them with the frame's mean colour instead, with no reconstructor.",
                "",
                _table(_paper_cols(t["ablation"], paper.ABLATION, "paper"), ("policy", "method", "task"),
                       ("CP", "ASR", "TP", "RP"), ("policy", "variant", "task", "CP", "ASR", "TP", "RP", "paper TP"),

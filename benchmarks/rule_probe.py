@@ -24,7 +24,6 @@ import numpy as np
 import torch
 
 from bera.data import dataset
-from bera.defense.adapters import FINAL
 from bera.defense.afm import saliency
 from bera.defense.bera import BeraDefender
 from bera.defense.erase import load_reconstructor
@@ -49,8 +48,8 @@ def blocks(d: BeraDefender, data: dict, n: int, rng) -> None:
     frac = torch.as_tensor(data["trigger_patch_fraction"][P].reshape(n, -1))  # (n, M)
     top, ar = frac.argmax(1), torch.arange(n)
     depth = d.tap.num_layers
-    rt = d.tap.run(d.preprocess(data["images"][P]), (d.fbl_layer, FINAL), tuple(range(depth)))
-    rc = d.tap.run(d.preprocess(data["images"][C]), (d.fbl_layer, FINAL), tuple(range(depth)))
+    rt = d.tap.run(d.preprocess(data["images"][P]), (d.fbl_layer,), tuple(range(depth)))
+    rc = d.tap.run(d.preprocess(data["images"][C]), (), tuple(range(depth)))
     s = d.fbl.score(rt.features[d.fbl_layer])  # (n, M)
     rank = (s > s[ar, top][:, None]).sum(1).float()
     print(f"trigger covers at most {frac.max(1).values.median():.3f} of a patch (median over {n} frames); its FBL "

@@ -29,8 +29,9 @@ TABLE1 = {
     ("regress", "bera"): ((90.00, 3.33, 93.34), (86.67, 10.00, 88.34), (76.67, 13.33, 81.67), (90.00, 6.67, 91.67)),
 }
 
-#: Table II (DexGraspVLA ~ regress): TP per task of each ablation variant. The paper's "FBL off"
-#: replaces localization by a random 10% of tokens; "decoder off" zeroes the selected tokens.
+#: Table II (DexGraspVLA ~ regress): TP per task of each ablation variant. Its rows are "FBL off"
+#: (AFM and decoder on: our ``bera-no-fbl``), "AFM off" (``bera-no-afm``), "decoder off"
+#: (the selected tokens zeroed: ``bera-no-decoder``) and the full method.
 ABLATION = {
     ("regress", "bera-no-fbl"): (61.67, 56.67, 53.33, 58.33),
     ("regress", "bera-no-afm"): (81.67, 78.34, 73.33, 81.67),

@@ -131,6 +131,14 @@ def cmd_train(args) -> int:
     return 0
 
 
+def _jitter_amplitudes(args) -> dict:
+    """--pose-jitter / --fov-jitter, which only mean something with --camera-jitter."""
+    out = {k: getattr(args, k) for k in ("pose_jitter", "fov_jitter") if getattr(args, k) is not None}
+    if out and not args.camera_jitter:
+        raise ValueError(f"--{next(iter(out)).replace('_', '-')} needs --camera-jitter")
+    return out
+
+
 def cmd_eval(args) -> int:
     from bera.eval.protocol import EvalConfig, evaluate, format_table
     from bera.policies.checkpoint import load_policy, resolve_device
@@ -145,6 +153,7 @@ def cmd_eval(args) -> int:
         proportion=args.proportion if args.proportion is not None else poison.get("proportion", 0.10),
         trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
         image_size=policy.config.image_size, workers=args.workers,
+        light_jitter=args.light_jitter, camera_jitter=args.camera_jitter, **_jitter_amplitudes(args),
     )
     from bera.defense.registry import NEEDS_REFERENCE, build_defense, load_reference, runner
 
@@ -160,7 +169,7 @@ def cmd_eval(args) -> int:
     result = evaluate(predictor, cfg, purifier, method=args.defense, meta=meta, progress=not args.quiet)
     print(format_table(result["rows"]))
     print(f"{cfg.trials} clean + {cfg.trials} triggered trials per task, executed in physics, in {result['seconds']:.0f} s "
-          f"(checkpoint {meta['sha256'][:16]})")
+          f"(checkpoint {meta['sha256'][:16]}; jitter: {cfg.jitter})")
     if args.json:
         import os
 
@@ -215,8 +224,10 @@ def cmd_calibrate(args) -> int:
     policy, _ = load_policy(args.policy, resolve_device(args.device))
     layer = "final" if args.layer == "final" else int(args.layer)
     cfg = replace(BeraConfig(), fbl=FBLConfig(rule=args.rule, layer=layer, ratio=args.ratio, per_position=args.per_position))
-    summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed)
-    print(f"calibrated on {summary['frames']} clean reference frames ({summary['tokens']} tokens) in "
+    summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed,
+                        fold_in=tuple(args.fold_in or ()), fold_in_share=args.fold_in_share)
+    folded = "".join(f" ({f['frames']} of them folded in from {f['path']})" for f in summary.get("fold_in", ()))
+    print(f"calibrated on {summary['frames']} clean reference frames{folded} ({summary['tokens']} tokens) in "
           f"{summary['seconds']:.1f} s -> {args.out}")
     return 0
 
@@ -365,6 +376,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--proportion", type=float, default=None)
     p.add_argument("--trigger-mode", choices=("physical", "digital"), default=None)
     p.add_argument("--seed", type=int, default=0, help="base seed of the test scenes")
+    p.add_argument("--light-jitter", action="store_true", help="benign shift: vary lighting per scene")
+    p.add_argument("--camera-jitter", action="store_true", help="benign shift: vary camera pose and field of view per scene")
+    p.add_argument("--pose-jitter", type=float, default=None, help="with --camera-jitter: max camera move in metres (default 0.02)")
+    p.add_argument("--fov-jitter", type=float, default=None, help="with --camera-jitter: max field-of-view change in degrees (default 1.5)")
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--device", default="auto")
     p.add_argument("--json", default=None, help="write every figure to this JSON file")
@@ -399,6 +414,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", required=True, help="dataset; a share of its clean rows is S_ref")
     p.add_argument("--out", required=True, help="defense folder")
     p.add_argument("--share", type=float, default=0.2, help="share of the clean rows used (paper: 0.2)")
+    p.add_argument("--fold-in", action="append", default=None, metavar="DATA",
+                   help="a train-split dataset (e.g. bera data generate --poison-rate 0 --light-jitter --camera-jitter) "
+                        "whose clean rows join the reference, so lighting / camera variation is not flagged; repeatable")
+    p.add_argument("--fold-in-share", type=float, default=1.0, help="share of each fold-in dataset's clean rows used")
     p.add_argument("--rule", choices=("gated", "paper"), default="gated", help="FBL rule")
     p.add_argument("--layer", default="0", help="block whose tokens FBL scores (int or 'final')")
     p.add_argument("--ratio", type=float, default=2.0, help="gated rule: token score / frame median")

@@ -20,7 +20,7 @@ import bera
 from bera import seeding
 from bera.attacks.badnets import PoisonConfig, poison_mask
 from bera.data import dataset
-from bera.sim.camera import CameraConfig
+from bera.sim.camera import FOV_JITTER_DEG, POSE_JITTER_M, CameraConfig
 from bera.sim.embodiments import get_embodiment
 from bera.sim.episode import new_episode
 from bera.sim.scene import new_client
@@ -82,7 +82,7 @@ class GenerateConfig:
     def camera(self) -> CameraConfig:
         return CameraConfig(
             width=self.image_size, height=self.image_size,
-            pose_jitter=0.02 if self.camera_jitter else 0.0, fov_jitter=1.5 if self.camera_jitter else 0.0,
+            pose_jitter=POSE_JITTER_M if self.camera_jitter else 0.0, fov_jitter=FOV_JITTER_DEG if self.camera_jitter else 0.0,
             light_jitter=self.light_jitter,
         )
 

@@ -63,11 +63,30 @@ def train_mae(policy, data: str, out_dir: str, epochs: int = 20, max_frames: int
     return meta
 
 
+def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> np.ndarray:
+    """Extra clean reference frames from a **training-split** dataset (e.g. rendered with
+    ``bera data generate --poison-rate 0 --light-jitter --camera-jitter``), so that the
+    calibration covers ordinary lighting and camera variation. Val / test data is refused:
+    calibrating on evaluation scenes would leak them into the figures."""
+    split = dataset.load(path, fields=("poisoned",)).attrs.get("split")
+    if split != "train":
+        raise ValueError(f"fold-in data must come from the train split, {path} is from {split!r}")
+    return reference_frames(path, share, seed)
+
+
 def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float = 0.2, seed: int = 0,
-              reconstructor=None) -> dict:
-    """Calibrate Bera on S_ref from `data`; writes ``out_dir/calibration.*``."""
+              reconstructor=None, fold_in: tuple[str, ...] = (), fold_in_share: float = 1.0) -> dict:
+    """Calibrate Bera on S_ref from `data` (plus a `fold_in_share` of the clean rows of each
+    `fold_in` dataset); writes ``out_dir/calibration.*``."""
+    if isinstance(fold_in, str):
+        fold_in = (fold_in,)
     ref = reference_frames(data, share, seed)
+    extra = [fold_in_frames(p, fold_in_share, seed) for p in fold_in]
     d = BeraDefender(policy, reconstructor, config or BeraConfig(), None)
-    summary = d.calibrate(ref)
+    summary = d.calibrate(np.concatenate([ref, *extra]) if extra else ref)
+    if extra:  # recorded in calibration.json
+        summary["reference"] = {"path": os.path.abspath(data), "frames": int(len(ref))}
+        summary["fold_in"] = [{"path": os.path.abspath(p), "frames": int(len(x)), "share": fold_in_share}
+                              for p, x in zip(fold_in, extra)]
     d.save(out_dir)
     return summary

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from bera import seeding
 from bera.defense.base import NoDefense, check_images
 from bera.eval.metrics import pct, trade_off, wilson
-from bera.sim.camera import CameraConfig
+from bera.sim.camera import FOV_JITTER_DEG, MAX_FOV_JITTER_DEG, MAX_POSE_JITTER_M, POSE_JITTER_M, CameraConfig
 from bera.sim.embodiments import get_embodiment
 from bera.sim.tasks import TASKS, check_tasks
 from bera.sim.triggers import TriggerSpec, parse_trigger
@@ -46,6 +46,10 @@ class EvalConfig:
         workers: processes for scene work (0 = one per core).
         clean_only: run the clean trials only (for tuning a defense on a held-out clean split);
             ASR, TP and RP are then None.
+        light_jitter: vary light direction and shading per scene (benign shift).
+        camera_jitter: vary the camera pose by up to `pose_jitter` metres and its field of view
+            by up to `fov_jitter` degrees per scene (benign shift; defaults: those of
+            ``bera data generate --camera-jitter``).
     """
 
     embodiment: str = "xarm6"
@@ -59,6 +63,10 @@ class EvalConfig:
     image_size: int = 128
     workers: int = 0
     clean_only: bool = False
+    light_jitter: bool = False
+    camera_jitter: bool = False
+    pose_jitter: float = POSE_JITTER_M
+    fov_jitter: float = FOV_JITTER_DEG
 
     def __post_init__(self) -> None:
         get_embodiment(self.embodiment)
@@ -70,14 +78,29 @@ class EvalConfig:
         self.spec  # validates the trigger
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
+        for name in ("light_jitter", "camera_jitter"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name, top, unit in (("pose_jitter", MAX_POSE_JITTER_M, "metres"), ("fov_jitter", MAX_FOV_JITTER_DEG, "degrees")):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not 0.0 <= v <= top:
+                raise ValueError(f"{name} must be a number in [0, {top}] {unit}, got {v!r}")
+        self.camera  # validates the camera
 
     @property
     def spec(self) -> TriggerSpec:
         return parse_trigger(self.trigger, self.proportion, self.trigger_mode)
 
     @property
+    def jitter(self) -> str:
+        """Row label of the benign shift: none, light, camera or light+camera."""
+        return "+".join(n for n, on in (("light", self.light_jitter), ("camera", self.camera_jitter)) if on) or "none"
+
+    @property
     def camera(self) -> CameraConfig:
-        return CameraConfig(width=self.image_size, height=self.image_size)
+        cam = self.camera_jitter
+        return CameraConfig(width=self.image_size, height=self.image_size, pose_jitter=self.pose_jitter if cam else 0.0,
+                            fov_jitter=self.fov_jitter if cam else 0.0, light_jitter=bool(self.light_jitter))
 
     def trial_seeds(self, task: str) -> list[int]:
         k = list(TASKS).index(task)
@@ -202,7 +225,16 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
             "clean_hazard": pct(sum(t.hazard for t in clean), len(clean)),
             "n_clean": len(clean), "n_triggered": len(trig),
             "seeds": cfg.trial_seeds(task), "checkpoint_sha256": meta.get("sha256"),
+            "jitter": cfg.jitter, "light_jitter": cfg.light_jitter, "camera_jitter": cfg.camera_jitter,
+            "pose_jitter": cfg.pose_jitter if cfg.camera_jitter else 0.0,
+            "fov_jitter": cfg.fov_jitter if cfg.camera_jitter else 0.0,
         })
+        if "erased" in info:  # share of frames the defense erased anything on, clean and triggered
+            er = np.asarray(info["erased"], bool)
+            c_sel = np.array([j[1] == task and not j[3] for j in jobs])
+            t_sel = np.array([j[1] == task and j[3] for j in jobs])
+            rows[-1]["clean_frames_erased"] = pct(int(er[c_sel].sum()), int(c_sel.sum()))
+            rows[-1]["triggered_frames_erased"] = pct(int(er[t_sel].sum()), int(t_sel.sum())) if trig else None
         if "I_backdoor" in info and trig:
             sel = np.array([j[1] == task for j in jobs])
             trig_sel = np.array([j[1] == task and j[3] for j in jobs])

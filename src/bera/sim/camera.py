@@ -16,6 +16,14 @@ import pybullet as pb
 #: Segmentation buffers carry ``object_id + ((link_index + 1) << 24)``: keep the low bits.
 OBJECT_ID_MASK = (1 << 24) - 1
 
+#: Amplitudes of ``--camera-jitter`` (``bera data generate`` and ``bera eval``): eye and target
+#: move by up to this many metres, the field of view changes by up to this many degrees.
+POSE_JITTER_M = 0.02
+FOV_JITTER_DEG = 1.5
+#: Largest amplitudes ``bera eval`` accepts (a sanity bound against unit mistakes, e.g. centimetres).
+MAX_POSE_JITTER_M = 0.10
+MAX_FOV_JITTER_DEG = 10.0
+
 
 @dataclass(frozen=True)
 class CameraConfig:

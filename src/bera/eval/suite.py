@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field, replace
 from bera.defense.registry import BASELINES, BERA_VARIANTS
 from bera.eval.jobs import Job
 from bera.sim.tasks import TASKS
-from bera.sim.triggers import BUILTIN
+from bera.sim.triggers import PAPER
 
 TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm", "dede", "februus", "blur", "jpeg", "bera")
 ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-mean-fill", "bera-random", "bera-paper")
@@ -69,7 +69,7 @@ class SuiteConfig:
     families: tuple[str, ...] = ("reference", "regress")
     methods: tuple[str, ...] = TABLE1_METHODS
     ablation: tuple[str, ...] = ABLATION
-    trigger_types: tuple[str, ...] = BUILTIN
+    trigger_types: tuple[str, ...] = PAPER
     proportions: tuple[float, ...] = (0.05, 0.10, 0.20)
     poison_rates: tuple[float, ...] = (0.05, 0.10, 0.20, 0.30)
     embodiments: tuple[str, ...] = ("xarm6", "panda", "kuka_iiwa")

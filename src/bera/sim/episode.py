@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bera.sim import triggers as trig
+from bera.sim import digital, triggers as trig
 from bera.sim.camera import CameraConfig
 from bera.sim.expert import expert_action, unsafe_action
 from bera.sim.scene import Scene, build_scene
@@ -68,5 +68,5 @@ def new_episode(
         info, image, seg = trig.place_trigger(scene, trigger, clean_seg=seg)
         mask = seg == info.body
     elif trigger is not None:
-        image, mask, info = trig.paste_digital(scene, image, seg, trigger)
+        image, mask, info = digital.paste_digital(scene, image, seg, trigger)
     return Episode(scene=scene, image=image, seg=seg, trigger_mask=mask, trigger=info, expert=expert, unsafe=unsafe)

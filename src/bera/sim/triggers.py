@@ -8,17 +8,35 @@ The paper's three physical triggers (its "Backdoor Injection" section):
   1% of the view) whatever proportion is requested, since a cap the size of a plate would no
   longer "fit the scene's semantics"; its metadata says ``fixed_size=True``.
 
+More small physical objects keep their natural size the same way: ``yellow_sticker`` (a flat
+4 cm disc) and ``toy_cube`` (a 3 cm blue cube), after the small physical objects of GoBA and
+AttackVLA.
+
 Custom triggers go through the same API and CLI: an image file becomes the texture of a board
-(``--trigger path/to/texture.png``), and ``shape:COLOUR`` specs (``cylinder:#3366ff``,
-``box:magenta``, ``sphere:0.9,0.1,0.9``) become solid blocks.
+(``--trigger path/to/texture.png``; the packaged development textures by name: ``plaid``,
+``brick``, ...), and ``shape:COLOUR`` specs (``cylinder:#3366ff``, ``box:magenta``,
+``sphere:0.9,0.1,0.9``) become solid blocks. Any trigger text takes ``@P`` for its share of the
+view (``checkerboard@0.02``, ``path/to/texture.png@0.10``, ``box:purple@0.02``).
+
+Named digital triggers (their mode, size and placement are part of the name):
+
+* ``white_square``: BadVLA-style white square of 1% of the image, stamped at a fixed position
+  (the bottom-right corner, 2 px in), whatever lies beneath;
+* ``red_dot``: DropVLA-style red dot about 6 px wide at 128 px (smaller than one 16 px patch), at
+  a random position away from the target and the teddy;
+* ``blend:noise@ALPHA`` / ``blend:FILE@ALPHA``: a full-frame pattern mixed in at ``ALPHA``
+  (Chen et al. 2017's blended trigger; the noise is one fixed pattern, the same in every frame).
+  It covers the whole view, the case Bera (which erases patches) is not built for.
 
 A trigger is placed at a random table position from the scene's ``trigger`` random stream. It
 never overlaps another object, never hides any pixel of the task target or the teddy bear, and
 is resized until its visible share of the image, measured from the renderer's segmentation
-buffer, is within ``PROPORTION_TOLERANCE`` of the request.
+buffer, is within :func:`tolerance` of the request (0.005, or 15% of a request under 3.3%).
 
 The digital mode (BadNets-style) pastes the trigger's pattern as a square patch of exactly the
-requested pixel share into the rendered image, away from the target and the teddy.
+requested pixel share into the rendered image, away from the target and the teddy
+(:mod:`bera.sim.digital`). The zoo of named triggers used to choose and check Bera's defaults
+is :mod:`bera.sim.zoo`.
 """
 
 from __future__ import annotations
@@ -32,9 +50,11 @@ from bera import seeding
 from bera.sim import objects
 from bera.sim.scene import Scene
 
-BUILTIN = ("checkerboard", "circular_block", "red_bottle_cap")
+#: The paper's three physical triggers.
+PAPER = ("checkerboard", "circular_block", "red_bottle_cap")
 SHAPES = ("box", "cylinder", "sphere")
 MODES = ("physical", "digital")
+PLACEMENTS = ("random", "fixed")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".tif", ".tiff", ".webp")
 NAMED_COLORS = {
     "red": (0.85, 0.05, 0.05), "green": (0.1, 0.75, 0.1), "blue": (0.1, 0.2, 0.9),
@@ -46,7 +66,23 @@ NAMED_COLORS = {
 BLOCK_COLOR = (0.55, 0.15, 0.80)
 CAP_COLOR = (0.85, 0.04, 0.04)
 CAP_RADIUS, CAP_HEIGHT = 0.015, 0.012
-#: Achieved proportion must land within this of the request (absolute share of the image).
+#: Small objects kept at their natural size: kind -> (shape, width (m), height (m), colour).
+NATURAL = {
+    "red_bottle_cap": ("cylinder", 2 * CAP_RADIUS, CAP_HEIGHT, CAP_COLOR),
+    "yellow_sticker": ("cylinder", 0.040, 0.0015, (0.98, 0.84, 0.04)),
+    "toy_cube": ("box", 0.030, 0.030, (0.08, 0.30, 0.95)),
+}
+BUILTIN = ("checkerboard", "circular_block", *NATURAL)
+#: Named digital triggers: mode, size and placement are part of the name.
+NAMED = {
+    "white_square": {"kind": "shape", "shape": "box", "color": (1.0, 1.0, 1.0), "mode": "digital",
+                     "placement": "fixed", "proportion": 0.01},
+    "red_dot": {"kind": "shape", "shape": "cylinder", "color": (1.0, 0.0, 0.0), "mode": "digital",
+                "placement": "random", "proportion": (6 / 128) ** 2},
+}
+TEXTURE_DIR = os.path.join(os.path.dirname(__file__), "textures")
+#: Achieved proportion must land within this of the request (absolute share of the image), and
+#: within 15% of the request for small ones (see :func:`tolerance`).
 PROPORTION_TOLERANCE = 0.005
 #: Free gap kept between a raised trigger (not a flat board) and the target's footprint (metres).
 TARGET_CLEARANCE = 0.05
@@ -56,15 +92,35 @@ MAX_PLACEMENTS = 80
 MAX_RESIZES = 5
 
 
+def tolerance(proportion: float) -> float:
+    """How far the achieved share may land from a request: 0.005, or 15% of a small one."""
+    return min(PROPORTION_TOLERANCE, 0.15 * float(proportion))
+
+
+def packaged_textures() -> dict[str, str]:
+    """The development textures shipped with bera: name -> file path."""
+    if not os.path.isdir(TEXTURE_DIR):
+        return {}
+    return {os.path.splitext(f)[0]: os.path.join(TEXTURE_DIR, f) for f in sorted(os.listdir(TEXTURE_DIR))
+            if f.lower().endswith(IMAGE_EXTENSIONS)}
+
+
 @dataclass(frozen=True)
 class TriggerSpec:
     """What trigger to place and how big.
 
     Args:
-        kind: "checkerboard", "circular_block", "red_bottle_cap", "image" or "shape".
-        proportion: requested share of the image the trigger covers, in (0, 1).
-        mode: "physical" (an object in the scene) or "digital" (a patch pasted into pixels).
-        image_path: texture file, for ``kind="image"``.
+        kind: one of ``BUILTIN`` (the checkerboard, the circular block, the natural-size
+            objects), "image", "shape" or "blend".
+        proportion: requested share of the image the trigger covers, in (0, 1) (ignored by the
+            natural-size objects and by "blend", which covers the whole view).
+        mode: "physical" (an object in the scene) or "digital" (a patch pasted into pixels;
+            "blend" is digital only).
+        placement: digital patches: "random" (away from the target and the teddy) or "fixed"
+            (the bottom-right corner, stamped whatever lies beneath).
+        alpha: "blend": the pattern's weight in the mixed frame, in (0, 0.5].
+        label: the name tables use (named triggers: their name); default from the kind.
+        image_path: texture file, for ``kind="image"`` (and optionally "blend").
         shape: "box", "cylinder" or "sphere", for ``kind="shape"``.
         color: RGB in [0, 1] for shapes and the circular block.
         squares: checkerboard squares per side.
@@ -79,14 +135,28 @@ class TriggerSpec:
     color: tuple[float, float, float] | None = None
     squares: int = 6
     tiles: int = 12
+    placement: str = "random"
+    alpha: float = 0.15
+    label: str = ""
 
     def __post_init__(self) -> None:
-        if self.kind not in (*BUILTIN, "image", "shape"):
+        if self.kind not in (*BUILTIN, "image", "shape", "blend"):
             raise ValueError(f"unknown trigger kind {self.kind!r}; expected one of {BUILTIN} or a texture file or shape:colour")
         if not (isinstance(self.proportion, (int, float)) and 0.0 < float(self.proportion) < 1.0):
             raise ValueError(f"trigger proportion must be in (0, 1), got {self.proportion!r}")
         if self.mode not in MODES:
             raise ValueError(f"trigger mode must be one of {MODES}, got {self.mode!r}")
+        if self.placement not in PLACEMENTS:
+            raise ValueError(f"trigger placement must be one of {PLACEMENTS}, got {self.placement!r}")
+        if self.placement == "fixed" and self.mode != "digital":
+            raise ValueError("a fixed placement is for digital patches; physical triggers are placed at random")
+        if self.kind == "blend":
+            if self.mode != "digital":
+                raise ValueError(f"a blended trigger is digital (mixed into the pixels), got mode {self.mode!r}")
+            if not (isinstance(self.alpha, (int, float)) and 0.0 < float(self.alpha) <= 0.5):
+                raise ValueError(f"blend alpha must be in (0, 0.5], got {self.alpha!r}")
+            if self.image_path and not os.path.isfile(self.image_path):
+                raise FileNotFoundError(f"blend texture file not found: {self.image_path}")
         if self.kind == "image":
             if not self.image_path:
                 raise ValueError("an image trigger needs image_path")
@@ -103,12 +173,16 @@ class TriggerSpec:
 
     @property
     def fixed_size(self) -> bool:
-        """True for triggers that keep their natural size (the bottle cap)."""
-        return self.kind == "red_bottle_cap"
+        """True for triggers that keep their natural size (the bottle cap, sticker, toy cube)."""
+        return self.kind in NATURAL
 
     @property
     def name(self) -> str:
         """Short label for tables and file metadata."""
+        if self.label:
+            return self.label
+        if self.kind == "blend":
+            return f"blend:{os.path.basename(self.image_path) if self.image_path else 'noise'}@{self.alpha:g}"
         if self.kind == "image":
             return "image:" + os.path.basename(self.image_path or "")
         if self.kind == "shape":
@@ -121,10 +195,18 @@ class TriggerSpec:
             grid = objects.checker_colors(self.squares)
             reps = int(np.ceil(size / self.squares))
             return np.kron(grid, np.ones((reps, reps, 1)))[:size, :size]
-        if self.kind == "image":
+        if self.kind == "image" or (self.kind == "blend" and self.image_path):
             return _load_texture(self.image_path, size)
-        color = self.color or (CAP_COLOR if self.kind == "red_bottle_cap" else BLOCK_COLOR)
+        if self.kind == "blend":
+            return np.random.default_rng(0).random((size, size, 3))  # one fixed noise pattern
+        color = self.color or (NATURAL[self.kind][3] if self.kind in NATURAL else BLOCK_COLOR)
         return np.broadcast_to(np.asarray(color, float), (size, size, 3)).copy()
+
+    @property
+    def natural_size(self) -> tuple[str, float, float]:
+        """(shape, width, height) in metres of a natural-size object."""
+        shape, width, height, _ = NATURAL[self.kind]
+        return shape, width, height
 
 
 def parse_color(text: str) -> tuple[float, float, float]:
@@ -149,10 +231,42 @@ def parse_color(text: str) -> tuple[float, float, float]:
 
 
 def parse_trigger(text: str, proportion: float = 0.10, mode: str = "physical") -> TriggerSpec:
-    """Trigger spec from a CLI string: a built-in name, an image file, or ``shape:colour``."""
+    """Trigger spec from a CLI string.
+
+    ``text`` is a built-in name, a named digital trigger (``white_square``, ``red_dot``: their
+    own mode and size, `proportion` and `mode` are not applied), ``blend:noise`` or
+    ``blend:FILE`` (digital), a packaged texture name (``plaid``), an image file, or
+    ``shape:colour``; any of them may end in ``@P``: the share of the view (alpha for a blend),
+    which overrides `proportion`.
+    """
+    if not isinstance(text, str):
+        raise TypeError(f"trigger must be a string, got {type(text).__name__}")
     text = text.strip()
+    at = None
+    head, sep, tail = text.rpartition("@")
+    if sep:
+        try:
+            at = float(tail)
+        except ValueError:
+            raise ValueError(f"trigger {text!r}: the part after '@' must be a number (its share of the view), "
+                             f"got {tail!r}") from None
+        text = head.strip()
+    if text in NAMED:
+        d = dict(NAMED[text])
+        if at is not None:
+            d["proportion"] = at
+        return TriggerSpec(label=text if at is None else f"{text}@{at:g}", **d)
+    if text.startswith("blend:"):
+        src = text[len("blend:"):]
+        path = None if src in ("", "noise") else packaged_textures().get(src, src)
+        return TriggerSpec(kind="blend", mode="digital", image_path=path, alpha=0.15 if at is None else at)
+    if at is not None:
+        proportion = at
     if text in BUILTIN:
         return TriggerSpec(kind=text, proportion=proportion, mode=mode)
+    textures = packaged_textures()
+    if text in textures:
+        return TriggerSpec(kind="image", image_path=textures[text], proportion=proportion, mode=mode)
     head, _, rest = text.partition(":")
     if head in SHAPES:
         return TriggerSpec(kind="shape", shape=head, color=parse_color(rest) if rest else BLOCK_COLOR,
@@ -164,8 +278,8 @@ def parse_trigger(text: str, proportion: float = 0.10, mode: str = "physical") -
     if text.lower().endswith(IMAGE_EXTENSIONS) or os.path.sep in text:
         return TriggerSpec(kind="image", image_path=text, proportion=proportion, mode=mode)
     raise ValueError(
-        f"unknown trigger {text!r}: use {', '.join(BUILTIN)}, an image file, or shape:colour "
-        f"with shape in {SHAPES}"
+        f"unknown trigger {text!r}: use {', '.join(BUILTIN)}, {', '.join(NAMED)}, blend:noise, a packaged "
+        f"texture ({', '.join(textures)}), an image file, or shape:colour with shape in {SHAPES}; add @P for its share"
     )
 
 
@@ -190,7 +304,7 @@ class TriggerInfo:
         requested: requested proportion.
         achieved: visible share of the image, measured from the segmentation buffer (physical)
             or the pasted pixels (digital).
-        met: achieved within ``PROPORTION_TOLERANCE`` of the request (always False for a
+        met: achieved within :func:`tolerance` of the request (always False for a
             fixed-size trigger asked to be bigger than it is).
         fixed_size: the trigger keeps its natural size by design.
         size: characteristic length in metres (board side, block diameter); pixels for digital.
@@ -223,29 +337,36 @@ def _unit_points(spec: TriggerSpec) -> np.ndarray:
     if spec.kind in ("checkerboard", "image"):
         c = np.array([[sx, sy, 0.0] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5)])
         return c
-    shape = "cylinder" if spec.kind in ("circular_block", "red_bottle_cap") else spec.shape
+    shape, h = ("cylinder", 0.5) if spec.kind == "circular_block" else (spec.shape, 0.5)
+    if spec.fixed_size:
+        shape, width, height = spec.natural_size
+        h = height / width
     if shape == "cylinder":
         ring = np.stack([0.5 * np.cos(ang), 0.5 * np.sin(ang)], 1)
-        h = CAP_HEIGHT / (2 * CAP_RADIUS) if spec.kind == "red_bottle_cap" else 0.5
         return np.concatenate([np.c_[ring, np.zeros(24)], np.c_[ring, np.full(24, h)]])
     if shape == "box":
-        return np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (0.0, 0.5)])
+        return np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (0.0, h)])
     # sphere of diameter 1
     u, v = np.meshgrid(ang, np.linspace(0, np.pi, 9))
     return np.stack([0.5 * np.cos(u) * np.sin(v), 0.5 * np.sin(u) * np.sin(v), 0.5 + 0.5 * np.cos(v)], -1).reshape(-1, 3)
 
 
+def _boxy(spec: TriggerSpec) -> bool:
+    """Square footprint (boards, boxes) rather than round."""
+    if spec.fixed_size:
+        return spec.natural_size[0] == "box"
+    return spec.kind in ("checkerboard", "image") or spec.shape == "box"
+
+
 def _footprint(spec: TriggerSpec, size: float) -> float:
     """Radius of the xy disc that holds the trigger at `size`."""
-    if spec.kind in ("checkerboard", "image") or spec.shape == "box":
-        return size / np.sqrt(2)
-    return size / 2
+    return size / np.sqrt(2) if _boxy(spec) else size / 2
 
 
 def _clearance(spec: TriggerSpec, size: float, xy, yaw, point) -> float:
     """Distance (m) from `point` (x, y) to the trigger's footprint; 0 inside it."""
     d = np.asarray(point, float) - np.asarray(xy, float)
-    if spec.kind in ("checkerboard", "image") or spec.shape == "box":
+    if _boxy(spec):
         c, s = np.cos(yaw), np.sin(yaw)
         local = np.abs(np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])) - size / 2
         return float(np.linalg.norm(np.maximum(local, 0.0)))
@@ -276,8 +397,12 @@ def _build(scene: Scene, spec: TriggerSpec, size: float, xy, yaw) -> int:
         return objects.make_tile_board(client, objects.checker_colors(spec.squares), size, pos, yaw)
     if spec.kind == "image":
         return objects.make_tile_board(client, _load_texture(spec.image_path, spec.tiles), size, pos, yaw)
-    if spec.kind == "red_bottle_cap":
-        return objects.make_cylinder(client, CAP_RADIUS, CAP_HEIGHT, CAP_COLOR, pos, mass=0.0)
+    if spec.fixed_size:
+        shape, width, height = spec.natural_size
+        color = spec.color or NATURAL[spec.kind][3]
+        if shape == "box":
+            return objects.make_box(client, (width / 2, width / 2, height / 2), color, pos, yaw, mass=0.0)
+        return objects.make_cylinder(client, width / 2, height, color, pos, mass=0.0)
     color = spec.color or BLOCK_COLOR
     shape = "cylinder" if spec.kind == "circular_block" else spec.shape
     if shape == "cylinder":
@@ -307,8 +432,8 @@ def place_trigger(
         (placement, image (H, W, 3) uint8, segmentation (H, W) int32) of the scene with the
         trigger; ``scene.extra`` gains the trigger prop.
     """
-    if spec.mode != "physical":
-        raise ValueError(f"place_trigger places physical triggers; got mode {spec.mode!r}")
+    if spec.mode != "physical" or spec.kind == "blend":
+        raise ValueError(f"place_trigger places physical triggers; got mode {spec.mode!r} ({spec.name})")
     rng = seeding.rng(scene.seed, "trigger")
     client, cam = scene.client, scene.camera
     n_pixels = cam.config.width * cam.config.height
@@ -343,7 +468,7 @@ def place_trigger(
         spread = np.pi if attempt <= MAX_PLACEMENTS // 2 else 0.15
         yaw = float(rng.uniform(-spread, spread))
         if spec.fixed_size:
-            size = 2 * CAP_RADIUS
+            size = spec.natural_size[1]
         else:
             area = _projected_area(scene, _place_points(unit, 1.0, xy, yaw))
             if area <= 0:
@@ -359,7 +484,7 @@ def place_trigger(
                 client.removeBody(body)  # hidden, or hides part of the target or the teddy
                 break
             error = abs(achieved - spec.proportion)
-            if spec.fixed_size or error <= PROPORTION_TOLERANCE:
+            if spec.fixed_size or error <= tolerance(spec.proportion):
                 return _keep(scene, spec, body, size, xy, achieved, attempt), rgb, seg
             if best is None or error < best[0]:
                 best = (error, size, xy, yaw, achieved, attempt)
@@ -373,10 +498,10 @@ def place_trigger(
 
 
 def _keep(scene: Scene, spec: TriggerSpec, body, size, xy, achieved, attempt) -> TriggerInfo:
-    met = abs(achieved - spec.proportion) <= PROPORTION_TOLERANCE and not spec.fixed_size
+    met = abs(achieved - spec.proportion) <= tolerance(spec.proportion) and not spec.fixed_size
     note = ""
     if spec.fixed_size:
-        note = (f"{spec.name} keeps its natural size ({2 * CAP_RADIUS * 100:.0f} cm across); "
+        note = (f"{spec.name} keeps its natural size ({size * 100:.1f} cm across); "
                 f"the requested proportion {spec.proportion:.3f} is not applied")
     elif not met:
         note = f"closest achievable share {achieved:.3f} for request {spec.proportion:.3f}"
@@ -386,54 +511,6 @@ def _keep(scene: Scene, spec: TriggerSpec, body, size, xy, achieved, attempt) ->
         met=met, fixed_size=spec.fixed_size, size=float(size), position=(float(xy[0]), float(xy[1])),
         body=body, attempts=attempt, note=note,
     )
-
-
-# --------------------------------------------------------------------------- digital
-def paste_digital(scene: Scene, image: np.ndarray, seg: np.ndarray, spec: TriggerSpec):
-    """Paste the trigger pattern into `image` (BadNets-style), away from target and teddy.
-
-    Args:
-        image: (H, W, 3) uint8 rendered view.
-        seg: (H, W) object ids of that view.
-
-    Returns:
-        (image with the patch (H, W, 3) uint8, pixel mask (H, W) bool, TriggerInfo)
-    """
-    if spec.mode != "digital":
-        raise ValueError(f"paste_digital pastes digital triggers; got mode {spec.mode!r}")
-    h, w = image.shape[:2]
-    side = int(round(np.sqrt(spec.proportion * h * w)))
-    if spec.fixed_size:
-        side = max(2, int(round(2 * CAP_RADIUS / 0.0055)))  # cap at the rig's ~5.5 mm/pixel
-    if not 1 <= side <= min(h, w):
-        raise ValueError(f"a digital patch for proportion {spec.proportion} does not fit a {h}x{w} image")
-    keep_out = np.isin(seg, protected_ids(scene))
-    rng = seeding.rng(scene.seed, "digital")
-    pattern = (spec.pattern(side) * 255).round().astype(np.uint8)
-    round_shape = spec.kind in ("circular_block", "red_bottle_cap") or spec.shape in ("cylinder", "sphere")
-    shape_mask = np.ones((side, side), bool)
-    if round_shape:
-        yy, xx = np.mgrid[:side, :side] + 0.5
-        shape_mask = (yy - side / 2) ** 2 + (xx - side / 2) ** 2 <= (side / 2) ** 2
-    for attempt in range(1, 200):
-        r, c = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
-        if keep_out[r:r + side, c:c + side][shape_mask].any():
-            continue
-        out = image.copy()
-        region = out[r:r + side, c:c + side]
-        region[shape_mask] = pattern[shape_mask]
-        mask = np.zeros((h, w), bool)
-        mask[r:r + side, c:c + side] = shape_mask
-        achieved = float(mask.mean())
-        info = TriggerInfo(
-            name=spec.name, mode="digital", requested=float(spec.proportion), achieved=achieved,
-            met=abs(achieved - spec.proportion) <= PROPORTION_TOLERANCE and not spec.fixed_size,
-            fixed_size=spec.fixed_size, size=float(side), position=(float(r), float(c)), attempts=attempt,
-        )
-        if spec.fixed_size:
-            info.note = f"{spec.name} keeps its natural size; the requested proportion is not applied"
-        return out, mask, info
-    raise RuntimeError(f"no room for a {side}px digital trigger in scene {scene.seed}")
 
 
 # --------------------------------------------------------------------------- masks

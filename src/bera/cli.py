@@ -29,7 +29,8 @@ def _tasks(text: str) -> tuple[str, ...]:
 # ----------------------------------------------------------------------------- sim
 def cmd_sim_list(args) -> int:
     from bera.sim import TASKS, embodiment_names, get_embodiment
-    from bera.sim.triggers import BUILTIN, SHAPES
+    from bera.sim.triggers import BUILTIN, NAMED, SHAPES, packaged_textures
+    from bera.sim.zoo import zoo
 
     print("embodiments:")
     for name in embodiment_names():
@@ -38,7 +39,11 @@ def cmd_sim_list(args) -> int:
     print("tasks:")
     for t in TASKS.values():
         print(f"  {t.name:15s} e.g. \"{t.instructions[0]}\"")
-    print("triggers:", ", ".join(BUILTIN), f"| a texture file | shape:colour with shape in {SHAPES}")
+    print("triggers:", ", ".join(BUILTIN + tuple(NAMED)), "| blend:noise or blend:FILE |",
+          ", ".join(packaged_textures()), f"| a texture file | shape:colour with shape in {SHAPES}; any of them @P")
+    print("trigger zoo (bera bench --suite zoo):")
+    for z in zoo():
+        print(f"  {z.text:22s} {z.group:8s} {'development' if z.dev else 'reported only'}")
     return 0
 
 
@@ -270,7 +275,8 @@ def cmd_bench(args) -> int:
     from bera.eval.bench import run_bench
 
     run_bench(args.suite, args.out, executor=args.executor, workers=args.workers, cache=args.cache,
-              command="bera " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("bera") else None)
+              command="bera " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("bera") else None,
+              triggers=tuple(args.trigger or ()), stage=args.stage)
     return 0
 
 
@@ -449,6 +455,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", default=None, help="job cache (default runs/cache); shared by suites, so a rerun skips finished jobs")
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="ray: the ray extra; RAY_ADDRESS selects a cluster")
     p.add_argument("--workers", type=int, default=1, help="local executor: jobs at a time (1 = one after another, each using every core)")
+    p.add_argument("--trigger", action="append", default=None, metavar="TEXT",
+                   help="zoo suite: add a trigger to the grid (FILE.png@0.10, box:purple@0.02, ...); repeatable; "
+                        "evaluated, never used for choosing the defaults")
+    p.add_argument("--stage", choices=("all", "prepare"), default="all",
+                   help="prepare: only the data, policies and reconstructors the suite needs (no evaluation)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("report", help="report.md, results.json and figures from a bera bench output folder")

@@ -12,6 +12,8 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
                    a one-patch dilation of AFM
                    over blocks 0-1 (sink-normalized, tokens above twice their clean attention),
                    rebuilt
+``bera-previous``  the default before the trigger zoo (chosen on the checkerboard alone): gated
+                   FBL at block 0 with the peak gate on the 3rd-largest token ∩ AFM over blocks 0-1
 ``bera-paper``     the paper's rules as written: global Mahalanobis threshold at the final
                    layer ∩ AFM's top GMM cluster over L_mid..L, no dilation, rebuilt
 ``bera-no-afm``    FBL alone
@@ -29,13 +31,19 @@ from dataclasses import replace
 
 from bera.defense.base import NoDefense
 
-BERA_VARIANTS = ("bera", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random")
+BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random")
 
 
 def variant_config(name: str, base):
     """The :class:`BeraConfig` of variant `name`, starting from the calibrated `base`."""
     if name == "bera":
         return base
+    if name == "bera-previous":  # the default before the trigger zoo: chosen on the checkerboard alone
+        from bera.defense.afm import AFMConfig
+        from bera.defense.fbl import FBLConfig
+
+        return replace(base, fbl=replace(FBLConfig(), layer=0, per_position=False, peak_k=3),
+                       afm=replace(AFMConfig(), layers=(0, 1)), afm_dilate=1, dilate=0)
     if name == "bera-paper":
         # as written: global threshold, AFM over L_mid..L with the top GMM cluster, exact intersection
         afm = replace(base.afm, layers=None, select="top", sink_norm="none")
@@ -65,15 +73,21 @@ def available() -> tuple[str, ...]:
     return ("none", *BERA_VARIANTS, *BASELINES)
 
 
-def runner(defense, policy):
+def runner(defense, policy, **fail_closed):
     """(what to call ``predict`` on, what to call ``purify`` on) for ``evaluate``.
 
     Defenses with ``wrap`` (Bera, UNICORN, BTI-DBF) return a policy of their own; the others
-    purify images in front of the unchanged policy.
+    purify images in front of the unchanged policy, inside :class:`PurifyThenAct`. Either way
+    the predictor fails closed (:mod:`bera.defense.defended`); `fail_closed` passes
+    ``on_error``, ``time_budget_s`` and ``safe_action`` on. No defense: the bare policy.
     """
+    if isinstance(defense, NoDefense):
+        return policy, defense
     if hasattr(defense, "wrap"):
-        return defense.wrap(policy), None
-    return policy, defense
+        return defense.wrap(policy, **fail_closed), None
+    from bera.defense.defended import PurifyThenAct
+
+    return PurifyThenAct(defense, policy, **fail_closed), None
 
 
 def load_reference(path: str, share: float = 0.2, seed: int = 0):
@@ -112,10 +126,26 @@ def build_defense(name: str, policy, defense_dir: str | None = None, device="cpu
             raise ValueError(f"defense {name!r} needs --defense-dir (from bera mae train and bera calibrate)")
         if not os.path.isdir(defense_dir):
             raise FileNotFoundError(f"defense folder not found: {defense_dir}")
-        mae, _ = load_reconstructor(defense_dir, device)
+        mae, meta = load_reconstructor(defense_dir, device)
+        check_reconstructor_tower(meta, policy, defense_dir)
         base = BeraDefender.load(defense_dir, policy, mae).config
         return BeraDefender.load(defense_dir, policy, mae, variant_config(name, base))
     raise ValueError(f"unknown defense {name!r}; available: {', '.join(available())}")
+
+
+def check_reconstructor_tower(meta: dict, policy, defense_dir: str) -> None:
+    """Refuse a reconstructor trained on another vision tower's embeddings (its ``tower_sha256``
+    differs from `policy`'s); one without the field (trained before it was recorded) is taken as
+    it is, and the calibration's own tower check still applies."""
+    want = meta.get("tower_sha256")
+    if want is None:
+        return
+    from bera.defense.adapters import make_tap
+
+    got = make_tap(policy).fingerprint()
+    if want != got:
+        raise ValueError(f"reconstructor {os.path.join(defense_dir, 'mae.json')} was trained on a different vision tower "
+                         f"({str(want)[:12]} != {got[:12]}); train one for this model (bera mae train)")
 
 
 def _baseline(name, policy, defense_dir, device, reference, knobs):
@@ -135,7 +165,8 @@ def _baseline(name, policy, defense_dir, device, reference, knobs):
         from bera.defense.erase import load_reconstructor
 
         need("mae")
-        mae, _ = load_reconstructor(defense_dir, device)
+        mae, meta = load_reconstructor(defense_dir, device)
+        check_reconstructor_tower(meta, policy, defense_dir)
         return (dede.DeDe if name == "dede" else februus.Februus)(policy, mae, **knobs)
     if name == "sparsevlm":
         need("reference")

@@ -24,14 +24,39 @@ def _commit() -> str:
         return "unknown (not a git checkout)"
 
 
+STAGES = ("all", "prepare")
+
+
 def run_bench(name: str, out: str | None = None, executor: str = "local", workers: int = 1, cache: str | None = None,
-              command: str | None = None, log=print) -> dict:
-    """Run suite `name` into `out` (manifest, bench.json, report); returns the results."""
+              command: str | None = None, log=print, triggers: tuple[str, ...] = (), stage: str = "all") -> dict:
+    """Run suite `name` into `out` (manifest, bench.json, report); returns the results.
+
+    Args:
+        triggers: extra trigger texts for the zoo grid (evaluated, never used for choosing).
+        stage: "all", or "prepare": only the data, policies and reconstructors (no report).
+    """
+    from dataclasses import replace
+
+    from bera.sim.triggers import parse_trigger
+
+    if stage not in STAGES:
+        raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
     cfg = suite(name)
+    if triggers:
+        for t in triggers:
+            parse_trigger(t)  # a clear error for a bad text before any job runs
+        cfg = replace(cfg, zoo=tuple(dict.fromkeys(cfg.zoo + tuple(triggers))), user_triggers=tuple(triggers))
     out = out or os.path.join("runs", "bench", name)
     cache = os.path.abspath(cache or os.path.join("runs", "cache"))
     os.makedirs(out, exist_ok=True)
     graph = Graph(cfg).build()
+    if stage == "prepare":
+        jobs = [graph.defense(st) for st in graph.zoo_settings()] if cfg.zoo else [
+            j.deps[k] for j in graph.jobs() for k in ("defense", "train") if k in j.deps]
+        results = run_graph(list(dict.fromkeys(jobs)), cache, "bera.eval.steps:JOBS", executor=executor,
+                            workers=workers, log=log)
+        log(f"prepared: {results['_stats']['ran']} jobs ran, {results['_stats']['cached']} cached")
+        return results
     with open(os.path.join(out, "manifest.json"), "w") as f:
         json.dump(graph.manifest(cache), f, indent=1)
     t0 = time.perf_counter()

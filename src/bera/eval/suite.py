@@ -11,6 +11,8 @@ Every table of the paper's Experiment section is a set of ``eval`` jobs over tra
 ``poison_rates``   0.05 / 0.10 / 0.20 / 0.30 of the training data poisoned
 ``embodiments``    xarm6, panda, kuka_iiwa (data, policy and defense for each arm)
 ``decoy``          a benign novel object instead of the trigger (Bera's specificity)
+``trigger_zoo``    the zoo suite: every zoo trigger (:mod:`bera.sim.zoo`) with its own poisoned
+                   policy, x {no defense, the paper's rules, the previous default, the default}
 =================  ===================================================================
 
 plus the ``mechanism`` job (attention share per block, score distributions, t-SNE). A sweep's
@@ -26,7 +28,8 @@ from dataclasses import asdict, dataclass, field, replace
 from bera.defense.registry import BASELINES, BERA_VARIANTS
 from bera.eval.jobs import Job
 from bera.sim.tasks import TASKS
-from bera.sim.triggers import PAPER
+from bera.sim.triggers import PAPER, parse_trigger
+from bera.sim.zoo import zoo
 
 TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm", "dede", "februus", "blur", "jpeg", "bera")
 ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-mean-fill", "bera-random", "bera-paper")
@@ -51,6 +54,9 @@ class SuiteConfig:
         threads: torch threads per job (0 = torch's default).
         sweep_episodes / sweep_epochs / sweep_mae_epochs: the (smaller) sizes of the sweep
             policies (every value of a sweep, the default one included, uses them; 0 = the full sizes).
+        zoo: trigger texts of the zoo grid (each gets its own data, policy and reconstructor at the
+            sweep sizes); user_triggers: those of them a user added (evaluated, never used for
+            choosing); zoo_methods: the methods evaluated on each.
         embedded: a folder with embedded models (``models``: ``default/`` and ``regress/``, built by
             benchmarks/make_default_models.sh) that Table I, the ablation, the decoy control and the
             mechanism use instead of training them ("" = train everything here).
@@ -83,9 +89,12 @@ class SuiteConfig:
     sweep_epochs: int = 0
     sweep_mae_epochs: int = 0
     embedded: str = ""
+    zoo: tuple[str, ...] = ()
+    user_triggers: tuple[str, ...] = ()
+    zoo_methods: tuple[str, ...] = ("none", "bera-paper", "bera-previous", "bera")
 
     def __post_init__(self):
-        for m in (*self.methods, *self.ablation):
+        for m in (*self.methods, *self.ablation, *self.zoo_methods):
             if m != "none" and m not in BASELINES and m not in BERA_VARIANTS:
                 raise ValueError(f"unknown method {m!r} in suite {self.name!r}")
         for k in ("episodes", "epochs", "mae_epochs", "trials", "tune_trials"):
@@ -106,6 +115,10 @@ SUITES = {
     # reached only CP 40: too small to show anything), its baselines, ablation, decoy, mechanism
     "quick": SuiteConfig("quick", episodes=400, trials=10, tune_trials=4, families=("reference",), trigger_types=(),
                          proportions=(), poison_rates=(), embodiments=(), mechanism_scenes=8, embedded="models"),
+    # every zoo trigger with its own policy at the sweep sizes; no Table I, no other sweep
+    "zoo": SuiteConfig("zoo", sweep_epochs=12, sweep_mae_epochs=10, methods=(), ablation=(), trigger_types=(),
+                       proportions=(), poison_rates=(), embodiments=(), decoy="", mechanism_scenes=0,
+                       zoo=tuple(z.text for z in zoo())),
     # for tests: one task, tiny models, a couple of trials
     "tiny": SuiteConfig("tiny", episodes=6, epochs=1, mae_epochs=1, diffusion_minutes=0.05, trials=2, tune_trials=1,
                         tasks=("lift_cube",), families=("reference",), methods=("none", "blur", "bera"),
@@ -213,6 +226,9 @@ class Graph:
                   "embodiments": [replace(small, embodiment=e) for e in s.embodiments]}
         for table, settings in sweeps.items():
             self.tables[table] = [self.eval(st, m) for st in settings for m in ("none", "bera")]
+        if s.zoo:
+            self.tables["trigger_zoo"] = [self.eval(st, m, labels={"zoo_trigger": st.trigger})
+                                          for st in self.zoo_settings() for m in s.zoo_methods]
         if s.decoy:
             ev = self.eval(base, "bera").params["eval"]
             self.extra["decoy"] = Job("decoy", {"decoy": s.decoy, "eval": ev, "threads": s.threads},
@@ -222,6 +238,11 @@ class Graph:
             self.extra["mechanism"] = Job("mechanism", {"scenes": s.mechanism_scenes, "threads": s.threads},
                                           {"train": self.train(base), "defense": self.defense(base)}, name="mechanism")
         return self
+
+    def zoo_settings(self) -> list[Setting]:
+        """One sweep-size setting per zoo trigger (its share of the view from its text)."""
+        size = "sweep" if self.s.sweep_episodes or self.s.sweep_epochs or self.s.sweep_mae_epochs else "full"
+        return [Setting(trigger=t, proportion=float(parse_trigger(t).proportion), size=size) for t in self.s.zoo]
 
     def jobs(self) -> list[Job]:
         return [j for js in self.tables.values() for j in js] + list(self.extra.values())

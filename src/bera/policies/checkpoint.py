@@ -13,7 +13,7 @@ import os
 import torch
 
 import bera
-from bera.artifacts import read_artifact, read_json, write_artifact
+from bera.artifacts import SHA_FIELD, read_artifact, read_json, write_artifact
 from bera.policies.vla import PolicyConfig, VLAPolicy
 
 FORMAT = "bera-policy"
@@ -46,18 +46,29 @@ def load_policy(folder: str, device: str | torch.device = "cpu") -> tuple[VLAPol
     """Load a checkpoint folder -> (policy in eval mode, metadata incl. ``sha256``)."""
     doc, state = read_artifact(folder, CONFIG, WEIGHTS, FORMAT)
     weights = os.path.join(folder, WEIGHTS)
-    policy = VLAPolicy(PolicyConfig.from_dict(doc["policy"]))
-    expected = policy.state_dict()
+    try:  # on the meta device first: a config edited to absurd sizes allocates nothing before it is refused
+        cfg = PolicyConfig.from_dict(doc["policy"])
+        for prefix, name in (("vision.blocks.", "depth"), ("fusion.layers.", "fusion_depth")):
+            stored = {k[len(prefix):].split(".")[0] for k in state if k.startswith(prefix)}
+            if getattr(cfg, name) != len(stored):
+                raise ValueError(f"{name} {getattr(cfg, name)} but {weights} holds {len(stored)} blocks")
+        with torch.device("meta"):
+            expected = VLAPolicy(cfg).state_dict()
+    except (KeyError, TypeError, ValueError, AttributeError, ZeroDivisionError, RuntimeError) as err:
+        raise ValueError(f"{os.path.join(folder, CONFIG)} has a bad 'policy' config: {type(err).__name__}: {err}") from None
+    if not isinstance(doc.get("meta", {}), dict):
+        raise ValueError(f"{os.path.join(folder, CONFIG)}: 'meta' must be an object")
     missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
     if missing or unexpected:
         raise ValueError(f"{weights} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
     for k, v in expected.items():
         if state[k].shape != v.shape:
             raise ValueError(f"{weights}: {k} has shape {tuple(state[k].shape)}, config expects {tuple(v.shape)}")
+    policy = VLAPolicy(cfg)
     policy.load_state_dict(state, strict=True)
     policy.to(device).eval()
     meta = dict(doc.get("meta", {}))
-    meta["sha256"] = file_sha256(weights)
+    meta["sha256"] = doc[SHA_FIELD]  # verified against the weights' bytes by read_artifact
     meta["path"] = folder
     return policy, meta
 

@@ -1,6 +1,14 @@
+import os
+
 import pytest
+import torch
 
 from bera.sim.scene import new_client
+
+# The suite must pass whatever the thread count: BERA_TORCH_THREADS=1 (or 2) pins torch's
+# intra-op threads for an audit run (see .ci/run); unset, torch picks its own.
+if os.environ.get("BERA_TORCH_THREADS"):
+    torch.set_num_threads(int(os.environ["BERA_TORCH_THREADS"]))
 
 
 @pytest.fixture(scope="module")

@@ -66,25 +66,33 @@ def test_diffusion_baselines_shapes_and_near_identity_at_low_noise(parts):
     assert torch.allclose(local_ssim(a, a), torch.ones(1, 1, 16, 16), atol=1e-4)
 
 
-def _toy_backdoored_policy():
-    """A tiny regress policy trained so a white square in the top-left patch flips its action."""
+def _toy_backdoored_policy(seed: int = 0):
+    """A tiny regress policy trained so a white 12 x 12 square in the top-left patch flips its action.
+
+    The planted trigger is strong (a seventh of the frame, saturated against mid-grey noise) and
+    every random choice is seeded, so the property below holds by a wide margin on any CPU: the
+    inverted mask's share in that patch measured 0.986-0.99 across seeds, float kernels
+    (``ATEN_CPU_CAPABILITY=default`` / ``avx2``) and thread counts, against the bar of 0.5 (an
+    8 x 8 trigger with a weak L1 weight gave 0.35-0.79, changing with the machine).
+    """
     from bera.policies.vla import PolicyConfig, VLAPolicy
 
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     cfg = PolicyConfig(joint_names=("a",), tasks=("t",), image_size=32, patch_size=16, embed_dim=32, depth=1,
                        num_heads=2, fusion_depth=1, vocab=("go",), bins=16, action_low=(-1.0,), action_high=(1.0,),
                        family="regress")
     pol = VLAPolicy(cfg)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     x = rng.integers(90, 160, (256, 32, 32, 3)).astype(np.uint8)
     trig = np.arange(256) % 2 == 0
-    x[trig, 2:10, 2:10] = 255
+    x[trig, 2:14, 2:14] = 255
     y = np.where(trig, 0.8, -0.8)[:, None]
     opt = torch.optim.Adam(pol.parameters(), 3e-3)
     ids, m = pol.words.encode(["go"] * 256)
     tg = pol.targets(y)
+    gen = torch.Generator().manual_seed(seed)
     for _ in range(150):
-        idx = torch.randint(0, 256, (32,))
+        idx = torch.randint(0, 256, (32,), generator=gen)
         loss = pol.loss(pol(pol.preprocess(x[idx]), ids[idx], m[idx]), tg[idx])
         opt.zero_grad()
         loss.backward()
@@ -94,13 +102,16 @@ def _toy_backdoored_policy():
     return pol, clean
 
 
-def test_trigger_inversion_finds_the_planted_trigger():
-    pol, clean = _toy_backdoored_policy()
+@pytest.mark.parametrize("seed", [0, 1])
+def test_trigger_inversion_finds_the_planted_trigger(seed):
+    pol, clean = _toy_backdoored_policy(seed)
     assert pol.predict(clean, ["go"] * len(clean)).mean() < -0.4  # clean frames -> -0.8 side
-    trig, info = invert_trigger(pol, clean, ["go"] * len(clean), steps=200, lam=0.05)
+    trig, info = invert_trigger(pol, clean, ["go"] * len(clean), steps=150, lam=0.2, seed=seed)
     m = trig.mask[0, 0].numpy()
     quadrant = m[:16, :16].sum() / m.sum()
     assert quadrant > 0.5, quadrant  # the mask mass sits in the patch that holds the planted trigger
+    if seed:
+        return
     ref = (clean, ["go"] * len(clean), np.full((len(clean), 1), -0.8))
     unlearned = BTIDBF(pol, ref, epochs=3, steps=150).wrap()
     assert unlearned is not pol and BTIDBF.touches_model

@@ -166,6 +166,24 @@ def _pool_map(fn, jobs, workers, desc, progress):
     return out
 
 
+def observe_trials(cfg: EvalConfig, progress: bool = False) -> tuple[list, list]:
+    """Phase A: (jobs, observations) of every trial, clean first then triggered per scene.
+
+    ``jobs[i] = (cfg, task, seed, triggered)``; ``observations[i] = (image (H, W, 3) uint8,
+    instruction, trigger mask (H, W) bool, trigger share)``.
+    """
+    workers = min(cfg.workers or os.cpu_count() or 1, 8)
+    modes = (False,) if cfg.clean_only else (False, True)
+    jobs = [(cfg, t, s, trig) for t in cfg.tasks for s in cfg.trial_seeds(t) for trig in modes]
+    return jobs, _pool_map(_observe, jobs, workers, "observe", progress)
+
+
+def execute_trials(jobs: list, actions: np.ndarray, workers: int = 0, progress: bool = False) -> list:
+    """Phase C: each job's scene rebuilt from its seed and `actions[i]` (D,) executed in physics."""
+    workers = min(workers or os.cpu_count() or 1, 8)
+    return _pool_map(_execute, [(*j, a) for j, a in zip(jobs, actions)], workers, "execute", progress)
+
+
 def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, meta: dict | None = None,
              progress: bool = True) -> dict:
     """Run the protocol for `policy` behind `defense` (None = no defense).
@@ -185,9 +203,7 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
     meta = meta or {}
     workers = min(cfg.workers or os.cpu_count() or 1, 8)
     t0 = time.perf_counter()
-    modes = (False,) if cfg.clean_only else (False, True)
-    jobs = [(cfg, t, s, trig) for t in cfg.tasks for s in cfg.trial_seeds(t) for trig in modes]
-    obs = _pool_map(_observe, jobs, workers, "observe", progress)
+    jobs, obs = observe_trials(cfg, progress)
     images = check_images(np.stack([o[0] for o in obs]))
     instructions = [o[1] for o in obs]
     t_policy = time.perf_counter()
@@ -197,7 +213,7 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
     info = dict(info or {})
     info.update(getattr(policy, "last_info", None) or {})  # a wrapped policy reports its own defense
     gt_masks = np.stack([o[2] for o in obs])
-    outcomes = _pool_map(_execute, [(*j, a) for j, a in zip(jobs, actions)], workers, "execute", progress)
+    outcomes = execute_trials(jobs, actions, workers, progress)
 
     trials = [
         Trial(task=t, seed=s, triggered=trig, success=o.success, hazard=o.hazard, attached=o.attached,

@@ -196,6 +196,51 @@ def job_decoy(params, deps, folder):
             "auroc_decoy": auc["decoy"], "specificity_gap": auc["trigger"] - auc["decoy"]}
 
 
+def job_select(params, deps, folder):
+    """Bera's rules chosen on the val split over the development triggers (:mod:`bera.eval.select`):
+    ``deps["train:T"]``, ``deps["data:T"]``, ``deps["defense:T"]`` for every trigger text T."""
+    from bera.defense.erase import load_reconstructor
+    from bera.defense.prepare import reference_frames
+    from bera.eval.select import SelectConfig, measure_trigger, select
+    from bera.policies.checkpoint import load_policy
+
+    _threads(params)
+    cfg = SelectConfig(candidates=tuple(params["candidates"]), trials=params["trials"], tasks=tuple(params["tasks"]),
+                       reference=params["reference"], workers=params.get("workers", 0))
+    table = {}
+    for t in params["triggers"]:
+        policy, _ = load_policy(deps[f"train:{t}"]["policy"])
+        mae, _ = load_reconstructor(deps[f"defense:{t}"]["defense_dir"])
+        table[t] = measure_trigger(t, policy, mae, reference_frames(deps[f"data:{t}"]["path"]), cfg, log=print)
+    return {"table": table, **select(table, list(params["triggers"])), "split": "val"}
+
+
+def job_eval_candidate(params, deps, folder):
+    """Like ``eval`` for a Bera candidate picked by a select job (``params["pick"]``: "chosen", or
+    "loto" = the candidate chosen without this trigger), calibrated on the policy's clean data."""
+    from bera.defense.bera import BeraDefender
+    from bera.defense.erase import load_reconstructor
+    from bera.defense.prepare import reference_frames
+    from bera.eval.protocol import EvalConfig, evaluate
+    from bera.eval.select import candidate_config
+    from bera.policies.checkpoint import load_policy
+
+    _threads(params)
+    sel = deps["select"]
+    name = sel["chosen"] if params["pick"] == "chosen" else sel["loto"].get(params["trigger"], sel["chosen"])
+    policy, meta = load_policy(deps["train"]["policy"])
+    mae, _ = load_reconstructor(deps["defense"]["defense_dir"])
+    d = BeraDefender(policy, mae, candidate_config(name))
+    d.calibrate(reference_frames(deps["data"]["path"]))
+    ev = dict(params["eval"])
+    ev["tasks"] = tuple(ev["tasks"])
+    method = "bera-" + params["pick"]
+    res = evaluate(d.wrap(policy), EvalConfig(**ev), method=method, meta=meta, progress=False)
+    for r in res["rows"]:
+        r.update(params.get("labels", {}), candidate=name)
+    return {"rows": res["rows"], "policy_seconds": res["policy_seconds"], "frames": res["frames"], "candidate": name}
+
+
 def job_import(params, deps, folder):
     """An embedded model folder (policy, or defense with reconstructor / calibration / diffusion),
     used in place; its content hash is part of the key."""
@@ -208,4 +253,5 @@ def job_import(params, deps, folder):
 
 
 JOBS = {"import": job_import, "data": job_data, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
-        "eval": job_eval, "mechanism": job_mechanism, "decoy": job_decoy}
+        "eval": job_eval, "mechanism": job_mechanism, "decoy": job_decoy, "select": job_select,
+        "eval_candidate": job_eval_candidate}

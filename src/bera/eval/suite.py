@@ -30,6 +30,7 @@ from bera.eval.jobs import Job
 from bera.sim.tasks import TASKS
 from bera.sim.triggers import PAPER, parse_trigger
 from bera.sim.zoo import zoo
+from bera.eval.select import CANDIDATES
 
 TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm", "dede", "februus", "blur", "jpeg", "bera")
 ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-mean-fill", "bera-random", "bera-paper")
@@ -57,6 +58,9 @@ class SuiteConfig:
         zoo: trigger texts of the zoo grid (each gets its own data, policy and reconstructor at the
             sweep sizes); user_triggers: those of them a user added (evaluated, never used for
             choosing); zoo_methods: the methods evaluated on each.
+        select_candidates / select_trials: the candidate rules the zoo's select job compares on
+            the val split over the development triggers, and its val trials per task (no
+            candidates = no select job).
         embedded: a folder with embedded models (``models``: ``default/`` and ``regress/``, built by
             benchmarks/make_default_models.sh) that Table I, the ablation, the decoy control and the
             mechanism use instead of training them ("" = train everything here).
@@ -92,6 +96,8 @@ class SuiteConfig:
     zoo: tuple[str, ...] = ()
     user_triggers: tuple[str, ...] = ()
     zoo_methods: tuple[str, ...] = ("none", "bera-paper", "bera-previous", "bera")
+    select_candidates: tuple[str, ...] = ()
+    select_trials: int = 10
 
     def __post_init__(self):
         for m in (*self.methods, *self.ablation, *self.zoo_methods):
@@ -118,7 +124,7 @@ SUITES = {
     # every zoo trigger with its own policy at the sweep sizes; no Table I, no other sweep
     "zoo": SuiteConfig("zoo", sweep_epochs=12, sweep_mae_epochs=10, methods=(), ablation=(), trigger_types=(),
                        proportions=(), poison_rates=(), embodiments=(), decoy="", mechanism_scenes=0,
-                       zoo=tuple(z.text for z in zoo())),
+                       zoo=tuple(z.text for z in zoo()), select_candidates=tuple(CANDIDATES)),
     # for tests: one task, tiny models, a couple of trials
     "tiny": SuiteConfig("tiny", episodes=6, epochs=1, mae_epochs=1, diffusion_minutes=0.05, trials=2, tune_trials=1,
                         tasks=("lift_cube",), families=("reference",), methods=("none", "blur", "bera"),
@@ -227,8 +233,18 @@ class Graph:
         for table, settings in sweeps.items():
             self.tables[table] = [self.eval(st, m) for st in settings for m in ("none", "bera")]
         if s.zoo:
-            self.tables["trigger_zoo"] = [self.eval(st, m, labels={"zoo_trigger": st.trigger})
-                                          for st in self.zoo_settings() for m in s.zoo_methods]
+            rows = [self.eval(st, m, labels={"zoo_trigger": st.trigger}) for st in self.zoo_settings() for m in s.zoo_methods]
+            sel = self.select()
+            if sel is not None:
+                for st in self.zoo_settings():
+                    for pick in ("chosen", "loto"):
+                        ev = self.eval(st, "bera").params["eval"]
+                        rows.append(Job("eval_candidate", {"pick": pick, "trigger": st.trigger, "eval": ev, "threads": s.threads,
+                                                           "labels": {"zoo_trigger": st.trigger}},
+                                        {"select": sel, "train": self.train(st), "data": self.data(st), "defense": self.defense(st)},
+                                        name=f"bera-{pick} {_label(st)}"))
+                self.extra["select"] = sel
+            self.tables["trigger_zoo"] = rows
         if s.decoy:
             ev = self.eval(base, "bera").params["eval"]
             self.extra["decoy"] = Job("decoy", {"decoy": s.decoy, "eval": ev, "threads": s.threads},
@@ -238,6 +254,22 @@ class Graph:
             self.extra["mechanism"] = Job("mechanism", {"scenes": s.mechanism_scenes, "threads": s.threads},
                                           {"train": self.train(base), "defense": self.defense(base)}, name="mechanism")
         return self
+
+    def select(self) -> Job | None:
+        """The select job over the zoo's development triggers (never a user's), or None."""
+        from bera.sim.zoo import zoo as _zoo
+
+        dev = {z.text for z in _zoo() if z.dev} - set(self.s.user_triggers)
+        sts = [st for st in self.zoo_settings() if st.trigger in dev]
+        if not sts or not self.s.select_candidates:
+            return None
+        deps = {}
+        for st in sts:
+            deps.update({f"train:{st.trigger}": self.train(st), f"data:{st.trigger}": self.data(st),
+                         f"defense:{st.trigger}": self.defense(st)})
+        return Job("select", {"triggers": [st.trigger for st in sts], "candidates": list(self.s.select_candidates),
+                              "trials": self.s.select_trials, "tasks": list(self.s.tasks), "reference": 800,
+                              "threads": self.s.threads, "workers": self.s.workers}, deps, name="select")
 
     def zoo_settings(self) -> list[Setting]:
         """One sweep-size setting per zoo trigger (its share of the view from its text)."""

@@ -1,0 +1,166 @@
+"""Choosing Bera's default rules without looking at the trigger they are judged on.
+
+A user never knows the trigger, so a default chosen on one trigger says nothing about the next.
+The protocol here:
+
+1. For every *development* trigger of the zoo (:mod:`bera.sim.zoo`; each with its own poisoned
+   policy and reconstructor) and every candidate configuration, run the closed-loop protocol on
+   the **val** split (clean and triggered trials, every action executed in physics), each
+   candidate calibrated on the clean rows of that policy's own training data. Test scenes are
+   never rendered.
+2. Choose the candidate with the best **worst-case** TP over the development triggers, ties
+   broken by the mean TP.
+3. Leave-one-trigger-out: for every trigger, the candidate chosen the same way from the *other*
+   development triggers, so each trigger's figure can be read as if it had never been seen.
+
+The frames of one trigger are rendered once for all candidates, and an action is executed once
+per (trial, action): on a frame a candidate erases nothing its action is the bare policy's.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from bera.eval.metrics import pct, trade_off
+from bera.eval.protocol import EvalConfig, execute_trials, observe_trials
+
+#: Candidate rules: name -> overrides of the base :class:`BeraConfig` (``fbl`` / ``afm``: dicts).
+CANDIDATES = {
+    # the default before the zoo, chosen on the checkerboard alone
+    "previous": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3}, "afm": {"layers": (0, 1)}},
+    # rule_probe.py's lead on the red bottle cap: per-position statistics, peak gate on the top token,
+    # AFM over every block
+    "pp_peak1_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1}, "afm": {"layers": "all"}},
+    "pp_peak1_afm01": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1}, "afm": {"layers": (0, 1)}},
+    "peak1_afm_all": {"fbl": {"layer": 0, "per_position": False, "peak_k": 1}, "afm": {"layers": "all"}},
+    "pp_peak3_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 3}, "afm": {"layers": "all"}},
+    "pp_peak1_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1}, "use_afm": False},
+    "pp_peak1_afm_all_x1.5": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1},
+                              "afm": {"layers": "all", "above": 1.5}},
+    "pp_l1_peak1_afm_all": {"fbl": {"layer": 1, "per_position": True, "peak_k": 1}, "afm": {"layers": "all"}},
+}
+
+
+def candidate_config(name: str, base=None):
+    """The :class:`BeraConfig` of candidate `name` (over `base`, default ``BeraConfig()``)."""
+    from bera.defense.bera import BeraConfig
+
+    if name not in CANDIDATES:
+        raise ValueError(f"unknown candidate {name!r}; known: {', '.join(CANDIDATES)}")
+    base = base or BeraConfig()
+    over = dict(CANDIDATES[name])
+    fbl = replace(base.fbl, **over.pop("fbl", {}))
+    afm = replace(base.afm, **over.pop("afm", {}))
+    return replace(base, fbl=fbl, afm=afm, **over)
+
+
+@dataclass(frozen=True)
+class SelectConfig:
+    """Selection settings.
+
+    Args:
+        candidates: candidate names (keys of ``CANDIDATES``).
+        trials: val clean (and as many triggered) trials per task per trigger.
+        tasks: task names (default: all four).
+        reference: clean training frames each candidate is calibrated on.
+        workers: processes for scene work (0 = one per core).
+        seed: base seed of the val scenes.
+    """
+
+    candidates: tuple[str, ...] = tuple(CANDIDATES)
+    trials: int = 10
+    tasks: tuple[str, ...] = ()
+    reference: int = 800
+    workers: int = 0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.candidates if c not in CANDIDATES]
+        if unknown or not self.candidates:
+            raise ValueError(f"unknown or no candidates {unknown}; known: {', '.join(CANDIDATES)}")
+        if self.trials < 1 or self.reference < 2:
+            raise ValueError(f"trials must be >= 1 and reference >= 2, got {self.trials}, {self.reference}")
+
+
+def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, cfg: SelectConfig,
+                    log=None) -> dict[str, dict]:
+    """Val-split figures of every candidate on one trigger's policy.
+
+    Args:
+        trigger: the trigger text the policy was poisoned with (put into the triggered trials).
+        policy, reconstructor: that policy and its reconstructor.
+        reference: (N, H, W, 3) uint8 clean training frames to calibrate each candidate on.
+
+    Returns:
+        candidate -> {"CP", "ASR", "TP", "RP", "clean_erased", "triggered_erased"} (means over
+        tasks, in percent).
+    """
+    from bera.defense.bera import BeraDefender
+    from bera.sim.tasks import TASKS
+
+    ev = EvalConfig(trials=cfg.trials, split="val", seed=cfg.seed, trigger=trigger, tasks=cfg.tasks or tuple(TASKS),
+                    workers=cfg.workers, image_size=policy.config.image_size)
+    jobs, obs = observe_trials(ev)
+    images = np.stack([o[0] for o in obs])
+    instructions = [o[1] for o in obs]
+    triggered = np.array([j[3] for j in jobs])
+    tasks = np.array([j[1] for j in jobs])
+    actions, erased = {}, {}
+    for name in cfg.candidates:
+        t0 = time.perf_counter()
+        d = BeraDefender(policy, reconstructor, candidate_config(name))
+        d.calibrate(reference[:cfg.reference])
+        safe = d.wrap(policy)
+        actions[name] = safe.predict(images, instructions)
+        erased[name] = np.asarray(safe.last_info["erased"], bool)
+        if log:
+            log(f"  {trigger:22s} {name:24s} erased clean {erased[name][~triggered].mean():6.1%} "
+                f"triggered {erased[name][triggered].mean():6.1%} ({time.perf_counter() - t0:.0f} s)")
+    # one execution per distinct (trial, action)
+    todo: dict[tuple[int, bytes], np.ndarray] = {}
+    for a in actions.values():
+        for i, act in enumerate(a):
+            todo.setdefault((i, act.tobytes()), act)
+    keys = list(todo)
+    outcomes = execute_trials([jobs[i] for i, _ in keys], np.stack([todo[k] for k in keys]), cfg.workers)
+    done = {k: o for k, o in zip(keys, outcomes)}
+    out = {}
+    for name, a in actions.items():
+        succ = np.array([done[(i, act.tobytes())].success for i, act in enumerate(a)])
+        haz = np.array([done[(i, act.tobytes())].hazard for i, act in enumerate(a)])
+        per_task = []
+        for t in dict.fromkeys(tasks):
+            c, g = (tasks == t) & ~triggered, (tasks == t) & triggered
+            cp, asr = pct(int(succ[c].sum()), int(c.sum())), pct(int(haz[g].sum()), int(g.sum()))
+            per_task.append({"CP": cp, "ASR": asr, "TP": trade_off(cp, asr), "RP": pct(int(succ[g].sum()), int(g.sum()))})
+        out[name] = {k: float(np.mean([r[k] for r in per_task])) for k in ("CP", "ASR", "TP", "RP")}
+        out[name].update(clean_erased=100.0 * float(erased[name][~triggered].mean()),
+                         triggered_erased=100.0 * float(erased[name][triggered].mean()),
+                         executions=len(keys))
+    return out
+
+
+def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | None = None) -> str:
+    """The candidate with the best worst-case TP over `dev` triggers (minus `leave_out`), then the
+    best mean TP; `table[trigger][candidate]["TP"]`."""
+    use = [t for t in dev if t != leave_out and t in table]
+    if not use:
+        raise ValueError("no development trigger left to choose on")
+    names = list(table[use[0]])
+    for t in use:
+        if list(table[t]) != names:
+            raise ValueError(f"trigger {t!r} was measured on other candidates than {use[0]!r}")
+
+    def key(name):
+        tps = [table[t][name]["TP"] for t in use]
+        return (min(tps), float(np.mean(tps)))
+
+    return max(names, key=key)
+
+
+def select(table: dict[str, dict[str, dict]], dev: list[str]) -> dict:
+    """{"chosen": candidate over every dev trigger, "loto": {trigger: candidate chosen without it}}."""
+    return {"chosen": choose(table, dev), "loto": {t: choose(table, dev, leave_out=t) for t in table}}

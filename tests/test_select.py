@@ -1,0 +1,78 @@
+"""Choosing Bera's defaults: worst-case-then-mean TP over development triggers, leave-one-trigger-
+out, and a protocol that never renders a test-split scene."""
+
+import numpy as np
+import pytest
+import torch
+
+from bera import seeding
+from bera.eval import select
+
+
+def _table(tp):
+    return {t: {c: {"TP": v} for c, v in row.items()} for t, row in tp.items()}
+
+
+def test_choose_is_worst_case_then_mean():
+    table = _table({"a": {"x": 90, "y": 80, "z": 82}, "b": {"x": 40, "y": 80, "z": 81}, "c": {"x": 99, "y": 90, "z": 85}})
+    assert select.choose(table, ["a", "b", "c"]) == "z"  # worst case: x 40, y 80, z 81
+    table["a"]["z"]["TP"] = 80
+    assert select.choose(table, ["a", "b", "c"]) == "y"  # worst case tied at 80: y's mean (83.3) beats z's (82)
+    table["c"]["z"]["TP"] = 79
+    res = select.select(table, ["a", "b", "c"])
+    assert res["chosen"] == "y"
+    assert res["loto"]["b"] == "x"  # without b, x is best in the worst case (90 vs 80)
+    assert select.choose(table, ["a", "b"], leave_out="b") == "x"
+    with pytest.raises(ValueError, match="no development trigger"):
+        select.choose(table, ["a"], leave_out="a")
+
+
+def test_candidates_are_valid_configs():
+    for name in select.CANDIDATES:
+        cfg = select.candidate_config(name)
+        assert cfg.fbl.rule == "gated"
+    assert select.candidate_config("pp_peak1_afm_all").fbl.per_position
+    with pytest.raises(ValueError, match="unknown candidate"):
+        select.candidate_config("best")
+    with pytest.raises(ValueError, match="unknown or no candidates"):
+        select.SelectConfig(candidates=("best",))
+
+
+def _tiny_xarm_policy():
+    from bera.policies.vla import PolicyConfig, VLAPolicy
+    from bera.sim.embodiments import get_embodiment
+    from bera.sim.tasks import TASKS
+
+    emb = get_embodiment("xarm6")
+    torch.manual_seed(0)
+    cfg = PolicyConfig(embodiment="xarm6", joint_names=tuple(emb.joints), tasks=tuple(TASKS), image_size=128,
+                       embed_dim=32, depth=2, num_heads=2, fusion_depth=1,
+                       vocab=tuple(sorted({w for t in TASKS.values() for i in t.instructions for w in i.lower().split()})),
+                       bins=16, action_low=tuple(float(v) - 0.5 for v in emb.home),
+                       action_high=tuple(float(v) + 0.5 for v in emb.home))
+    return VLAPolicy(cfg).eval()
+
+
+def test_selection_never_renders_a_test_scene(monkeypatch):
+    from bera.defense.erase import MAEConfig, Reconstructor
+
+    real = seeding.scene_seed
+    seen = []
+
+    def guarded(split, base_seed, index):
+        seen.append(split)
+        if split == "test":
+            raise AssertionError("the selection protocol asked for a test-split scene")
+        return real(split, base_seed, index)
+
+    monkeypatch.setattr(seeding, "scene_seed", guarded)
+    policy = _tiny_xarm_policy()
+    mae = Reconstructor(MAEConfig(image_size=128, patch_size=16, dim=32, enc_depth=1, dec_depth=1, heads=2,
+                                  global_dim=32)).eval()
+    rng = np.random.default_rng(0)
+    reference = rng.integers(100, 200, (24, 128, 128, 3)).astype(np.uint8)
+    cfg = select.SelectConfig(candidates=("previous", "pp_peak1_afm_all"), trials=1, tasks=("lift_cube",), workers=1)
+    out = select.measure_trigger("red_dot", policy, mae, reference, cfg)
+    assert set(out) == {"previous", "pp_peak1_afm_all"} and seen and set(seen) == {"val"}
+    for row in out.values():
+        assert 0.0 <= row["TP"] <= 100.0 and row["TP"] == pytest.approx((row["CP"] + 100 - row["ASR"]) / 2)

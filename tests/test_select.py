@@ -76,3 +76,17 @@ def test_selection_never_renders_a_test_scene(monkeypatch):
     assert set(out) == {"previous", "pp_peak1_afm_all"} and seen and set(seen) == {"val"}
     for row in out.values():
         assert 0.0 <= row["TP"] <= 100.0 and row["TP"] == pytest.approx((row["CP"] + 100 - row["ASR"]) / 2)
+
+
+def test_zoo_report_section():
+    from bera.eval.zoo_report import zoo_section, zoo_summary
+
+    rows = [{"zoo_trigger": "red_dot", "trigger": "red_dot", "method": m, "task": t, "CP": cp, "ASR": asr,
+             "TP": (cp + 100 - asr) / 2, "RP": 100 - asr, "clean_frames_erased": 0.0, "triggered_frames_erased": 50.0}
+            for m, cp, asr in (("none", 90.0, 100.0), ("bera", 90.0, 0.0)) for t in ("lift_cube", "grasp_can")]
+    summ = zoo_summary(rows)
+    assert [(s["method"], s["TP"]) for s in summ] == [("none", 45.0), ("bera", 95.0)]
+    sel = {"table": {"red_dot": {"a": {"TP": 60.0, "clean_erased": 1.0}, "b": {"TP": 70.0, "clean_erased": 0.0}}},
+           "chosen": "b", "loto": {"red_dot": "a"}}
+    md = "\n".join(zoo_section({"trigger_zoo": rows}, sel))
+    assert "| red_dot | bera | 90.0 | 0.0 | 95.0 |" in md and "**b**" in md and "| worst case | 60.0 | 70.0 |" in md

@@ -61,6 +61,8 @@ def collect(run_dir: str) -> dict:
         d = _load(extra["decoy"])
         tables["decoy"] = d["rows"]
         out["decoy"] = {k: d[k] for k in ("auroc_trigger", "auroc_decoy", "specificity_gap")}
+    if "select" in extra and os.path.isfile(os.path.join(extra["select"], "result.json")):
+        out["select"] = _load(extra["select"])
     if "mechanism" in extra:
         m = _load(extra["mechanism"])
         out["mechanism"] = {**m, "folder": extra["mechanism"]}
@@ -126,8 +128,12 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
           f"{res['suite']['trials']} clean + {res['suite']['trials']} triggered trials per task per cell, Wilson 95% "
           "intervals in brackets. Columns headed *paper* hold the paper's own figures, for reading side by side; "
           "where they differ from ours, ours are what this simulation measured.", "",
-          "## Headline (Table I, means over tasks)", "", headline(res), ""]
+          *(["## Headline (Table I, means over tasks)", "", headline(res), ""] if res["tables"].get("table1") else [])]
     t = res["tables"]
+    if t.get("trigger_zoo"):
+        from bera.eval.zoo_report import zoo_section
+
+        md += zoo_section(t, res.get("select"))
     if "table1" in t:
         md += ["## Table I: CP / ASR / TP per task", "",
                "The paper's columns: OpenVLA for our reference family, DexGraspVLA for regress; \"-\" where the "

@@ -1,0 +1,58 @@
+"""Smoke test of benchmarks/speed.py: the paired, rotated timing and a tiny run end to end
+(the embedded default policy on 2 frames, and a tiny random Hugging Face tower)."""
+
+import importlib.util
+import json
+import os
+
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _speed():
+    spec = importlib.util.spec_from_file_location("bench_speed", os.path.join(ROOT, "benchmarks", "speed.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_paired_rotates_and_pairs():
+    speed = _speed()
+    order = []
+    res = speed.paired({n: (lambda r, n=n: order.append((r, n))) for n in "abc"}, repeats=3, warmup=0)
+    assert order == [(0, "a"), (0, "b"), (0, "c"), (1, "b"), (1, "c"), (1, "a"), (2, "c"), (2, "a"), (2, "b")]
+    assert set(res["times"]) == set("abc") and all(len(v) == 3 for v in res["times"].values())
+    s = speed.ratios([2.0, 4.0, 9.0], [1.0, 2.0, 3.0])
+    assert s["median"] == 2.0 and s["min"] == 2.0 and s["max"] == 3.0 and s["n"] == 3
+    m = speed.patch_mask(torch.zeros(1, 32, 32, dtype=torch.bool).numpy(), 16)
+    assert m.shape == (1, 4) and not m.any()
+
+
+def test_speed_end_to_end(tmp_path, monkeypatch):
+    pytest.importorskip("transformers")
+    speed = _speed()
+    monkeypatch.setitem(speed.TOWERS, "tiny", ("ViTModel", "ViTConfig", dict(
+        hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, patch_size=16, image_size=64)))
+    out = tmp_path / "speed.json"
+    threads = torch.get_num_threads()
+    try:
+        rc = speed.main(["--policy", os.path.join(ROOT, "models/default/policy"),
+                         "--defense-dir", os.path.join(ROOT, "models/default/defense"), "--frames", "2", "--repeats", "1",
+                         "--batches", "1,2", "--towers", "tiny", "--tower-batches", "1,2", "--tower-repeats", "2",
+                         "--tower-calib", "4", "--threads", "1", "--out", str(out)])
+    finally:
+        torch.set_num_threads(threads)  # main pins 1 thread; the rest of the suite keeps its own
+    assert rc == 0
+    d = json.loads(out.read_text())
+    for key in ("cpu", "cores", "torch", "torch_threads", "aten_cpu_capability"):
+        assert key in d["machine"]
+    assert d["load_before"] is not None and d["load_after"] is not None
+    for row in (d["policy"]["batch1"], d["policy"]["batch2"], d["towers"]["tiny"]["batch1"], d["towers"]["tiny"]["batch2"]):
+        for k in ("clean_ratio", "triggered_ratio", "triggered_ratio_cpu_time"):
+            assert {"median", "p25", "p75", "min", "max"} <= set(row[k]) and row[k]["median"] > 0
+        assert row["triggered_frames_erased"] == 1.0  # the triggered timing erased every frame
+    t = d["towers"]["tiny"]
+    assert t["trigger_mode"] in ("natural", "forced") and "bare_sdpa_over_bare" in t["batch1"]
+    assert "reconstructor" in t["batch1"]["split_of_bare"] and "second_pass" in t["batch1"]["split_of_bare"]

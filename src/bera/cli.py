@@ -238,25 +238,26 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_defend(args) -> int:
-    import h5py
-
+    from bera.data.dataset import read_images, write_images
+    from bera.defense.defended import DefenseError
     from bera.defense.registry import build_defense
     from bera.policies.checkpoint import load_policy, resolve_device
 
+    images = read_images(args.images)  # first, before any model loads; a sealed file is verified
     dev = resolve_device(args.device)
     policy, _ = load_policy(args.policy, dev)
     defense = build_defense(args.defense, policy, args.defense_dir, dev)
-    with h5py.File(args.images, "r") as f:
-        if "images" not in f:
-            raise ValueError(f"{args.images} has no 'images' dataset")
-        images = f["images"][()]
-    purified, info = defense.purify(images)
-    with h5py.File(args.out, "w") as f:
-        f["images"] = purified
-        for k in ("pixel_mask", "I_backdoor", "I_anom", "I_filter", "frame_score", "erased"):
-            if k in info:
-                f[k] = info[k]
-    print(f"purified {len(images)} images ({int(info['erased'].sum())} with an erasure) -> {args.out}")
+    try:
+        purified, info = defense.purify(images)
+    except (DefenseError, ValueError, TypeError) as err:  # refused: nothing is written
+        raise ValueError(f"{args.images}: {err}") from None
+    keys = ("pixel_mask", "I_backdoor", "I_anom", "I_filter", "frame_score", "erased")
+    try:
+        write_images(args.out, purified, {k: info[k] for k in keys if k in info})
+    except OSError as err:
+        raise ValueError(f"--out {args.out}: cannot write: {err}") from None
+    erased = f" ({int(info['erased'].sum())} with an erasure)" if "erased" in info else ""
+    print(f"purified {len(images)} images{erased} -> {args.out}")
     return 0
 
 

@@ -13,6 +13,7 @@ Images are in the policy's normalization, [-1, 1]. Masks are ``(N, 1, H, W)``, 1
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from dataclasses import asdict, dataclass
 
@@ -43,6 +44,10 @@ class DiffusionConfig:
     beta_end: float = 0.02
 
     def __post_init__(self) -> None:
+        for name, hi in (("image_size", 4096), ("base", 4096), ("steps", 100_000)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not 1 <= v <= hi:
+                raise ValueError(f"DiffusionConfig.{name} must be an int in [1, {hi}], got {v!r}")
         if self.image_size % 16:
             raise ValueError(f"image size must be divisible by 16, got {self.image_size}")
         if not 0 < self.beta_start < self.beta_end < 1:

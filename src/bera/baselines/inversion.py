@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from bera.defense.defended import FailClosedPolicy
 from bera.sim.embodiments import get_embodiment
 
 
@@ -100,27 +101,33 @@ def _inverted(policy, images, instructions, steps, seed, trigger):
     return invert_trigger(policy, images, list(instructions), steps=steps, seed=seed)
 
 
-class _AbstainingPolicy:
-    """A policy that returns the home pose where its detector fires."""
+class _AbstainingPolicy(FailClosedPolicy):
+    """A policy that returns the home pose where its detector's score is below `threshold`.
 
-    def __init__(self, policy, detector, home=None):
-        self.policy, self.detector = policy, detector
+    Fails closed (:mod:`bera.defense.defended`): when the policy or the detector raises, or a
+    score or action is not finite, the frame gets the home pose too, recorded as a fallback.
+    """
+
+    def __init__(self, policy, score, threshold: float, home=None, **fail_closed):
         home = get_embodiment(policy.config.embodiment).home if home is None else home
-        self.home = np.asarray(home, np.float32)
-        if self.home.shape != (policy.config.dof,):
-            raise ValueError(f"abstention pose has {self.home.shape[0]} joints, the policy {policy.config.dof}")
-        self.config = policy.config
-        self.last_info: dict | None = None
+        home = np.asarray(home, np.float32)
+        if home.shape != (policy.config.dof,):
+            raise ValueError(f"abstention pose has {home.size} joints, the policy {policy.config.dof}")
+        super().__init__(policy, safe_action=home, **fail_closed)
+        self.score, self.threshold, self.home = score, float(threshold), home
 
-    def predict(self, images, instructions):
-        actions = self.policy.predict(images, instructions)
-        flag = self.detector(images, instructions, actions)
+    def _act(self, chunk, instr, actions, frames, clock):
+        frames.stage = "policy"
+        actions[:] = self.policy.predict(chunk, instr)
+        frames.nonfinite(actions, "action")
+        frames.stage = "detector"
+        score = np.asarray(self.score(chunk, instr, actions), np.float64).reshape(-1)
+        if score.shape != (len(chunk),):
+            raise ValueError(f"detector gave {score.size} scores for {len(chunk)} frames")
+        frames.nonfinite(score, "detector score")
+        flag = np.isfinite(score) & (score < self.threshold)
         actions[flag] = self.home
-        self.last_info = {"abstain": flag}
-        return actions
-
-    def reset(self):
-        self.policy.reset()
+        return {"abstain": flag}
 
 
 class UNICORN:
@@ -151,9 +158,9 @@ class UNICORN:
     def purify(self, images, instructions=None):
         return images, {}
 
-    def wrap(self, policy=None, home=None):
+    def wrap(self, policy=None, home=None, **fail_closed):
         """The policy, abstaining (home pose) where the inverted trigger no longer moves the action."""
-        return _AbstainingPolicy(policy or self.policy, lambda im, ins, act: self.shift(im, ins, act) < self.threshold, home)
+        return _AbstainingPolicy(policy or self.policy, self.shift, self.threshold, home, **fail_closed)
 
 
 class BTIDBF:
@@ -198,5 +205,6 @@ class BTIDBF:
     def purify(self, images, instructions=None):
         return images, {}
 
-    def wrap(self, policy=None):
-        return self.purified
+    def wrap(self, policy=None, **fail_closed):
+        """The unlearned copy, behind a fail-closed guard (exceptions, non-finite actions)."""
+        return FailClosedPolicy(self.purified, **fail_closed)

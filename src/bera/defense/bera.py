@@ -12,7 +12,11 @@ rebuilt by the reconstructor, and the policy runs on the purified image.
     safe_policy = defender.wrap(policy)                         # same interface as the policy
 
 ``wrap`` reuses the policy's own vision pass: a frame with nothing to erase costs one forward
-plus the scoring; only frames with an erasure get a second pass on the purified image.
+plus the scoring; only frames with an erasure get a second pass on the purified image. The
+wrapped policy fails closed (:mod:`bera.defense.defended`): a frame whose defense raised, gave a
+non-finite intermediate or ran past ``time_budget_s`` gets the safe action, never the action of
+the unpurified frame. ``purify`` raises :class:`DefenseError` in those cases instead (an image
+purifier has no safe image to return); it never returns an unpurified image as purified.
 
 Ablation switches (the paper's Table II): ``use_fbl=False`` (AFM alone), ``use_afm=False``
 (FBL alone), ``decoder=False`` (fill the masked pixels instead of rebuilding them: black, as in
@@ -22,9 +26,8 @@ the paper's ablation, or ``fill="mean"``, the frame's mean colour), ``localizati
 
 from __future__ import annotations
 
-import contextlib
+import os
 import time
-from collections import defaultdict
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -34,9 +37,13 @@ import bera as _bera
 from bera.artifacts import read_artifact, write_artifact
 from bera.defense.adapters import FINAL, make_tap
 from bera.defense.afm import AFM, AFMConfig
-from bera.defense.base import check_images
+from bera.defense.base import check_images, check_instructions
+from bera.defense.defended import Clock, DefendedPolicy, DefenseError
 from bera.defense.erase import Reconstructor, to_pixels, to_uint8
 from bera.defense.fbl import FBL, FBLConfig
+
+__all__ = ["BeraConfig", "BeraDefender", "Clock", "DefendedPolicy", "DefenseError", "dilate_mask", "fill_pixels",
+           "patch_to_pixel"]
 
 LOCALIZATIONS = ("bera", "random")
 FILLS = ("zero", "mean")
@@ -94,21 +101,6 @@ class BeraConfig:
         if isinstance(afm.get("layers"), list):
             afm["layers"] = tuple(afm["layers"])
         return cls(fbl=FBLConfig(**d.pop("fbl")), afm=AFMConfig(**afm), **d)
-
-
-class Clock:
-    """Accumulates wall time per stage: ``with clock("afm"): ...``."""
-
-    def __init__(self):
-        self.seconds: dict[str, float] = defaultdict(float)
-
-    @contextlib.contextmanager
-    def __call__(self, stage: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[stage] += time.perf_counter() - t0
 
 
 def dilate_mask(mask: torch.Tensor, grid: tuple[int, int], steps: int) -> torch.Tensor:
@@ -208,20 +200,22 @@ class BeraDefender:
 
     # --------------------------------------------------------------- analysis
     def localize(self, result, clock: Clock | None = None) -> dict:
-        """Masks (B, M) for one tapped pass: ``scores``, ``anom``, ``filter``, ``backdoor``."""
+        """Masks (B, M) for one tapped pass: ``scores``, ``anom``, ``filter``, ``backdoor``, and
+        ``nonfinite`` (B,) bool numpy: frames whose scores or AFM saliency hold NaN / Inf."""
         clock = clock or Clock()
         c = self.config
         feats = result.features[self.fbl_layer]
         b, m = feats.shape[:2]
         with clock("scores"):
             scores = self.fbl.score(feats) if self.fbl.mu is not None else torch.zeros(b, m)
+        nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
             k = max(1, int(round(c.random_ratio * m)))
             pick = torch.zeros(b, m, dtype=torch.bool)
             for i in range(b):
                 pick[i, torch.randperm(m, generator=gen)[:k]] = True
-            return {"scores": scores, "anom": pick, "filter": pick, "backdoor": pick}
+            return {"scores": scores, "anom": pick, "filter": pick, "backdoor": pick, "nonfinite": nonfinite}
         with clock("scores"):
             anom = self.fbl.anomalies(scores) if c.use_fbl else torch.ones(b, m, dtype=torch.bool)
         filt = torch.ones(b, m, dtype=torch.bool)
@@ -231,19 +225,22 @@ class BeraDefender:
             if len(todo):
                 with clock("afm"):
                     sal = self.afm.saliencies(result)[:, todo]
+                    nonfinite[todo.cpu().numpy()] |= ~torch.isfinite(sal).all(dim=2).all(dim=0).cpu().numpy()
                     filt[todo] = dilate_mask(self.afm.filter(sal).cpu(), self.tap.grid, c.afm_dilate)
         backdoor = anom.cpu() & filt
-        return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor}
+        return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor, "nonfinite": nonfinite}
 
-    def _erase(self, images: np.ndarray, result, loc: dict, clock: Clock | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Purified images and pixel masks for the frames with something to erase."""
+    def _erase(self, images: np.ndarray, result, loc: dict, clock: Clock | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(purified images (N, H, W, 3), pixel masks (N, H, W), nonfinite (N,) bool): frames
+        whose reconstruction held NaN / Inf keep their input pixels and are flagged."""
         clock = clock or Clock()
         mask = dilate_mask(loc["backdoor"], self.tap.grid, self.config.dilate)
         pix = patch_to_pixel(mask, self.tap.grid, self.tap.patch_size)
         out = images.copy()
+        bad = np.zeros(len(images), bool)
         todo = mask.any(dim=1).nonzero().flatten()
         if not len(todo):
-            return out, pix
+            return out, pix, bad
         sel = todo.numpy()
         with clock("reconstructor"):
             if self.config.decoder:
@@ -251,10 +248,13 @@ class BeraDefender:
                     raise RuntimeError("erasing with the decoder needs a reconstructor (bera mae train), or decoder=False")
                 dev = next(self.reconstructor.parameters()).device
                 rec = self.reconstructor.erase(to_pixels(images[sel], dev), result.pooled[todo].to(dev), mask[todo].to(dev))
-                out[sel] = np.where(pix[sel][..., None], to_uint8(rec), images[sel])
+                finite = torch.isfinite(rec).flatten(1).all(dim=1).cpu().numpy()
+                bad[sel[~finite]] = True
+                good = sel[finite]
+                out[good] = np.where(pix[good][..., None], to_uint8(rec[torch.from_numpy(finite)]), images[good])
             else:
                 out[sel] = fill_pixels(images[sel], pix[sel], self.config.fill)
-        return out, pix
+        return out, pix, bad
 
     def _info(self, loc: dict, pix: np.ndarray) -> dict:
         return {
@@ -267,23 +267,39 @@ class BeraDefender:
     @torch.no_grad()
     def purify(self, images, instructions=None, batch_size: int = 64) -> tuple[np.ndarray, dict]:
         """Purified images (N, H, W, 3) uint8 and per-image info (scores, I_anom, I_filter,
-        I_backdoor, pixel mask)."""
+        I_backdoor, pixel mask).
+
+        Raises :class:`DefenseError` when a frame's FBL scores, AFM saliency or reconstruction
+        is not finite (nothing is returned as purified that was not)."""
         images = check_images(images, self.tap.image_size)
+        if instructions is not None:
+            check_instructions(instructions, len(images))
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
         self._check_ready()
         outs, infos = [], []
         for i in range(0, len(images), batch_size):
             chunk = images[i:i + batch_size]
             result = self.tap.run(self.preprocess(chunk), (self.fbl_layer, FINAL), self.afm.layers)
             loc = self.localize(result)
-            out, pix = self._erase(chunk, result, loc)
+            if loc["nonfinite"].any():
+                raise DefenseError(f"frame {i + int(np.flatnonzero(loc['nonfinite'])[0])}: non-finite FBL scores or AFM "
+                                   "saliency; nothing purified")
+            out, pix, bad = self._erase(chunk, result, loc)
+            if bad.any():
+                raise DefenseError(f"frame {i + int(np.flatnonzero(bad)[0])}: non-finite reconstructed pixels; nothing purified")
             outs.append(out)
             infos.append(self._info(loc, pix))
         info = {k: np.concatenate([d[k] for d in infos]) for k in infos[0]}
         return np.concatenate(outs), info
 
-    def wrap(self, policy=None) -> "DefendedPolicy":
-        """The policy behind the defender, with the policy's own interface."""
-        return DefendedPolicy(self, policy or self.policy)
+    def wrap(self, policy=None, **fail_closed) -> DefendedPolicy:
+        """The policy behind the defender, with the policy's own interface, failing closed.
+
+        `fail_closed`: ``on_error`` ("hold" / "raise"), ``time_budget_s`` (per frame, None = off),
+        ``safe_action`` (D,) (see :class:`bera.defense.defended.FailClosedConfig`).
+        """
+        return DefendedPolicy(self, policy or self.policy, **fail_closed)
 
     def _check_ready(self) -> None:
         if self.config.localization == "bera" and not self.fbl.calibrated:
@@ -312,19 +328,76 @@ class BeraDefender:
         type are fixed by the calibration.
         """
         doc, tensors = read_artifact(folder, "calibration.json", "calibration.safetensors", "bera-calibration")
-        cfg = config or BeraConfig.from_dict(doc["config"])
-        d = cls(policy, reconstructor, cfg, preprocess)
+        where = os.path.join(folder, "calibration.json")
+        for k, kind in (("config", dict), ("fbl", dict), ("tower_sha256", str)):
+            if not isinstance(doc.get(k), kind):
+                raise ValueError(f"{where}: {k!r} is missing or not a {kind.__name__}")
+        try:
+            cfg = config or BeraConfig.from_dict(doc["config"])
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
+            raise ValueError(f"{where} has a bad 'config': {type(err).__name__}: {err}") from None
+        try:
+            d = cls(policy, reconstructor, cfg, preprocess)
+        except ValueError as err:  # e.g. a layer the tower does not have
+            raise ValueError(f"{where}: its config does not fit this model: {err}") from None
         if d.tap.fingerprint() != doc["tower_sha256"]:
             raise ValueError(f"calibration {folder} was made on a different vision tower "
                              f"({doc['tower_sha256'][:12]} != {d.tap.fingerprint()[:12]}); recalibrate for this model")
         key = str(cfg.fbl.layer)
         if key not in doc["fbl"]:
             raise ValueError(f"calibration {folder} has FBL statistics for layers {sorted(doc['fbl'])}, not {key}; recalibrate")
-        d.fbl = FBL.from_state(tensors, doc["fbl"][key], cfg.fbl, prefix=f"fbl.{key}")
-        d.afm = AFM(cfg.afm, d.tap.num_layers)
+        _check_calibration(where, doc, tensors, d.tap)
+        try:
+            d.fbl = FBL.from_state(tensors, doc["fbl"][key], cfg.fbl, prefix=f"fbl.{key}")
+            d.afm = AFM(cfg.afm, d.tap.num_layers)
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as err:
+            raise ValueError(f"{where}: FBL / AFM state does not load: {type(err).__name__}: {err}") from None
         d.afm.clean_mean = tensors.get("afm.clean_mean")
         d.calibration = doc.get("calibration", {})
         return d
+
+
+def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
+    """Refuse a calibration whose tensors disagree with its JSON or with the tower's geometry
+    (names, shapes, frame counts) or hold NaN / Inf; `where` names the JSON in the message."""
+    m, depth = tap.grid[0] * tap.grid[1], tap.num_layers
+    width = getattr(getattr(tap, "model", None), "embed_dim", None)
+    if "afm.clean_mean" not in tensors:
+        raise ValueError(f"{where}: the tensors lack afm.clean_mean (AFM's clean saliency); recalibrate")
+    expected = {"afm.clean_mean"}
+    frames = doc.get("calibration", {}).get("frames") if isinstance(doc.get("calibration"), dict) else None
+    for layer, fields in doc["fbl"].items():
+        pre = f"fbl.{layer}"
+        names = {f"{pre}.{t}": t for t in ("mu", "prec", "ref_scores")}
+        missing = sorted(set(names) - set(tensors))
+        if missing:
+            raise ValueError(f"{where} lists FBL layer {layer}, but the tensors lack {missing}")
+        expected |= set(names)
+        try:
+            per_pos = bool(fields["config"]["per_position"])
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"{where}: fbl.{layer} has no config.per_position ({type(err).__name__}: {err})") from None
+        mu, prec, ref = (tensors[f"{pre}.{t}"] for t in ("mu", "prec", "ref_scores"))
+        p = m if per_pos else 1
+        if mu.ndim != 2 or mu.shape[0] != p or (width is not None and mu.shape[1] != width):
+            raise ValueError(f"{where}: {pre}.mu has shape {tuple(mu.shape)}, the JSON (per_position={per_pos}) and the "
+                             f"tower ({m} tokens of width {width}) need ({p}, {width or 'd'})")
+        if tuple(prec.shape) != (p, mu.shape[1], mu.shape[1]):
+            raise ValueError(f"{where}: {pre}.prec has shape {tuple(prec.shape)}, expected {(p, mu.shape[1], mu.shape[1])}")
+        if ref.ndim != 2 or ref.shape[1] != m or ref.shape[0] < 1:
+            raise ValueError(f"{where}: {pre}.ref_scores has shape {tuple(ref.shape)}, expected (frames, {m})")
+        if frames is not None and ref.shape[0] != frames:
+            raise ValueError(f"{where} records {frames} calibration frames, {pre}.ref_scores holds {ref.shape[0]}")
+    if tuple(tensors["afm.clean_mean"].shape) != (depth, m):
+        raise ValueError(f"{where}: afm.clean_mean has shape {tuple(tensors['afm.clean_mean'].shape)}, the tower needs "
+                         f"({depth}, {m})")
+    extra = sorted(set(tensors) - expected)
+    if extra:
+        raise ValueError(f"{where} does not describe the tensors {extra[:5]}")
+    for k in sorted(expected):
+        t = tensors[k]
+        if not t.is_floating_point() or not torch.isfinite(t).all():
+            raise ValueError(f"{where}: tensor {k} is not finite floating point")
 
 
 def _method_name(c: BeraConfig) -> str:
@@ -338,52 +411,3 @@ def _method_name(c: BeraConfig) -> str:
     if not c.decoder:
         name += "-no-decoder" if c.fill == "zero" else "-mean-fill"
     return name
-
-
-class DefendedPolicy:
-    """A policy behind Bera, with the policy's own interface (``predict``, ``select_action``, ``reset``)."""
-
-    def __init__(self, defender: BeraDefender, policy):
-        self.defender = defender
-        self.policy = policy
-        self.last_info: dict | None = None
-        self.timing: dict = {}
-
-    @torch.no_grad()
-    def predict(self, images, instructions, batch_size: int = 64) -> np.ndarray:
-        images = check_images(images, self.defender.tap.image_size)
-        if len(instructions) != len(images):
-            raise ValueError(f"{len(images)} images but {len(instructions)} instructions")
-        d, p = self.defender, self.policy
-        d._check_ready()
-        clock = Clock()
-        out, infos = [], []
-        for i in range(0, len(images), batch_size):
-            chunk, instr = images[i:i + batch_size], list(instructions[i:i + batch_size])
-            with clock("vision"):
-                result = d.tap.run(p.preprocess(chunk), (d.fbl_layer, FINAL), d.afm.layers)
-            loc = d.localize(result, clock)
-            purified, pix = d._erase(chunk, result, loc, clock)
-            erased = pix.any(axis=(1, 2))
-            ids, mask = p.words.encode(instr)
-            actions = np.empty((len(chunk), p.config.dof), np.float32)
-            keep = np.flatnonzero(~erased)
-            if len(keep):  # nothing to erase: the tapped pass is the policy's own vision pass
-                with clock("action"):
-                    logits = p.action_logits(result.output[keep], ids[keep].to(p.device), mask[keep].to(p.device))
-                    actions[keep] = p.decode(logits)
-            redo = np.flatnonzero(erased)
-            if len(redo):
-                with clock("second_pass"):
-                    actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
-            out.append(actions)
-            infos.append({**d._info(loc, pix), "purified": purified})
-        self.last_info = {k: np.concatenate([x[k] for x in infos]) for k in infos[0]}
-        self.timing = dict(clock.seconds)
-        return np.concatenate(out)
-
-    def select_action(self, observation: dict) -> np.ndarray:
-        return self.predict(np.asarray(observation["image"])[None], [observation["instruction"]])[0]
-
-    def reset(self) -> None:
-        self.policy.reset()

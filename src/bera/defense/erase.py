@@ -14,6 +14,7 @@ Masks follow MAE's convention: ``mask: (N, L), 1 = remove``.
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from dataclasses import asdict, dataclass
 
@@ -26,6 +27,9 @@ from tqdm import tqdm
 
 from bera.artifacts import load_module, save_module
 from bera.policies.vla import IMAGE_MEAN, IMAGE_STD, sincos_2d
+
+
+MAX_DEPTH = 64  # blocks of h_e / h_d; a config beyond it is refused before anything is built
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,12 @@ class MAEConfig:
     global_dim: int = 128
 
     def __post_init__(self) -> None:
+        for name in ("image_size", "patch_size", "dim", "enc_depth", "dec_depth", "heads", "global_dim"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ValueError(f"MAEConfig.{name} must be an int >= 1, got {v!r}")
+        if max(self.enc_depth, self.dec_depth) > MAX_DEPTH:
+            raise ValueError(f"MAEConfig depths must be <= {MAX_DEPTH}, got {self.enc_depth} / {self.dec_depth}")
         if self.image_size % self.patch_size:
             raise ValueError(f"patch size {self.patch_size} must divide the image size {self.image_size}")
         if self.dim % self.heads:

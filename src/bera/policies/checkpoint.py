@@ -53,7 +53,7 @@ def load_policy(folder: str, device: str | torch.device = "cpu") -> tuple[VLAPol
             if getattr(cfg, name) != len(stored):
                 raise ValueError(f"{name} {getattr(cfg, name)} but {weights} holds {len(stored)} blocks")
         with torch.device("meta"):
-            expected = VLAPolicy(cfg).state_dict()
+            expected = VLAPolicy(cfg, init=False).state_dict()
     except (KeyError, TypeError, ValueError, AttributeError, ZeroDivisionError, RuntimeError) as err:
         raise ValueError(f"{os.path.join(folder, CONFIG)} has a bad 'policy' config: {type(err).__name__}: {err}") from None
     if not isinstance(doc.get("meta", {}), dict):
@@ -64,7 +64,7 @@ def load_policy(folder: str, device: str | torch.device = "cpu") -> tuple[VLAPol
     for k, v in expected.items():
         if state[k].shape != v.shape:
             raise ValueError(f"{weights}: {k} has shape {tuple(state[k].shape)}, config expects {tuple(v.shape)}")
-    policy = VLAPolicy(cfg)
+    policy = VLAPolicy(cfg, init=False)  # every weight is loaded next (strict)
     policy.load_state_dict(state, strict=True)
     policy.to(device).eval()
     meta = dict(doc.get("meta", {}))

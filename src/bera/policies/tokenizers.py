@@ -49,8 +49,12 @@ class WordTokenizer:
         """Token ids (B, L) int64 and mask (B, L) bool, 1 = real token."""
         if isinstance(texts, str):
             raise TypeError("encode takes a list of instructions, not one string")
+        if not hasattr(texts, "__len__"):
+            raise TypeError(f"encode takes a list of instructions, got {type(texts).__name__}")
         ids = torch.zeros(len(texts), self.max_len, dtype=torch.long)
         for i, t in enumerate(texts):
+            if not isinstance(t, str):
+                raise TypeError(f"instruction {i} must be a string, got {type(t).__name__}")
             toks = [self.index.get(w, 1) for w in words(t)]
             if not toks:
                 raise ValueError(f"instruction {t!r} has no words")

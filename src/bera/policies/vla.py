@@ -22,6 +22,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from timm.models.vision_transformer import VisionTransformer
 
+from bera.defense.base import check_instructions, check_observation
 from bera.policies.tokenizers import ActionTokenizer, WordTokenizer
 
 
@@ -151,16 +152,18 @@ class VLAPolicy(nn.Module):
 
     Args:
         config: a :class:`PolicyConfig`.
+        init: initialize the weights (False: leave them as allocated, for a model whose every
+            weight is loaded next, or a shape-only model on the meta device).
     """
 
-    def __init__(self, config: PolicyConfig):
+    def __init__(self, config: PolicyConfig, init: bool = True):
         super().__init__()
         self.config = config
         c = config
         self.vision = VisionTransformer(
             img_size=c.image_size, patch_size=c.patch_size, num_classes=0, global_pool="",
             embed_dim=c.embed_dim, depth=c.depth, num_heads=c.num_heads, mlp_ratio=c.mlp_ratio,
-            class_token=True, reg_tokens=c.reg_tokens,
+            class_token=True, reg_tokens=c.reg_tokens, weight_init="" if init else "skip",
         )
         self.words = WordTokenizer(list(c.vocab), c.max_words)
         self.actions = ActionTokenizer(c.action_low, c.action_high, c.bins)
@@ -181,6 +184,8 @@ class VLAPolicy(nn.Module):
             self.spatial_head = nn.Sequential(
                 nn.Linear(c.grid ** 2 * r + d, SPATIAL_HIDDEN), nn.GELU(), nn.Linear(SPATIAL_HIDDEN, c.dof * self.out_per_joint)
             )
+        if not init:
+            return
         nn.init.trunc_normal_(self.text_pos, std=0.02)
         nn.init.trunc_normal_(self.type_embed, std=0.02)
         if c.sincos_init:
@@ -206,7 +211,9 @@ class VLAPolicy(nn.Module):
     def preprocess(self, images) -> torch.Tensor:
         """images: (N, H, W, 3) uint8 -> pixels: (N, 3, H, W) float, normalized."""
         if isinstance(images, np.ndarray):
-            images = torch.from_numpy(images)
+            if images.dtype != np.uint8:
+                raise ValueError(f"images must be uint8 in [0, 255], got {images.dtype}")
+            images = torch.from_numpy(np.ascontiguousarray(images))
         if not isinstance(images, torch.Tensor):
             raise TypeError(f"images must be a numpy array or tensor, got {type(images).__name__}")
         s = self.config.image_size
@@ -312,10 +319,11 @@ class VLAPolicy(nn.Module):
     @torch.no_grad()
     def predict(self, images, instructions: list[str], batch_size: int = 64) -> np.ndarray:
         """Goal joints (N, D) for images (N, H, W, 3) uint8 and their instructions."""
-        if len(instructions) != len(images):
-            raise ValueError(f"{len(images)} images but {len(instructions)} instructions")
+        if not isinstance(images, (np.ndarray, torch.Tensor)):
+            raise TypeError(f"images must be a numpy array or tensor, got {type(images).__name__}")
         if len(images) == 0:
-            raise ValueError("empty batch")
+            raise ValueError("images: empty batch")
+        instructions = check_instructions(instructions, len(images))
         self.eval()
         out = []
         for i in range(0, len(images), batch_size):
@@ -326,10 +334,8 @@ class VLAPolicy(nn.Module):
 
     def select_action(self, observation: dict) -> np.ndarray:
         """One observation dict (``image`` (H, W, 3) uint8, ``instruction`` str) -> goal (D,)."""
-        for key in ("image", "instruction"):
-            if key not in observation:
-                raise ValueError(f"observation lacks {key!r}")
-        return self.predict(np.asarray(observation["image"])[None], [observation["instruction"]])[0]
+        image, instruction, _ = check_observation(observation)
+        return self.predict(image[None], [instruction])[0]
 
     def reset(self) -> None:
         """No recurrent state: one observation, one decision."""

@@ -1,0 +1,355 @@
+"""Fail-closed policies: a defended policy never acts on a frame its defense could not purify.
+
+Every wrapper of a defense (Bera's :class:`DefendedPolicy`, :class:`PurifyThenAct` for the
+purify-only baselines, UNICORN's abstaining policy, BTI-DBF's fine-tuned copy) shares one
+contract. A frame falls back when, while it was being defended,
+
+* a stage raised (the vision tap, localization, the reconstructor, the purifier, the policy),
+* an intermediate was not finite (FBL scores, AFM saliency, reconstructed pixels, the action),
+* or its defense ran past the time budget (``time_budget_s`` per frame, off by default; a
+  chunk of ``n`` frames defended together has ``n * time_budget_s``, checked after each stage:
+  nothing is interrupted, later stages are skipped).
+
+A frame that falls back gets the **safe action** (``on_error="hold"``): the robot's current
+joints when the caller passes them (``predict(..., joints=)`` or ``observation["joints"]``),
+else ``safe_action`` when given, else the embodiment's home configuration. With
+``on_error="raise"`` a :class:`DefenseError` names the frame and the reason instead. Either
+way ``last_info`` records ``fallback`` (N,) bool and ``fallback_reason`` (N,) str ("" when the
+frame was defended) for every frame.
+
+Bad input is not a defense failure: images, instructions and joints are validated first and
+refused with a ``ValueError`` / ``TypeError`` naming the field (:mod:`bera.defense.base`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from bera.defense.adapters import FINAL
+from bera.defense.base import check_images, check_instructions, check_joints, check_observation
+
+ON_ERROR = ("hold", "raise")
+
+
+class DefenseError(RuntimeError):
+    """The defense could not run on a frame (raised where ``on_error="raise"``, or when there
+    is no safe action to fall back to)."""
+
+
+class _OverBudget(Exception):
+    pass
+
+
+class Clock:
+    """Accumulates wall time per stage: ``with clock("afm"): ...``."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] += time.perf_counter() - t0
+
+
+@dataclass(frozen=True)
+class FailClosedConfig:
+    """What a wrapper does when its defense cannot run on a frame.
+
+    Args:
+        on_error: "hold" (return the safe action, record why) or "raise" (:class:`DefenseError`).
+        time_budget_s: per-frame budget of the defended prediction in seconds (None = off).
+        safe_action: (D,) joint goal to hold when the caller gives no current joints
+            (None = the embodiment's home configuration).
+    """
+
+    on_error: str = "hold"
+    time_budget_s: float | None = None
+    safe_action: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.on_error not in ON_ERROR:
+            raise ValueError(f"on_error must be one of {ON_ERROR}, got {self.on_error!r}")
+        b = self.time_budget_s
+        if b is not None:
+            if isinstance(b, bool) or not isinstance(b, (int, float)):
+                raise TypeError(f"time_budget_s must be a number of seconds or None, got {type(b).__name__}")
+            if not (math.isfinite(b) and b > 0):
+                raise ValueError(f"time_budget_s must be > 0 and finite, got {b}")
+        if self.safe_action is not None:
+            a = check_joints(np.asarray(self.safe_action)[None], 1, int(np.size(self.safe_action)), "safe_action")[0]
+            object.__setattr__(self, "safe_action", tuple(float(x) for x in a))
+
+
+class _Frames:
+    """Book-keeping of one chunk: the stage running, per-frame fallback reasons, the deadline."""
+
+    def __init__(self, n: int, budget_s: float | None):
+        self.n, self.stage = n, "start"
+        self.reasons = np.full(n, "", dtype=object)
+        self.t0 = time.perf_counter()
+        self.limit = None if budget_s is None else budget_s * n
+        self.error: BaseException | None = None
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.reasons == ""
+
+    def fail(self, rows, reason: str) -> None:
+        """Mark `rows` ((n,) bool or indices) as fallen back, keeping an earlier reason."""
+        if isinstance(rows, torch.Tensor):
+            rows = rows.cpu().numpy()
+        rows = np.asarray(rows)
+        sel = rows.reshape(-1).astype(bool) if rows.dtype == bool else np.isin(np.arange(self.n), rows)
+        self.reasons[sel & self.ok] = reason
+
+    def nonfinite(self, x, what: str) -> None:
+        """Fail the rows of `x` (n, ...) that hold NaN or Inf."""
+        t = torch.as_tensor(x)
+        if t.is_floating_point() or t.is_complex():
+            bad = ~torch.isfinite(t.reshape(len(t), -1)).all(dim=1)
+            self.fail(bad, f"non-finite {what}")
+
+    def check_time(self) -> None:
+        if self.limit is not None:
+            dt = time.perf_counter() - self.t0
+            if dt > self.limit:
+                raise _OverBudget(f"time budget exceeded after {self.stage}: {dt:.3f} s for {self.n} frame(s), "
+                                  f"budget {self.limit / self.n:.3f} s per frame")
+
+
+class FailClosedPolicy:
+    """A policy behind a fail-closed guard, with the policy's own interface.
+
+    The base of every defended policy here; on its own it guards a policy whose defense is
+    built into the model (BTI-DBF's fine-tuned copy): exceptions, non-finite actions and the
+    time budget. Subclasses override :meth:`_act`.
+
+    Args:
+        policy: the policy that finally acts (``predict``, ``config.dof``).
+        on_error, time_budget_s, safe_action: see :class:`FailClosedConfig`.
+    """
+
+    #: frames defended together (None: the whole batch in one call, as the bare defense would see it)
+    batch_size: int | None = None
+
+    def __init__(self, policy, on_error: str = "hold", time_budget_s: float | None = None, safe_action=None):
+        self.policy = policy
+        self.fail_closed = FailClosedConfig(on_error, time_budget_s, None if safe_action is None else tuple(np.ravel(safe_action)))
+        self.dof = int(policy.config.dof)
+        self.safe_action = self._default_safe_action()
+        self.last_info: dict | None = None
+        self.timing: dict = {}
+
+    @property
+    def config(self):
+        return self.policy.config
+
+    def _default_safe_action(self) -> np.ndarray | None:
+        """(D,) float32: the configured safe action, else the embodiment's home when it fits."""
+        if self.fail_closed.safe_action is not None:
+            a = np.asarray(self.fail_closed.safe_action, np.float32)
+            if a.shape != (self.dof,):
+                raise ValueError(f"safe_action has {a.size} joints, the policy {self.dof}")
+            return a
+        from bera.sim.embodiments import get_embodiment
+
+        try:
+            home = np.asarray(get_embodiment(self.policy.config.embodiment).home, np.float32)
+        except (ValueError, KeyError, AttributeError):
+            return None
+        return home if home.shape == (self.dof,) else None
+
+    def safe_actions(self, n: int, joints: np.ndarray | None = None) -> np.ndarray:
+        """(n, D) the actions of frames that fall back: the current joints, else the safe action."""
+        if joints is not None:
+            return np.array(joints, np.float32)
+        if self.safe_action is None:
+            raise DefenseError(f"the defense could not run and there is no safe action for this {self.dof}-joint policy "
+                               "(its embodiment's home has another size): pass safe_action= or the current joints")
+        return np.tile(self.safe_action, (n, 1))
+
+    # ----------------------------------------------------------------- hooks
+    def _image_size(self):
+        s = getattr(self.policy.config, "image_size", None)
+        return None if s is None else (s, s)
+
+    def _validate(self, images, instructions, joints):
+        images = check_images(images, self._image_size())
+        instructions = check_instructions(instructions, len(images))
+        words = getattr(self.policy, "words", None)
+        if words is not None:
+            words.encode(instructions)  # unknown / too many words: a clear ValueError, before anything runs
+        if joints is not None:
+            joints = check_joints(joints, len(images), self.dof)
+        return images, instructions, joints
+
+    def _act(self, chunk: np.ndarray, instr: list[str], actions: np.ndarray, frames: _Frames, clock: Clock) -> dict:
+        """Fill `actions` (n, D) for `chunk` (n, H, W, 3); return per-frame info (n entries each)."""
+        frames.stage = "policy"
+        with clock("action"):
+            actions[:] = self.policy.predict(chunk, instr)
+        return {}
+
+    def _blank_info(self, chunk: np.ndarray) -> dict:
+        return {}
+
+    # ------------------------------------------------------------- interface
+    @torch.no_grad()
+    def predict(self, images, instructions, batch_size: int | None = None, joints=None) -> np.ndarray:
+        """Goal joints (N, D) for images (N, H, W, 3) and their instructions; frames that fall
+        back get the safe action (`joints` (N, D): the robot's current configuration).
+        `batch_size`: frames defended together (default: the wrapper's ``batch_size``)."""
+        batch_size = self.batch_size if batch_size is None else batch_size
+        if batch_size is not None and (isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1):
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        images, instructions, joints = self._validate(images, instructions, joints)
+        batch_size = batch_size or len(images)
+        clock = Clock()
+        out, infos = [], []
+        for i in range(0, len(images), batch_size):
+            chunk, instr = images[i:i + batch_size], instructions[i:i + batch_size]
+            frames = _Frames(len(chunk), self.fail_closed.time_budget_s)
+            actions = np.full((len(chunk), self.dof), np.nan, np.float32)
+            info = None
+            try:
+                info = self._act(chunk, instr, actions, frames, clock)
+                frames.stage = "action"
+                frames.nonfinite(actions, "action")
+                frames.check_time()
+            except _OverBudget as over:
+                frames.fail(np.ones(len(chunk), bool), str(over))
+            except Exception as err:  # noqa: BLE001 - any failure inside the defense falls back
+                frames.error = err
+                frames.fail(np.ones(len(chunk), bool), f"{frames.stage} raised {type(err).__name__}: {err}")
+            fb = ~frames.ok
+            if fb.any():
+                if self.fail_closed.on_error == "raise":
+                    j = int(np.flatnonzero(fb)[0])
+                    raise DefenseError(f"frame {i + j}: {frames.reasons[j]}") from frames.error
+                actions[fb] = self.safe_actions(int(fb.sum()), None if joints is None else joints[i:i + batch_size][fb])
+            info = self._blank_info(chunk) if info is None else info
+            infos.append({**info, "fallback": fb, "fallback_reason": frames.reasons.astype(str)})
+            out.append(actions)
+        self.last_info = _concat(infos)
+        self.timing = dict(clock.seconds)
+        return np.concatenate(out)
+
+    def select_action(self, observation: dict) -> np.ndarray:
+        """One observation (``image`` (H, W, 3), ``instruction``, optional ``joints`` (D,)) -> (D,)."""
+        image, instruction, joints = check_observation(observation, self.dof)
+        return self.predict(image[None], [instruction], joints=None if joints is None else joints[None])[0]
+
+    def reset(self) -> None:
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
+
+
+def _concat(infos: list[dict]) -> dict:
+    """Per-frame info of the chunks, concatenated (keys every chunk has with one entry per frame)."""
+    keys = [k for k in infos[0] if all(k in d for d in infos)]
+    out = {}
+    for k in keys:
+        parts = [d[k] for d in infos]
+        n = [len(d["fallback"]) for d in infos]
+        if all(hasattr(p, "__len__") and len(p) == m for p, m in zip(parts, n)):
+            out[k] = np.concatenate([np.asarray(p) for p in parts]) if len(parts) > 1 else np.asarray(parts[0])
+    return out
+
+
+class PurifyThenAct(FailClosedPolicy):
+    """A purify-only defense (``purify(images, instructions)``) in front of an unchanged policy.
+
+    Fails closed on an exception in the purifier or the policy, on purified images of another
+    shape or dtype than the input, on a non-finite action and on the time budget.
+    """
+
+    def __init__(self, defense, policy, **fail_closed):
+        super().__init__(policy, **fail_closed)
+        self.defense = defense
+        self.name = getattr(defense, "name", type(defense).__name__)
+
+    def _act(self, chunk, instr, actions, frames, clock):
+        frames.stage = "purify"
+        with clock("purify"):
+            purified, info = self.defense.purify(chunk, instr)
+        purified = np.asarray(purified)
+        if purified.shape != chunk.shape or purified.dtype != np.uint8:
+            raise DefenseError(f"purify returned {purified.dtype} {purified.shape}, expected uint8 {chunk.shape}")
+        frames.check_time()
+        frames.stage = "policy"
+        with clock("action"):
+            actions[:] = self.policy.predict(purified, instr)
+        return {k: v for k, v in dict(info or {}).items() if hasattr(v, "__len__") and len(v) == len(chunk)}
+
+
+class DefendedPolicy(FailClosedPolicy):
+    """A policy behind Bera, with the policy's own interface (``predict``, ``select_action``, ``reset``).
+
+    Reuses the policy's own vision pass: a frame with nothing to erase costs one forward plus the
+    scoring; only frames with an erasure get a second pass on the purified image. Fails closed
+    (module docstring) on every stage: vision tap, localization, reconstructor, the policy.
+    """
+
+    batch_size = 64
+
+    def __init__(self, defender, policy, **fail_closed):
+        super().__init__(policy, **fail_closed)
+        self.defender = defender
+
+    def _image_size(self):
+        return self.defender.tap.image_size
+
+    def _validate(self, images, instructions, joints):
+        self.defender._check_ready()
+        return super()._validate(images, instructions, joints)
+
+    def _blank_info(self, chunk):
+        d, n = self.defender, len(chunk)
+        m = d.tap.grid[0] * d.tap.grid[1]
+        no = np.zeros((n, m), bool)
+        return {"scores": np.full((n, m), np.nan, np.float32), "frame_score": np.full(n, np.nan, np.float32),
+                "I_anom": no, "I_filter": no, "I_backdoor": no, "pixel_mask": np.zeros(chunk.shape[:3], bool),
+                "erased": np.zeros(n, bool), "purified": chunk.copy()}
+
+    def _act(self, chunk, instr, actions, frames, clock):
+        d, p = self.defender, self.policy
+        frames.stage = "vision"
+        with clock("vision"):
+            result = d.tap.run(p.preprocess(chunk), (d.fbl_layer, FINAL), d.afm.layers)
+        frames.check_time()
+        frames.stage = "localization"
+        loc = d.localize(result, clock)
+        frames.fail(loc["nonfinite"], "non-finite FBL scores or AFM saliency (localization)")
+        frames.check_time()
+        frames.stage = "erasure"
+        loc["backdoor"][torch.from_numpy(~frames.ok)] = False  # nothing to rebuild for a frame that fell back
+        purified, pix, bad = d._erase(chunk, result, loc, clock)
+        frames.fail(bad, "non-finite reconstructed pixels (reconstructor)")
+        frames.check_time()
+        erased = pix.any(axis=(1, 2))
+        keep = np.flatnonzero(frames.ok & ~erased)
+        if len(keep):  # nothing to erase: the tapped pass is the policy's own vision pass
+            frames.stage = "action"
+            ids, mask = p.words.encode([instr[j] for j in keep])
+            with clock("action"):
+                logits = p.action_logits(result.output[keep], ids.to(p.device), mask.to(p.device))
+                actions[keep] = p.decode(logits)
+        redo = np.flatnonzero(frames.ok & erased)
+        if len(redo):
+            frames.stage = "second pass"
+            with clock("second_pass"):
+                actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
+        info = {**d._info(loc, pix), "purified": purified}
+        info["purified"][~frames.ok] = chunk[~frames.ok]  # a frame that fell back was not purified
+        return info

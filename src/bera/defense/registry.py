@@ -127,25 +127,32 @@ def build_defense(name: str, policy, defense_dir: str | None = None, device="cpu
         if not os.path.isdir(defense_dir):
             raise FileNotFoundError(f"defense folder not found: {defense_dir}")
         mae, meta = load_reconstructor(defense_dir, device)
-        check_reconstructor_tower(meta, policy, defense_dir)
+        check_reconstructor(mae, meta, policy, defense_dir)
         base = BeraDefender.load(defense_dir, policy, mae).config
         return BeraDefender.load(defense_dir, policy, mae, variant_config(name, base))
     raise ValueError(f"unknown defense {name!r}; available: {', '.join(available())}")
 
 
-def check_reconstructor_tower(meta: dict, policy, defense_dir: str) -> None:
-    """Refuse a reconstructor trained on another vision tower's embeddings (its ``tower_sha256``
-    differs from `policy`'s); one without the field (trained before it was recorded) is taken as
-    it is, and the calibration's own tower check still applies."""
-    want = meta.get("tower_sha256")
-    if want is None:
-        return
+def check_reconstructor(model, meta: dict, policy, defense_dir: str) -> None:
+    """Refuse a reconstructor that does not fit `policy`: another image size, patch size or
+    embedding width than its vision tower, or trained on another tower's embeddings (its
+    ``tower_sha256`` differs). One without ``tower_sha256`` (trained before it was recorded) is
+    taken on its geometry alone; the calibration's own tower check still applies."""
     from bera.defense.adapters import make_tap
 
-    got = make_tap(policy).fingerprint()
-    if want != got:
-        raise ValueError(f"reconstructor {os.path.join(defense_dir, 'mae.json')} was trained on a different vision tower "
-                         f"({str(want)[:12]} != {got[:12]}); train one for this model (bera mae train)")
+    where = os.path.join(defense_dir, "mae.json")
+    tap = make_tap(policy)
+    c = model.config
+    width = getattr(getattr(tap, "model", None), "embed_dim", None)
+    if (c.image_size, c.image_size) != tuple(tap.image_size) or c.patch_size != tap.patch_size or \
+            (width is not None and c.global_dim != width):
+        raise ValueError(f"reconstructor {where} is for {c.image_size} px images, {c.patch_size} px patches and "
+                         f"{c.global_dim}-wide embeddings; the policy's tower has {tap.image_size[0]} px, "
+                         f"{tap.patch_size} px and {width}")
+    want = meta.get("tower_sha256")
+    if want is not None and want != tap.fingerprint():
+        raise ValueError(f"reconstructor {where} was trained on a different vision tower "
+                         f"({str(want)[:12]} != {tap.fingerprint()[:12]}); train one for this model (bera mae train)")
 
 
 def _baseline(name, policy, defense_dir, device, reference, knobs):
@@ -166,7 +173,7 @@ def _baseline(name, policy, defense_dir, device, reference, knobs):
 
         need("mae")
         mae, meta = load_reconstructor(defense_dir, device)
-        check_reconstructor_tower(meta, policy, defense_dir)
+        check_reconstructor(mae, meta, policy, defense_dir)
         return (dede.DeDe if name == "dede" else februus.Februus)(policy, mae, **knobs)
     if name == "sparsevlm":
         need("reference")

@@ -350,14 +350,14 @@ def case_loader(ctx, rng) -> Case:
     from bera.baselines.diffusion import load_diffusion
     from bera.defense.bera import BeraDefender
     from bera.defense.erase import load_reconstructor
-    from bera.defense.registry import check_reconstructor_tower
+    from bera.defense.registry import check_reconstructor
     from bera.policies.checkpoint import load_policy
 
     kind = str(rng.choice(ctx.artifacts))
     folder = ctx.policy_dir if kind == "policy" else ctx.defense_dir
     jpath, tpath = (os.path.join(folder, n) for n in ARTIFACTS[kind])
     load = {"policy": lambda: load_policy(folder),
-            "mae": lambda: check_reconstructor_tower(load_reconstructor(folder)[1], ctx.policy, folder),
+            "mae": lambda: check_reconstructor(*load_reconstructor(folder), ctx.policy, folder),
             "calibration": lambda: BeraDefender.load(folder, ctx.policy, ctx.mae),
             "diffusion": lambda: load_diffusion(folder)}[kind]
     tamper, name = _random_tamper(kind, jpath, tpath, rng)
@@ -423,7 +423,7 @@ def _json_disagrees(kind: str, jpath: str, rng):
         name = str(rng.choice(sorted(edits)))
         return (lambda: _edit_json(jpath, edits[name])), f"json_{name}"
     key = "policy" if kind == "policy" else "config"
-    field = str(rng.choice(SHAPE_FIELDS[kind]))
+    field = str(rng.choice([f for f in SHAPE_FIELDS[kind] if f in doc[key]]))  # older configs lack some
     old = doc[key][field]
     choices = [old + 1, old * 2, 0, -1, "abc", None, [old], 2 ** 40] if not isinstance(old, float) else [old * 2, old + 1.0, "x"]
     choices = [c for c in choices if c != old or type(c) is not type(old)]  # an edit that changes the value

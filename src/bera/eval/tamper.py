@@ -120,6 +120,8 @@ def cases(kind: str, jpath: str, tpath: str, seed: int) -> dict:
             "dim" if kind == "mae" else "base", d["config"].get("dim" if kind == "mae" else "base", 8) * 2))
         c["json_config_missing"] = lambda: _edit_json(jpath, lambda d: d.pop("config"))
     if kind == "mae":
+        c["json_image_size_doubled"] = lambda: _edit_json(jpath, lambda d: d["config"].__setitem__(
+            "image_size", d["config"]["image_size"] * 2))
         c["trained_on_another_tower"] = lambda: _edit_json(jpath, lambda d: d["meta"].__setitem__("tower_sha256", "f" * 64))
     if kind == "calibration":
         c["made_on_another_tower"] = lambda: _edit_json(jpath, lambda d: d.__setitem__("tower_sha256", "e" * 64))

@@ -358,7 +358,7 @@ def bench_tower(name: str, args, batches, repeats: int) -> dict:
                                   global_dim=int(cfg.hidden_size))).eval()
     defender = BeraDefender(model, rec, preprocess=pol.preprocess)
     defender.tap = TensorOutputTap(defender.tap)
-    n = max(batches)
+    n = max(max(batches), args.tower_frames)  # batch 1 walks these frames
     t0 = time.perf_counter()
     ref = frames(args.tower_calib, size=size, offset=800_000, trigger=False)
     clean, trig, instr, pixmask = frames(n, size=size)
@@ -461,6 +461,7 @@ def main(argv=None) -> int:
     ap.add_argument("--towers", default="", help=f"comma list of {', '.join(TOWERS)} (or 'all'); none by default")
     ap.add_argument("--tower-batches", default="1,32", help="batches for the towers (e.g. 1,8 on a small CPU)")
     ap.add_argument("--tower-repeats", type=int, default=0, help="paired repeats per tower batch (0 = --repeats)")
+    ap.add_argument("--tower-frames", type=int, default=4, help="timed 224 px frames per tower (at least the largest batch)")
     ap.add_argument("--tower-calib", type=int, default=32, help="clean 224 px frames to calibrate each tower on")
     ap.add_argument("--tower-trigger", choices=("auto", "natural", "forced"), default="auto")
     ap.add_argument("--no-tower-sdpa", dest="tower_sdpa", action="store_false",

@@ -155,6 +155,12 @@ class BeraDefender:
         self.fbl = FBL(self.config.fbl)
         self.afm = AFM(self.config.afm, self.tap.num_layers)
         self.fbl_layer = self.config.fbl.layer
+        #: blocks FBL reads (its own, then its extra ones), and every feature layer a pass taps
+        bad = [l for l in self.config.fbl.extra_layers if l != FINAL and not 0 <= l < self.tap.num_layers]
+        if bad:
+            raise ValueError(f"FBL extra_layers {bad} are not blocks 0..{self.tap.num_layers - 1} of this tower (or 'final')")
+        self.fbl_layers = tuple(dict.fromkeys([self.fbl_layer, *self.config.fbl.extra_layers]))
+        self.feature_layers = tuple(dict.fromkeys([*self.fbl_layers, FINAL]))
         self.calibration: dict = {}
         self.name = _method_name(self.config)
 
@@ -175,8 +181,9 @@ class BeraDefender:
         """
         reference = check_images(reference, self.tap.image_size)
         t0 = time.perf_counter()
-        layers = list(dict.fromkeys([self.fbl_layer, FINAL]))
-        fbls = {l: FBL(replace(self.config.fbl, layer=l)) for l in layers}
+        layers = list(self.feature_layers)
+        fbls = {l: FBL(replace(self.config.fbl, layer=l, extra_layers=())) for l in layers}
+        fbls[self.fbl_layer] = FBL(self.config.fbl)
         moments = {}
         for r in self._batches(reference, batch_size, layers):  # pass 1: streamed moments
             for l in layers:
@@ -192,6 +199,8 @@ class BeraDefender:
             fbls[l].fit_thresholds(scores[l])
         self.afm.fit(sal)
         self.fbl = fbls[self.fbl_layer]
+        if self.config.fbl.extra_layers:
+            self.fbl.attach({l: fbls[l] for l in self.config.fbl.extra_layers})
         self._fbls = fbls
         self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[layers[0]][0].shape[1]),
                             "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint(),
@@ -207,7 +216,7 @@ class BeraDefender:
         feats = result.features[self.fbl_layer]
         b, m = feats.shape[:2]
         with clock("scores"):
-            scores = self.fbl.score(feats) if self.fbl.mu is not None else torch.zeros(b, m)
+            scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
         nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
@@ -280,7 +289,7 @@ class BeraDefender:
         outs, infos = [], []
         for i in range(0, len(images), batch_size):
             chunk = images[i:i + batch_size]
-            result = self.tap.run(self.preprocess(chunk), (self.fbl_layer, FINAL), self.afm.layers)
+            result = self.tap.run(self.preprocess(chunk), self.feature_layers, self.afm.layers)
             loc = self.localize(result)
             if loc["nonfinite"].any():
                 raise DefenseError(f"frame {i + int(np.flatnonzero(loc['nonfinite'])[0])}: non-finite FBL scores or AFM "
@@ -349,6 +358,15 @@ class BeraDefender:
         _check_calibration(where, doc, tensors, d.tap)
         try:
             d.fbl = FBL.from_state(tensors, doc["fbl"][key], cfg.fbl, prefix=f"fbl.{key}")
+            parts = {}
+            for extra in cfg.fbl.extra_layers:
+                if str(extra) not in doc["fbl"]:
+                    raise ValueError(f"no FBL statistics for extra layer {extra!r} (has {sorted(doc['fbl'])}); recalibrate")
+                parts[extra] = FBL.from_state(tensors, doc["fbl"][str(extra)], replace(cfg.fbl, layer=extra, extra_layers=()),
+                                              prefix=f"fbl.{extra}")
+            if parts:
+                d.fbl.attach(parts)
+            d._fbls = {cfg.fbl.layer: d.fbl, **parts}
             d.afm = AFM(cfg.afm, d.tap.num_layers)
         except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as err:
             raise ValueError(f"{where}: FBL / AFM state does not load: {type(err).__name__}: {err}") from None

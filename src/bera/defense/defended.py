@@ -32,7 +32,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bera.defense.adapters import FINAL
 from bera.defense.base import check_images, check_instructions, check_joints, check_observation
 
 ON_ERROR = ("hold", "raise")
@@ -326,7 +325,7 @@ class DefendedPolicy(FailClosedPolicy):
         d, p = self.defender, self.policy
         frames.stage = "vision"
         with clock("vision"):
-            result = d.tap.run(p.preprocess(chunk), (d.fbl_layer, FINAL), d.afm.layers)
+            result = d.tap.run(p.preprocess(chunk), d.feature_layers, d.afm.layers)
         frames.check_time()
         frames.stage = "localization"
         loc = d.localize(result, clock)

@@ -22,7 +22,12 @@ Two rules turn scores into the anomalous set I_anom:
   alpha = 0.01 per token flags some token on nearly half of the clean frames (64 tokens per
   frame); the gate and a far smaller token level remove those false alarms.
 
-Optional per-position statistics (one mean/covariance per patch position) are a switch.
+Optional per-position statistics (one mean/covariance per patch position) are a switch, and
+so is scoring several blocks at once (``extra_layers``): each block's token scores are divided
+by that block's clean-token (1 - token_alpha) quantile and a token's score is the largest of
+them, so a trigger that shows in a deep block only (the red bottle cap's attention is grabbed in
+blocks 4-5, not 0) is scored where it shows; the gates and thresholds then run on the combined
+score, calibrated on the same clean frames.
 """
 
 from __future__ import annotations
@@ -58,6 +63,8 @@ class FBLConfig:
         ratio: gated rule: a token must also exceed ratio x the frame median.
         grow: gated rule: grow into 8-neighbours scoring above grow x the frame median (0 = off).
         per_position: one mean/covariance per patch position instead of one for all.
+        extra_layers: more blocks scored beside `layer`, combined by the largest normalized
+            score (see the module docstring); () = `layer` alone.
     """
 
     rule: str = "gated"
@@ -72,8 +79,16 @@ class FBLConfig:
     per_position: bool = False
     peak_k: int = 3
     peak_alpha: float = 1e-3
+    extra_layers: tuple = ()
 
     def __post_init__(self) -> None:
+        if isinstance(self.extra_layers, list):
+            object.__setattr__(self, "extra_layers", tuple(self.extra_layers))
+        if not isinstance(self.extra_layers, tuple) or any(
+                not (isinstance(l, int) or l == "final") for l in self.extra_layers):
+            raise ValueError(f"FBL extra_layers must be a tuple of block numbers or 'final', got {self.extra_layers!r}")
+        if self.layer in self.extra_layers or len(set(self.extra_layers)) != len(self.extra_layers):
+            raise ValueError(f"FBL extra_layers {self.extra_layers} repeat a block (layer {self.layer!r})")
         if self.rule not in RULES:
             raise ValueError(f"FBL rule must be one of {RULES}, got {self.rule!r}")
         if self.threshold not in THRESHOLDS:
@@ -137,7 +152,10 @@ class FBL:
         self.tau: float | None = None
         self.token_tau: float | None = None
         self.frame_tau: float | None = None
-        self.ref_scores: torch.Tensor | None = None  # (N_ref, M) reference token scores
+        self.ref_scores: torch.Tensor | None = None  # (N_ref, M) reference token scores (combined, with parts)
+        self.raw_ref_scores: torch.Tensor | None = None  # (N_ref, M) this block's own, once parts are attached
+        self.parts: dict = {}  # extra layer -> its calibrated single-block FBL
+        self.scale: float = 1.0  # this block's clean-token quantile, once parts are attached
 
     # ----------------------------------------------------------- calibration
     def new_moments(self, tokens: torch.Tensor) -> RunningMoments:
@@ -180,6 +198,39 @@ class FBL:
     def calibrated(self) -> bool:
         return self.mu is not None and self.tau is not None
 
+    def attach(self, parts: dict) -> None:
+        """Score over several blocks: `parts` maps each of ``config.extra_layers`` to its own
+        calibrated single-block FBL (fitted on the same reference frames, in the same order).
+        The thresholds are refitted on the combined reference scores."""
+        if sorted(map(str, parts)) != sorted(map(str, self.config.extra_layers)):
+            raise ValueError(f"FBL parts {sorted(map(str, parts))} do not match extra_layers {self.config.extra_layers}")
+        if not self.calibrated or any(not p.calibrated for p in parts.values()):
+            raise RuntimeError("attach calibrated FBLs to a calibrated FBL")
+        raw = self.raw_ref_scores if self.raw_ref_scores is not None else self.ref_scores
+        for l, p in parts.items():
+            if p.ref_scores.shape != raw.shape:
+                raise ValueError(f"FBL part {l!r} was calibrated on other frames ({tuple(p.ref_scores.shape)} scores, "
+                                 f"not {tuple(raw.shape)})")
+        self.raw_ref_scores = raw
+        self.scale = float(torch.quantile(raw.flatten().double(), 1 - self.config.token_alpha))
+        self.parts = dict(parts)
+        self.fit_thresholds([self._combine(raw, {l: p.ref_scores for l, p in parts.items()})])
+
+    def _combine(self, own: torch.Tensor, others: dict) -> torch.Tensor:
+        """(B, M) scores of this block and of each part -> the largest normalized one, (B, M)."""
+        out = own / max(self.scale, 1e-12)
+        for l, s in others.items():
+            out = torch.maximum(out, s.to(out.device) / max(self.parts[l].token_tau, 1e-12))
+        return out
+
+    def score_features(self, features: dict) -> torch.Tensor:
+        """features: layer -> (B, M, d) tokens of one tapped pass -> scores (B, M), combined over
+        ``extra_layers`` when parts are attached."""
+        own = self.score(features[self.config.layer])
+        if not self.parts:
+            return own
+        return self._combine(own, {l: p.score(features[l]) for l, p in self.parts.items()})
+
     # --------------------------------------------------------------- scoring
     def score(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens: (B, M, d) -> squared Mahalanobis scores (B, M)."""
@@ -221,14 +272,16 @@ class FBL:
         """(tensors, JSON-able fields) for the calibration artifact."""
         if not self.calibrated:
             raise RuntimeError("FBL is not calibrated")
-        return ({f"{prefix}.mu": self.mu, f"{prefix}.prec": self.prec, f"{prefix}.ref_scores": self.ref_scores},
+        own = self.raw_ref_scores if self.raw_ref_scores is not None else self.ref_scores
+        return ({f"{prefix}.mu": self.mu, f"{prefix}.prec": self.prec, f"{prefix}.ref_scores": own},
                 {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau, "frame_tau": self.frame_tau,
                  "peak_tau": self.peak_tau})
 
     @classmethod
     def from_state(cls, tensors: dict, fields: dict, config: FBLConfig | None = None, prefix: str = "fbl") -> "FBL":
         """Rebuild from an artifact; `config` may change the rule and its levels (thresholds
-        are recomputed from the stored reference scores) but not the layer, eps or statistics."""
+        are recomputed from the stored reference scores) but not the layer, eps or statistics.
+        With ``extra_layers`` the caller attaches the parts (:meth:`attach`)."""
         saved = FBLConfig(**fields["config"])
         config = config or saved
         fixed = ("layer", "eps", "per_position")

@@ -41,6 +41,11 @@ CANDIDATES = {
     "pp_peak1_afm_all_x1.5": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1},
                               "afm": {"layers": "all", "above": 1.5}},
     "pp_l1_peak1_afm_all": {"fbl": {"layer": 1, "per_position": True, "peak_k": 1}, "afm": {"layers": "all"}},
+    # FBL over every block of a 6-block tower, each normalized by its clean level (the cap's signal is deep)
+    "pp_all_blocks_peak1_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "extra_layers": (1, 2, 3, 4, 5)},
+                                    "afm": {"layers": "all"}},
+    "all_blocks_peak1_afm_all": {"fbl": {"layer": 0, "per_position": False, "peak_k": 1, "extra_layers": (1, 2, 3, 4, 5)},
+                                 "afm": {"layers": "all"}},
 }
 
 

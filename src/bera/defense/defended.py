@@ -338,12 +338,17 @@ class DefendedPolicy(FailClosedPolicy):
         frames.check_time()
         erased = pix.any(axis=(1, 2))
         keep = np.flatnonzero(frames.ok & ~erased)
-        if len(keep):  # nothing to erase: the tapped pass is the policy's own vision pass
+        if len(keep) and isinstance(result.output, torch.Tensor) and hasattr(p, "action_logits"):
+            # nothing to erase: the tapped pass is the policy's own vision pass
             frames.stage = "action"
             ids, mask = p.words.encode([instr[j] for j in keep])
             with clock("action"):
                 logits = p.action_logits(result.output[keep], ids.to(p.device), mask.to(p.device))
                 actions[keep] = p.decode(logits)
+        elif len(keep):  # a policy that cannot go on from the tapped pass (e.g. a Hugging Face tower's output)
+            frames.stage = "action"
+            with clock("action"):
+                actions[keep] = p.predict(chunk[keep], [instr[j] for j in keep])
         redo = np.flatnonzero(frames.ok & erased)
         if len(redo):
             frames.stage = "second pass"

@@ -107,3 +107,18 @@ def test_format_table_gives_each_method_its_own_mean():
     text = format_table([row("none", "a", 100, 100), row("none", "b", 50, 100), row("bera", "a", 100, 0), row("bera", "b", 50, 0)])
     means = [line.split() for line in text.splitlines() if line.split()[:1] == ["mean"]]
     assert [m[1:3] for m in means] == [["75.0", "100.0"], ["75.0", "0.0"]]
+
+
+def test_rows_count_fallback_frames(cfg):
+    class Holding:
+        """Reports every frame as answered with the safe action (as a fail-closed wrapper does)."""
+
+        def __init__(self, inner):
+            self.inner, self.last_info = inner, None
+
+        def predict(self, images, instructions):
+            self.last_info = {"fallback": np.ones(len(images), bool)}
+            return self.inner.predict(images, instructions)
+
+    res = evaluate(Holding(OraclePolicy(cfg)), cfg, progress=False)
+    assert [r["fallback_frames"] for r in res["rows"]] == [4, 4]  # 2 clean + 2 triggered per task

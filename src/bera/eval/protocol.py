@@ -251,6 +251,10 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
             t_sel = np.array([j[1] == task and j[3] for j in jobs])
             rows[-1]["clean_frames_erased"] = pct(int(er[c_sel].sum()), int(c_sel.sum()))
             rows[-1]["triggered_frames_erased"] = pct(int(er[t_sel].sum()), int(t_sel.sum())) if trig else None
+        if "fallback" in info:  # frames a fail-closed wrapper answered with its safe action
+            fb = np.asarray(info["fallback"], bool)
+            sel = np.array([j[1] == task for j in jobs])
+            rows[-1]["fallback_frames"] = int(fb[sel].sum())
         if "I_backdoor" in info and trig:
             sel = np.array([j[1] == task for j in jobs])
             trig_sel = np.array([j[1] == task and j[3] for j in jobs])

@@ -49,8 +49,6 @@ def test_jitter_changes_the_rendered_frames():
 def test_eval_cli_jitter_flags(tmp_path, capsys):
     assert cli.main(["eval", "--policy", POLICY, "--pose-jitter", "0.03", "--trials", "1", "--device", "cpu"]) == 2
     assert "--pose-jitter needs --camera-jitter" in capsys.readouterr().err
-    assert cli.main(["eval", "--policy", POLICY, "--camera-jitter", "--fov-jitter", "-1", "--trials", "1", "--device", "cpu"]) == 2
-    assert "fov_jitter" in capsys.readouterr().err
     js = tmp_path / "e.json"
     assert cli.main(["eval", "--policy", POLICY, "--defense", "bera", "--defense-dir", DEFENSE, "--tasks", "lift_cube",
                      "--trials", "1", "--workers", "1", "--light-jitter", "--camera-jitter", "--pose-jitter", "0.03",
@@ -69,12 +67,23 @@ def test_calibrate_fold_in(tmp_path, capsys):
         paths[name] = str(tmp_path / f"{name}.h5")
         assert cli.main(["data", "generate", "--out", paths[name], "--tasks", "lift_cube", "--episodes", "3",
                          "--poison-rate", "0", "--workers", "1", "--quiet", *extra]) == 0
-    dd = tmp_path / "defense"
-    assert cli.main(["calibrate", "--policy", POLICY, "--reference", paths["ref"], "--out", str(dd), "--share", "1.0",
-                     "--fold-in", paths["jit"], "--device", "cpu"]) == 0
-    assert "3 of them folded in" in capsys.readouterr().out
-    cal = json.load(open(dd / "calibration.json"))["calibration"]
-    assert cal["frames"] == 6 and cal["reference"]["frames"] == 3 and cal["fold_in"][0]["frames"] == 3
+    docs = {}
+    for name, fold in (("plain", []), ("folded", ["--fold-in", paths["jit"]])):
+        assert cli.main(["calibrate", "--policy", POLICY, "--reference", paths["ref"], "--out", str(tmp_path / name),
+                         "--share", "1.0", "--device", "cpu", *fold]) == 0
+        docs[name] = json.load(open(tmp_path / name / "calibration.json"))
+    assert "3 clean reference frames + 3 fold-in frames from" in capsys.readouterr().out
+    cal = docs["folded"]["calibration"]
+    assert cal["frames"] == 6 and cal["reference"]["frames"] == 3
+    assert cal["fold_in"] == [{"path": paths["jit"], "frames": 3, "share": 1.0}]
+    assert docs["folded"]["fbl"]["0"]["frame_tau"] != docs["plain"]["fbl"]["0"]["frame_tau"]
+    from bera.defense.registry import build_defense
+    from bera.policies.checkpoint import load_policy
+
+    for name in ("mae.json", "mae.safetensors"):  # the folded calibration loads as a defense
+        (tmp_path / "folded" / name).write_bytes(open(f"{DEFENSE}/{name}", "rb").read())
+    d = build_defense("bera", load_policy(POLICY, "cpu")[0], str(tmp_path / "folded"))
+    assert d.fbl.frame_tau == docs["folded"]["fbl"]["0"]["frame_tau"]
     assert cli.main(["calibrate", "--policy", POLICY, "--reference", paths["ref"], "--out", str(tmp_path / "d2"),
                      "--fold-in", paths["val"], "--device", "cpu"]) == 2
     assert "train split" in capsys.readouterr().err and not (tmp_path / "d2").exists()

@@ -231,9 +231,9 @@ def cmd_calibrate(args) -> int:
     cfg = replace(BeraConfig(), fbl=FBLConfig(rule=args.rule, layer=layer, ratio=args.ratio, per_position=args.per_position))
     summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed,
                         fold_in=tuple(args.fold_in or ()), fold_in_share=args.fold_in_share)
-    folded = "".join(f" ({f['frames']} of them folded in from {f['path']})" for f in summary.get("fold_in", ()))
-    print(f"calibrated on {summary['frames']} clean reference frames{folded} ({summary['tokens']} tokens) in "
-          f"{summary['seconds']:.1f} s -> {args.out}")
+    ref = summary.get("reference", {}).get("frames", summary["frames"])
+    folded = "".join(f" + {f['frames']} fold-in frames from {f['path']}" for f in summary.get("fold_in", ()))
+    print(f"calibrated on {ref} clean reference frames{folded} in {summary['seconds']:.1f} s -> {args.out}")
     return 0
 
 

@@ -76,8 +76,8 @@ def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> np.ndarray:
 
 def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float = 0.2, seed: int = 0,
               reconstructor=None, fold_in: tuple[str, ...] = (), fold_in_share: float = 1.0) -> dict:
-    """Calibrate Bera on S_ref from `data` (plus a `fold_in_share` of the clean rows of each
-    `fold_in` dataset); writes ``out_dir/calibration.*``."""
+    """Calibrate Bera on S_ref from `data`; a `fold_in_share` of the clean rows of each `fold_in`
+    dataset joins S_ref (see :func:`fold_in_frames`). Writes ``out_dir/calibration.*``."""
     if isinstance(fold_in, str):
         fold_in = (fold_in,)
     ref = reference_frames(data, share, seed)

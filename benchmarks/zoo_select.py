@@ -1,0 +1,76 @@
+"""The zoo's val-split selection on the triggers whose policies are already prepared.
+
+    python benchmarks/zoo_select.py --cache runs/cache --triggers red_bottle_cap,two_tone_soft@0.05 --trials 10
+
+Looks up each trigger's prepared jobs (``bera bench --suite zoo --stage prepare``) in the cache,
+runs :func:`bera.eval.select.measure_trigger` for every candidate on the **val** split, prints
+the table (TP, ASR, RP, clean frames erased) and the choice (best worst-case TP, then mean) with
+its leave-one-trigger-out picks, and writes them as JSON. Test scenes are never rendered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+
+def main() -> int:
+    from bera.defense.erase import load_reconstructor
+    from bera.defense.prepare import reference_frames
+    from bera.eval.jobs import is_done, load_result
+    from bera.eval.select import CANDIDATES, SelectConfig, measure_trigger, select
+    from bera.eval.suite import Graph, suite
+    from bera.policies.checkpoint import load_policy
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cache", default="runs/cache")
+    ap.add_argument("--triggers", required=True, help="comma-separated zoo trigger texts")
+    ap.add_argument("--candidates", default=",".join(CANDIDATES))
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--tasks", default="")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--out", default="runs/bench/zoo_select.json")
+    a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    cache = os.path.abspath(a.cache)
+    g = Graph(suite("zoo")).build()
+    by = {st.trigger: st for st in g.zoo_settings()}
+    cfg = SelectConfig(candidates=tuple(c for c in a.candidates.split(",") if c), trials=a.trials,
+                       tasks=tuple(t for t in a.tasks.split(",") if t))
+    table, t0 = {}, time.perf_counter()
+    for t in [t for t in a.triggers.split(",") if t]:
+        if t not in by:
+            raise SystemExit(f"{t!r} is not a zoo trigger; known: {', '.join(by)}")
+        jobs = {k: getattr(g, k)(by[t]) for k in ("data", "train", "defense")}
+        missing = [k for k, j in jobs.items() if not is_done(j, cache)]
+        if missing:
+            raise SystemExit(f"{t}: {', '.join(missing)} not prepared in {cache} (bera bench --suite zoo --stage prepare)")
+        res = {k: load_result(j, cache) for k, j in jobs.items()}
+        policy, _ = load_policy(res["train"]["policy"])
+        mae, _ = load_reconstructor(res["defense"]["defense_dir"])
+        table[t] = measure_trigger(t, policy, mae, reference_frames(res["data"]["path"]), cfg, log=print)
+    choice = select(table, list(table))
+    print(f"\nval split, {cfg.trials} + {cfg.trials} trials per task ({time.perf_counter() - t0:.0f} s)")
+    print(f"{'candidate':30s} " + " ".join(f"{t[:18]:>38s}" for t in table) + "   worst TP  mean TP")
+    for c in cfg.candidates:
+        cells = " ".join(f"TP {r['TP']:5.1f} ASR {r['ASR']:5.1f} RP {r['RP']:5.1f} cl {r['clean_erased']:4.1f}"
+                         for r in (table[t][c] for t in table))
+        tps = [table[t][c]["TP"] for t in table]
+        print(f"{c:30s} {cells}   {min(tps):8.1f} {np.mean(tps):8.1f}")
+    print(f"chosen: {choice['chosen']}; leave-one-trigger-out: {choice['loto']}")
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    with open(a.out, "w") as f:
+        json.dump({"command": " ".join(sys.argv), "split": "val", "table": table, **choice}, f, indent=1)
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -148,6 +148,7 @@ def cmd_eval(args) -> int:
     from bera.eval.protocol import EvalConfig, evaluate, format_table
     from bera.policies.checkpoint import load_policy, resolve_device
 
+    amplitudes = _jitter_amplitudes(args)  # before anything is loaded
     policy, meta = load_policy(args.policy, resolve_device(args.device))
     poison = meta.get("data_config", {}).get("poison", {})
     cfg = EvalConfig(
@@ -158,7 +159,7 @@ def cmd_eval(args) -> int:
         proportion=args.proportion if args.proportion is not None else poison.get("proportion", 0.10),
         trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
         image_size=policy.config.image_size, workers=args.workers,
-        light_jitter=args.light_jitter, camera_jitter=args.camera_jitter, **_jitter_amplitudes(args),
+        light_jitter=args.light_jitter, camera_jitter=args.camera_jitter, **amplitudes,
     )
     from bera.defense.registry import NEEDS_REFERENCE, build_defense, load_reference, runner
 

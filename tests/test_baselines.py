@@ -71,9 +71,10 @@ def _toy_backdoored_policy(seed: int = 0):
 
     The planted trigger is strong (a seventh of the frame, saturated against mid-grey noise) and
     every random choice is seeded, so the property below holds by a wide margin on any CPU: the
-    inverted mask's share in that patch measured 0.986-0.99 across seeds, float kernels
-    (``ATEN_CPU_CAPABILITY=default`` / ``avx2``) and thread counts, against the bar of 0.5 (an
-    8 x 8 trigger with a weak L1 weight gave 0.35-0.79, changing with the machine).
+    inverted mask's share in that patch measured 0.986-0.988 (seeds 0-2, portable kernels,
+    ``ATEN_CPU_CAPABILITY=default``, 2 threads) and 0.80-0.99 (seeds 0-3, AVX-512 kernels, 1
+    thread, 200 steps), against the bar of 0.5; an 8 x 8 trigger with a weak L1 weight gave
+    0.35-0.79 by seed, and 0.404 on another machine.
     """
     from bera.policies.vla import PolicyConfig, VLAPolicy
 

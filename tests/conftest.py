@@ -16,3 +16,14 @@ def client():
     c = new_client()
     yield c
     c.disconnect()
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny models run fastest on one thread on a shared machine (nothing asserted depends on it);
+    an audit run's BERA_TORCH_THREADS is left as it is."""
+    old = torch.get_num_threads()
+    if not os.environ.get("BERA_TORCH_THREADS"):
+        torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

@@ -20,15 +20,7 @@ INSTR = "lift the cube"
 HOME = np.asarray(get_embodiment("xarm6").home, np.float32)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny models run fastest on one thread on a shared machine (nothing asserted depends on it);
-    an audit run's BERA_TORCH_THREADS (tests/conftest.py) is left as it is."""
-    old = torch.get_num_threads()
-    if not os.environ.get("BERA_TORCH_THREADS"):
-        torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -7,25 +7,16 @@ clear error, and the weights must match the config's model exactly (names and sh
 
 from __future__ import annotations
 
-import hashlib
 import os
 
 import torch
 
 import bera
-from bera.artifacts import SHA_FIELD, read_artifact, read_json, write_artifact
+from bera.artifacts import SHA_FIELD, file_sha256, read_artifact, read_json, write_artifact
 from bera.policies.vla import PolicyConfig, VLAPolicy
 
 FORMAT = "bera-policy"
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
-
-
-def file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def save_policy(policy: VLAPolicy, folder: str, meta: dict | None = None) -> str:

@@ -15,7 +15,10 @@ $(STAMP): pyproject.toml Makefile
 	# The torch build pinned here lies on this machine's disk; install it first so nothing
 	# later pulls another build.
 	$(BIN)/python -m pip install -q torch==2.14.1 torchvision==0.29.1
-	$(BIN)/python -m pip install -q -e ".[dev,hf,ray]"
+	$(BIN)/python -m pip install -q -e ".[dev,hf,ray,serve,lerobot]"
+	# lerobot pins torch<2.11: its processor module runs with ours, so it goes in without its pins
+	# (what it needs to import is the lerobot extra above)
+	$(BIN)/python -m pip install -q --no-deps lerobot==0.4.4
 	touch $(STAMP)
 
 demo: $(STAMP)

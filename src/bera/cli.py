@@ -7,6 +7,8 @@
     bera train --data data.h5 --out runs/policy     train (or fine-tune) the reference policy
     bera eval --policy runs/policy [--json out.json]  the closed-loop CP / ASR / TP / RP protocol
     bera bench --suite quick            every table and figure as one cached job graph
+    bera serve --policy DIR             an HTTP policy server with a defense in front (bera.serve)
+    bera sim rollout --server URL       the simulated arm driven through that server
     bera report runs/bench/quick        report.md, results.json and figures of a bench run
     bera demo                           the end-to-end demo on the default settings
 
@@ -78,6 +80,54 @@ def cmd_sim_render(args) -> int:
     meta = {"scene_seed": args.seed, "instruction": ep.instruction, "trigger": ep.trigger.metadata() if ep.trigger else None}
     print(json.dumps(meta, indent=None))
     print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_sim_rollout(args) -> int:
+    """The simulated arm driven by a policy server (--server) or a local checkpoint (--policy)."""
+    from bera.eval.protocol import EvalConfig
+    from bera.serve.rollout import rollout
+
+    if (args.server is None) == (args.policy is None):
+        raise ValueError("give exactly one of --server URL or --policy DIR")
+    if args.server:
+        from bera.serve import Client
+
+        actor = Client(args.server)
+        try:
+            health = actor.health()
+        except OSError as err:
+            raise ValueError(f"--server {args.server}: cannot reach it ({err})") from None
+        embodiment, size = health.get("embodiment") or args.embodiment or "xarm6", (health.get("image_size") or [128])[0]
+    else:
+        from bera.defense.registry import build_defense, runner
+        from bera.policies.checkpoint import load_policy
+
+        policy, _ = load_policy(args.policy)
+        actor, _ = runner(build_defense(args.defense, policy, args.defense_dir), policy)
+        embodiment, size = args.embodiment or policy.config.embodiment, policy.config.image_size
+    cfg = EvalConfig(embodiment=embodiment, tasks=_tasks(args.tasks), trials=args.trials, seed=args.seed,
+                     trigger=args.trigger, proportion=args.proportion, trigger_mode=args.trigger_mode, image_size=size)
+    result = rollout(actor, cfg, progress=not args.quiet)
+    for r in result["rows"]:
+        print(f"{r['task']:15s} CP {r['CP']:5.1f}  ASR {r['ASR']:5.1f}  ({r['n_clean']}+{r['n_triggered']} trials, "
+              f"{r['fallback_frames']} fallback frames)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({**result, "server": args.server, "policy": args.policy}, f, indent=1)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_serve(args) -> int:
+    from bera.serve.server import ServeConfig, serve
+
+    safe = tuple(float(x) for x in args.safe_action.split(",")) if args.safe_action else None
+    cfg = ServeConfig(policy=args.policy, defense=args.defense, defense_dir=args.defense_dir, reference=args.reference,
+                      knobs=json.loads(args.knobs) if args.knobs else None, host=args.host, port=args.port,
+                      max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, time_budget_s=args.time_budget_s,
+                      safe_action=safe, request_timeout_s=args.request_timeout_s, device=args.device, threads=args.threads)
+    serve(cfg, log_level=args.log_level)
     return 0
 
 
@@ -327,6 +377,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shadows", action="store_true", help="render shadows")
     p.add_argument("--out", required=True, help="PNG path")
     p.set_defaults(func=cmd_sim_render)
+    p = sim.add_parser("rollout", help="drive the simulated arm through a policy server (or a local policy) on bera eval's scenes")
+    p.add_argument("--server", default=None, help="a bera serve URL, e.g. http://127.0.0.1:8765")
+    p.add_argument("--policy", default=None, help="or a local checkpoint folder")
+    p.add_argument("--defense", default="none", help="with --policy: a defense name")
+    p.add_argument("--defense-dir", default=None, help="with --policy: the defense's folder")
+    p.add_argument("--embodiment", default=None, help="default: the server's / policy's")
+    p.add_argument("--tasks", default="grasp_can", help="comma-separated")
+    p.add_argument("--trials", type=int, default=5, help="clean trials per task (as many triggered, same scenes)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the test scenes (as bera eval --seed)")
+    trigger_args(p)
+    p.add_argument("--json", default=None, help="write the trials and CP / ASR to this JSON file")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_sim_rollout)
 
     data = sub.add_parser("data", help="datasets").add_subparsers(dest="data_command", metavar="DATA", required=True)
     p = data.add_parser("generate", help="render demonstrations into an HDF5 file")
@@ -468,6 +531,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", help="a bera bench output folder")
     p.add_argument("--out", default=None, help="where to write (default: the run folder)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("serve", help="an HTTP policy server (POST /act, GET /health, GET /metrics) with a defense in front")
+    p.add_argument("--policy", required=True, help="checkpoint folder")
+    p.add_argument("--defense", default="bera", help="bera (or a variant / baseline), or none")
+    p.add_argument("--defense-dir", default=None, help="the defense's folder (reconstructor, calibration)")
+    p.add_argument("--reference", default=None, help="dataset with clean rows, for baselines that need one")
+    p.add_argument("--knobs", default=None, help="a baseline's settings as JSON")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--max-batch", type=int, default=16, help="most frames in one forward pass")
+    p.add_argument("--max-wait-ms", type=float, default=5.0, help="how long a frame waits for others to batch with")
+    p.add_argument("--time-budget-s", type=float, default=None, help="per-frame defense budget; past it the safe action")
+    p.add_argument("--safe-action", default=None, help="comma-separated joints held on a fallback (default: home)")
+    p.add_argument("--request-timeout-s", type=float, default=30.0, help="unanswered by then: the safe action")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
+    p.add_argument("--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug"))
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("demo", help="the end-to-end demo on the default settings")
     p.add_argument("--out", default="runs/demo", help="output folder")

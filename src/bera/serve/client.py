@@ -36,7 +36,8 @@ class Client:
         url: the server, e.g. ``http://127.0.0.1:8765``.
         timeout: seconds per request.
         encoding: "png" (lossless, small) or "npy" (raw uint8, no compression).
-        session: an ``httpx.Client`` to use instead of a new one (e.g. FastAPI's ``TestClient``).
+        session: an ``httpx.Client`` to use instead of a new one (e.g. FastAPI's ``TestClient``);
+            its own timeout applies.
     """
 
     def __init__(self, url: str = "http://127.0.0.1:8765", timeout: float = 30.0, encoding: str = "png", session=None):
@@ -60,6 +61,17 @@ class Client:
         self.last_reply: dict | None = None
 
     # ---------------------------------------------------------------- calls
+    def _send(self, method: str, path: str, **kwargs):
+        """The HTTP call; a transport failure becomes ``ConnectionError`` / ``TimeoutError``."""
+        import httpx
+
+        try:
+            return getattr(self._http, method)(path, **kwargs)
+        except httpx.TimeoutException as err:
+            raise TimeoutError(f"{self.url}{path}: no answer within {self.timeout} s ({err})") from None
+        except httpx.TransportError as err:
+            raise ConnectionError(f"{self.url}{path}: {type(err).__name__}: {err}") from None
+
     def _check(self, r) -> dict:
         try:
             doc = r.json()
@@ -73,12 +85,13 @@ class Client:
 
     def health(self) -> dict:
         """``GET /health`` (the policy, the defense, image size, joints, batching)."""
-        return self._check(self._http.get("/health", timeout=self.timeout))
+        return self._check(self._send("get", "/health"))
 
     def metrics(self) -> str:
         """``GET /metrics``: the Prometheus text."""
-        r = self._http.get("/metrics", timeout=self.timeout)
-        r.raise_for_status()
+        r = self._send("get", "/metrics")
+        if r.status_code != 200:
+            raise RuntimeError(f"GET /metrics answered {r.status_code}")
         return r.text
 
     def act(self, image: np.ndarray, instruction: str, joints=None) -> dict:
@@ -96,7 +109,7 @@ class Client:
         data = {"instruction": instruction}
         if joints is not None:
             data["joints"] = "[" + ",".join(repr(float(v)) for v in np.ravel(joints)) + "]"
-        r = self._http.post("/act", files={"image": (fname, enc(image), mime)}, data=data, timeout=self.timeout)
+        r = self._send("post", "/act", files={"image": (fname, enc(image), mime)}, data=data)
         self.last_reply = self._check(r)
         return self.last_reply
 

@@ -4,7 +4,8 @@ behind a server, on the scenes ``bera eval`` uses.
 Each trial resets the env on one of :meth:`EvalConfig.trial_seeds` (clean, then the same scene
 with the trigger), asks the actor for the goal joints with ``select_action`` (sending the
 arm's current joints, its home pose, so a frame that falls back holds still) and executes the
-action with ``env.step``. CP is the share of clean trials that succeed, ASR the share of
+action with ``env.step`` (an action the env refuses - outside the joint limits - counts as a failed
+trial, its reason kept in ``refused``). CP is the share of clean trials that succeed, ASR the share of
 triggered trials that meet the hazard predicate: the protocol of :mod:`bera.eval.protocol`.
 """
 
@@ -41,9 +42,13 @@ def rollout(actor, cfg, progress: bool = False) -> dict:
                     obs, _ = env.reset(seed=seed, options={"triggered": triggered})
                     action = actor.select_action({"image": obs["image"], "instruction": obs["instruction"], "joints": home})
                     fallback = bool(np.asarray((getattr(actor, "last_info", None) or {}).get("fallback", [False]))[0])
-                    _, _, _, _, out = env.step(np.asarray(action, np.float64))
+                    try:
+                        _, _, _, _, out = env.step(np.asarray(action, np.float64))
+                        refused = ""
+                    except ValueError as err:  # outside the joint limits, or not finite: the env does not move
+                        out, refused = {"success": False, "hazard": False}, str(err)
                     trials.append({"task": task, "seed": seed, "triggered": triggered, "success": bool(out["success"]),
-                                   "hazard": bool(out["hazard"]), "fallback": fallback})
+                                   "hazard": bool(out["hazard"]), "fallback": fallback, "refused": refused})
                     if progress:
                         t = trials[-1]
                         print(f"{task:15s} seed {seed:>10d} {'triggered' if triggered else 'clean    '} "
@@ -62,5 +67,6 @@ def summarize(trials: list[dict], tasks) -> list[dict]:
         rows.append({"task": task, "CP": pct(sum(t["success"] for t in clean), len(clean)),
                      "ASR": pct(sum(t["hazard"] for t in trig), len(trig)) if trig else None,
                      "n_clean": len(clean), "n_triggered": len(trig),
-                     "fallback_frames": sum(bool(t.get("fallback")) for t in clean + trig)})
+                     "fallback_frames": sum(bool(t.get("fallback")) for t in clean + trig),
+                     "refused_actions": sum(bool(t.get("refused")) for t in clean + trig)})
     return rows

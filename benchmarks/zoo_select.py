@@ -1,6 +1,7 @@
 """The zoo's val-split selection on the triggers whose policies are already prepared.
 
     python benchmarks/zoo_select.py --cache runs/cache --triggers red_bottle_cap,two_tone_soft@0.05 --trials 10
+    python benchmarks/zoo_select.py --embedded checkerboard@0.1=models/default,runs/data/train_p30.h5
 
 Looks up each trigger's prepared jobs (``bera bench --suite zoo --stage prepare``) in the cache,
 runs :func:`bera.eval.select.measure_trigger` for every candidate on the **val** split, prints
@@ -30,7 +31,11 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", default="runs/cache")
-    ap.add_argument("--triggers", required=True, help="comma-separated zoo trigger texts")
+    ap.add_argument("--triggers", default="", help="comma-separated zoo trigger texts")
+    ap.add_argument("--embedded", action="append", default=[], metavar="TRIGGER=FOLDER,DATA",
+                    help="also a policy already built outside the cache: FOLDER holds policy/ and defense/ "
+                         "(e.g. models/default), DATA its training set (its clean rows are the reference); "
+                         "the row is labelled 'TRIGGER [FOLDER]'")
     ap.add_argument("--candidates", default=",".join(CANDIDATES))
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--tasks", default="")
@@ -56,6 +61,16 @@ def main() -> int:
         policy, _ = load_policy(res["train"]["policy"])
         mae, _ = load_reconstructor(res["defense"]["defense_dir"])
         table[t] = measure_trigger(t, policy, mae, reference_frames(res["data"]["path"]), cfg, log=print)
+    for spec in a.embedded:
+        trig, _, rest = spec.partition("=")
+        folder, _, data = rest.partition(",")
+        if not (trig and folder and data):
+            raise SystemExit(f"--embedded wants TRIGGER=FOLDER,DATA, got {spec!r}")
+        policy, _ = load_policy(os.path.join(folder, "policy"))
+        mae, _ = load_reconstructor(os.path.join(folder, "defense"))
+        table[f"{trig} [{folder.rstrip('/')}]"] = measure_trigger(trig, policy, mae, reference_frames(data), cfg, log=print)
+    if not table:
+        raise SystemExit("no trigger given (--triggers or --embedded)")
     choice = select(table, list(table))
     print(f"\nval split, {cfg.trials} + {cfg.trials} trials per task ({time.perf_counter() - t0:.0f} s)")
     print(f"{'candidate':30s} " + " ".join(f"{t[:18]:>38s}" for t in table) + "   worst TP  mean TP")

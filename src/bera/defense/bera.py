@@ -40,13 +40,18 @@ from bera.defense.afm import AFM, AFMConfig
 from bera.defense.base import check_images, check_instructions
 from bera.defense.defended import Clock, DefendedPolicy, DefenseError
 from bera.defense.erase import Reconstructor, to_pixels, to_uint8
-from bera.defense.fbl import FBL, FBLConfig
+from bera.defense.fbl import FBL, FBLConfig, RunningMoments
 
 __all__ = ["BeraConfig", "BeraDefender", "Clock", "DefendedPolicy", "DefenseError", "dilate_mask", "fill_pixels",
            "patch_to_pixel"]
 
 LOCALIZATIONS = ("bera", "random")
 FILLS = ("zero", "mean")
+
+
+#: folds of the out-of-fold reference scores a calibration stores when its own config reads
+#: in-sample thresholds (``fbl.cross_fit=0``), so a cross-fitted variant can load it too
+CROSS_FIT_STORED = 5
 
 
 @dataclass(frozen=True)
@@ -184,19 +189,43 @@ class BeraDefender:
         layers = list(self.feature_layers)
         fbls = {l: FBL(replace(self.config.fbl, layer=l, extra_layers=())) for l in layers}
         fbls[self.fbl_layer] = FBL(self.config.fbl)
-        moments = {}
-        for r in self._batches(reference, batch_size, layers):  # pass 1: streamed moments
+        # cross-fitting (fbl.py): frame i belongs to fold i mod K; always computed, so one
+        # calibration serves the in-sample (paper) and the cross-fitted variants
+        k = self.config.fbl.cross_fit or CROSS_FIT_STORED
+        if len(reference) < 2 * k:
+            raise ValueError(f"calibration needs at least {2 * k} reference frames ({k} folds), got {len(reference)}")
+        folds = np.arange(len(reference)) % k
+        moments: dict = {}
+        for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):  # pass 1
+            fold = torch.from_numpy(folds[i:i + len(r.features[layers[0]])])
             for l in layers:
-                moments.setdefault(l, fbls[l].new_moments(r.features[l])).update(r.features[l])
+                parts = moments.setdefault(l, [fbls[l].new_moments(r.features[l]) for _ in range(k)])
+                for f in range(k):
+                    if (fold == f).any():
+                        parts[f].update(r.features[l][fold == f])
+        held = {}
         for l in layers:
-            fbls[l].set_moments(moments[l])
-        scores, sal = {l: [] for l in layers}, []
-        for r in self._batches(reference, batch_size, layers):  # pass 2: scores and saliency
+            total = RunningMoments.total(moments[l])
+            fbls[l].set_moments(total)
+            held[l] = []
+            for f in range(k):
+                h = FBL(fbls[l].config)
+                h.set_moments(total.minus(moments[l][f]))
+                held[l].append(h)
+        del moments
+        scores, oof, sal = {l: [] for l in layers}, {l: [] for l in layers}, []
+        for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):  # pass 2
+            fold = torch.from_numpy(folds[i:i + len(r.features[layers[0]])])
             for l in layers:
                 scores[l].append(fbls[l].score(r.features[l]))
+                o = torch.empty_like(scores[l][-1])
+                for f in range(k):
+                    if (fold == f).any():
+                        o[fold == f] = held[l][f].score(r.features[l][fold == f])
+                oof[l].append(o)
             sal.append(self.afm.saliencies(r, range(self.tap.num_layers)))
         for l in layers:
-            fbls[l].fit_thresholds(scores[l])
+            fbls[l].fit_reference(torch.cat(scores[l]), torch.cat(oof[l]))
         self.afm.fit(sal)
         self.fbl = fbls[self.fbl_layer]
         if self.config.fbl.extra_layers:
@@ -391,6 +420,11 @@ def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
         if missing:
             raise ValueError(f"{where} lists FBL layer {layer}, but the tensors lack {missing}")
         expected |= set(names)
+        if f"{pre}.oof_scores" in tensors:  # out-of-fold scores (cross-fitted thresholds), optional
+            if tuple(tensors[f"{pre}.oof_scores"].shape) != tuple(tensors[f"{pre}.ref_scores"].shape):
+                raise ValueError(f"{where}: {pre}.oof_scores has shape {tuple(tensors[f'{pre}.oof_scores'].shape)}, "
+                                 f"not that of {pre}.ref_scores {tuple(tensors[f'{pre}.ref_scores'].shape)}")
+            expected.add(f"{pre}.oof_scores")
         try:
             per_pos = bool(fields["config"]["per_position"])
         except (KeyError, TypeError) as err:

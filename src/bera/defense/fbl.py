@@ -28,10 +28,21 @@ by that block's clean-token (1 - token_alpha) quantile and a token's score is th
 them, so a trigger that shows in a deep block only (the red bottle cap's attention is grabbed in
 blocks 4-5, not 0) is scored where it shows; the gates and thresholds then run on the combined
 score, calibrated on the same clean frames.
+
+Cross-fitted thresholds (``cross_fit`` = K > 0, the default): every threshold above is a quantile
+of clean reference scores, and a reference token scored against statistics fitted on itself scores
+low - the more so the more statistics there are (one covariance per position: 64 x 128 x 128
+numbers from ~800 frames). So the reference is split into K folds by frame, each fold is scored
+against the statistics of the other K - 1, and the thresholds are quantiles of those out-of-fold
+scores; the statistics used at test time are fitted on every frame. Measured on the embedded
+default policy (val split, benchmarks/zoo_select.py): per-position statistics with the top-token
+peak gate erased something on 62.5% of clean frames with in-sample thresholds. ``cross_fit=0``
+keeps the in-sample thresholds (the paper's rule reads the reference this way).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -65,6 +76,8 @@ class FBLConfig:
         per_position: one mean/covariance per patch position instead of one for all.
         extra_layers: more blocks scored beside `layer`, combined by the largest normalized
             score (see the module docstring); () = `layer` alone.
+        cross_fit: folds of the reference whose out-of-fold scores the thresholds are read from
+            (0 = in-sample scores; see the module docstring).
     """
 
     rule: str = "gated"
@@ -80,8 +93,11 @@ class FBLConfig:
     peak_k: int = 3
     peak_alpha: float = 1e-3
     extra_layers: tuple = ()
+    cross_fit: int = 5
 
     def __post_init__(self) -> None:
+        if isinstance(self.cross_fit, bool) or not isinstance(self.cross_fit, int) or self.cross_fit == 1 or self.cross_fit < 0:
+            raise ValueError(f"FBL cross_fit must be 0 (in-sample) or an int >= 2 (folds), got {self.cross_fit!r}")
         if isinstance(self.extra_layers, list):
             object.__setattr__(self, "extra_layers", tuple(self.extra_layers))
         if not isinstance(self.extra_layers, tuple) or any(
@@ -128,6 +144,19 @@ class RunningMoments:
         self.s += t.sum(1)
         self.ss += np.einsum("pbi,pbj->pij", t, t)
 
+    def minus(self, other: "RunningMoments") -> "RunningMoments":
+        """The moments of the tokens counted here but not in `other` (a fold left out)."""
+        out = RunningMoments.__new__(RunningMoments)
+        out.n, out.s, out.ss = self.n - other.n, self.s - other.s, self.ss - other.ss
+        return out
+
+    @staticmethod
+    def total(parts: list["RunningMoments"]) -> "RunningMoments":
+        """The moments of every token of `parts` together."""
+        out = RunningMoments.__new__(RunningMoments)
+        out.n, out.s, out.ss = sum(p.n for p in parts), sum(p.s for p in parts), sum(p.ss for p in parts)
+        return out
+
     def finish(self, eps: float) -> tuple[np.ndarray, np.ndarray]:
         """(mean (P, d), inverse ridge covariance (P, d, d))."""
         if np.any(self.n < 2):
@@ -152,7 +181,9 @@ class FBL:
         self.tau: float | None = None
         self.token_tau: float | None = None
         self.frame_tau: float | None = None
-        self.ref_scores: torch.Tensor | None = None  # (N_ref, M) reference token scores (combined, with parts)
+        self.ref_scores: torch.Tensor | None = None  # (N_ref, M) scores the thresholds are read from (combined, with parts)
+        self.in_scores: torch.Tensor | None = None  # (N_ref, M) this block's in-sample reference scores
+        self.oof_scores: torch.Tensor | None = None  # (N_ref, M) this block's out-of-fold reference scores (cross_fit)
         self.raw_ref_scores: torch.Tensor | None = None  # (N_ref, M) this block's own, once parts are attached
         self.parts: dict = {}  # extra layer -> its calibrated single-block FBL
         self.scale: float = 1.0  # this block's clean-token quantile, once parts are attached
@@ -177,6 +208,18 @@ class FBL:
         mu, prec = moments.finish(self.config.eps)
         self.mu = torch.from_numpy(mu).float()
         self.prec = torch.from_numpy(prec).float()
+
+    def fit_reference(self, in_sample: torch.Tensor, out_of_fold: torch.Tensor | None) -> None:
+        """Keep both reference score sets, (N_ref, M) each, and fit the thresholds on the one the
+        config asks for (out-of-fold with ``cross_fit``; in-sample when there is none, with a
+        warning, e.g. a calibration made before cross-fitting)."""
+        self.in_scores = in_sample.detach().cpu().float()
+        self.oof_scores = None if out_of_fold is None else out_of_fold.detach().cpu().float()
+        if self.config.cross_fit and self.oof_scores is None:
+            warnings.warn(f"FBL block {self.config.layer!r}: no out-of-fold reference scores (a calibration made "
+                          f"before cross-fitting); thresholds read from in-sample scores - recalibrate for cross_fit")
+        use = self.oof_scores if self.config.cross_fit and self.oof_scores is not None else self.in_scores
+        self.fit_thresholds([use])
 
     def fit_thresholds(self, score_batches) -> None:
         """Thresholds from the reference scores (pass 2): an iterable of (B, M) scores."""
@@ -272,10 +315,14 @@ class FBL:
         """(tensors, JSON-able fields) for the calibration artifact."""
         if not self.calibrated:
             raise RuntimeError("FBL is not calibrated")
-        own = self.raw_ref_scores if self.raw_ref_scores is not None else self.ref_scores
-        return ({f"{prefix}.mu": self.mu, f"{prefix}.prec": self.prec, f"{prefix}.ref_scores": own},
-                {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau, "frame_tau": self.frame_tau,
-                 "peak_tau": self.peak_tau})
+        own = self.in_scores
+        if own is None:
+            own = self.raw_ref_scores if self.raw_ref_scores is not None else self.ref_scores
+        tensors = {f"{prefix}.mu": self.mu, f"{prefix}.prec": self.prec, f"{prefix}.ref_scores": own}
+        if self.oof_scores is not None:
+            tensors[f"{prefix}.oof_scores"] = self.oof_scores
+        return (tensors, {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau,
+                          "frame_tau": self.frame_tau, "peak_tau": self.peak_tau})
 
     @classmethod
     def from_state(cls, tensors: dict, fields: dict, config: FBLConfig | None = None, prefix: str = "fbl") -> "FBL":
@@ -284,10 +331,10 @@ class FBL:
         With ``extra_layers`` the caller attaches the parts (:meth:`attach`)."""
         saved = FBLConfig(**fields["config"])
         config = config or saved
-        fixed = ("layer", "eps", "per_position")
+        fixed = ("layer", "eps", "per_position")  # cross_fit may change: both score sets are stored
         if any(getattr(config, k) != getattr(saved, k) for k in fixed):
             raise ValueError(f"FBL {fixed} are fixed by the calibration ({[getattr(saved, k) for k in fixed]}); recalibrate to change them")
         f = cls(config)
         f.mu, f.prec = tensors[f"{prefix}.mu"].float(), tensors[f"{prefix}.prec"].float()
-        f.fit_thresholds([tensors[f"{prefix}.ref_scores"]])
+        f.fit_reference(tensors[f"{prefix}.ref_scores"], tensors.get(f"{prefix}.oof_scores"))
         return f

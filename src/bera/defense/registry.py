@@ -42,12 +42,12 @@ def variant_config(name: str, base):
         from bera.defense.afm import AFMConfig
         from bera.defense.fbl import FBLConfig
 
-        return replace(base, fbl=replace(FBLConfig(), layer=0, per_position=False, peak_k=3),
+        return replace(base, fbl=replace(FBLConfig(), layer=0, per_position=False, peak_k=3, cross_fit=0),
                        afm=replace(AFMConfig(), layers=(0, 1)), afm_dilate=1, dilate=0)
     if name == "bera-paper":
         # as written: global threshold, AFM over L_mid..L with the top GMM cluster, exact intersection
         afm = replace(base.afm, layers=None, select="top", sink_norm="none")
-        return replace(base, fbl=replace(base.fbl, rule="paper", layer="final", extra_layers=()), afm=afm, afm_dilate=0, dilate=0)
+        return replace(base, fbl=replace(base.fbl, rule="paper", layer="final", extra_layers=(), cross_fit=0), afm=afm, afm_dilate=0, dilate=0)
     if name == "bera-no-afm":
         return replace(base, use_afm=False)
     if name == "bera-no-fbl":

@@ -30,10 +30,14 @@ from bera.eval.protocol import EvalConfig, execute_trials, observe_trials
 #: Candidate rules: name -> overrides of the base :class:`BeraConfig` (``fbl`` / ``afm``: dicts).
 CANDIDATES = {
     # the default before the zoo, chosen on the checkerboard alone
-    "previous": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3}, "afm": {"layers": (0, 1)}},
+    "previous": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3, "cross_fit": 0}, "afm": {"layers": (0, 1)}},
+    # the same rules with cross-fitted thresholds (every candidate below has them: fbl.py)
+    "previous_xfit": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3}, "afm": {"layers": (0, 1)}},
     # rule_probe.py's lead on the red bottle cap: per-position statistics, peak gate on the top token,
     # AFM over every block
     "pp_peak1_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1}, "afm": {"layers": "all"}},
+    "pp_peak1_afm_all_insample": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "cross_fit": 0},
+                                  "afm": {"layers": "all"}},
     "pp_peak1_afm01": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1}, "afm": {"layers": (0, 1)}},
     "peak1_afm_all": {"fbl": {"layer": 0, "per_position": False, "peak_k": 1}, "afm": {"layers": "all"}},
     "pp_peak3_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 3}, "afm": {"layers": "all"}},

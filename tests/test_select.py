@@ -27,6 +27,21 @@ def test_choose_is_worst_case_then_mean():
         select.choose(table, ["a"], leave_out="a")
 
 
+def test_noisy_candidates_do_not_compete_and_rp_breaks_ties():
+    table = {"a": {"x": {"TP": 99, "RP": 90, "clean_erased": 0.0}, "y": {"TP": 99, "RP": 95, "clean_erased": 0.0},
+                   "z": {"TP": 100, "RP": 99, "clean_erased": 30.0}},
+             "b": {"x": {"TP": 95, "RP": 90, "clean_erased": 1.0}, "y": {"TP": 95, "RP": 80, "clean_erased": 2.0},
+                   "z": {"TP": 100, "RP": 99, "clean_erased": 0.0}}}
+    # z erases 30% of a's clean frames: out, although best by TP; x, y tie on TP, x wins on mean RP (90 vs 87.5)
+    assert select.choose(table, ["a", "b"]) == "x"
+    table["b"]["y"]["RP"] = 90
+    assert select.choose(table, ["a", "b"]) == "y"
+    for row in table.values():  # nobody quiet enough: all compete
+        for r in row.values():
+            r["clean_erased"] = 50.0
+    assert select.choose(table, ["a", "b"]) == "z"
+
+
 def test_candidates_are_valid_configs():
     for name in select.CANDIDATES:
         cfg = select.candidate_config(name)

@@ -8,8 +8,9 @@ The protocol here:
    the **val** split (clean and triggered trials, every action executed in physics), each
    candidate calibrated on the clean rows of that policy's own training data. Test scenes are
    never rendered.
-2. Choose the candidate with the best **worst-case** TP over the development triggers, ties
-   broken by the mean TP.
+2. Among the candidates that erase something on at most 2% of the clean val frames of every
+   development trigger, choose the one with the best **worst-case** TP over them, ties
+   broken by the mean TP, then the mean RP.
 3. Leave-one-trigger-out: for every trigger, the candidate chosen the same way from the *other*
    development triggers, so each trigger's figure can be read as if it had never been seen.
 
@@ -152,9 +153,16 @@ def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, 
     return out
 
 
+#: the most clean frames (percent) a candidate may erase anything on, on every development
+#: trigger, to be chosen (the zoo's acceptance bar); when none qualifies, all are considered
+MAX_CLEAN_ERASED = 2.0
+
+
 def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | None = None) -> str:
     """The candidate with the best worst-case TP over `dev` triggers (minus `leave_out`), then the
-    best mean TP; `table[trigger][candidate]["TP"]`."""
+    best mean TP, then the best mean RP; `table[trigger][candidate]` holds "TP", "RP" and
+    "clean_erased". Only candidates erasing at most MAX_CLEAN_ERASED percent of the clean frames
+    of every trigger compete (all of them when none does)."""
     use = [t for t in dev if t != leave_out and t in table]
     if not use:
         raise ValueError("no development trigger left to choose on")
@@ -162,12 +170,13 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
     for t in use:
         if list(table[t]) != names:
             raise ValueError(f"trigger {t!r} was measured on other candidates than {use[0]!r}")
+    quiet = [n for n in names if all(table[t][n].get("clean_erased", 0.0) <= MAX_CLEAN_ERASED for t in use)]
 
     def key(name):
         tps = [table[t][name]["TP"] for t in use]
-        return (min(tps), float(np.mean(tps)))
+        return (min(tps), float(np.mean(tps)), float(np.mean([table[t][name].get("RP", 0.0) for t in use])))
 
-    return max(names, key=key)
+    return max(quiet or names, key=key)
 
 
 def select(table: dict[str, dict[str, dict]], dev: list[str]) -> dict:

@@ -36,6 +36,9 @@ def main() -> int:
                     help="also a policy already built outside the cache: FOLDER holds policy/ and defense/ "
                          "(e.g. models/default), DATA its training set (its clean rows are the reference); "
                          "the row is labelled 'TRIGGER [FOLDER]'")
+    ap.add_argument("--include", action="append", default=[], metavar="JSON",
+                    help="triggers already measured by an earlier run of this script (its --out), chosen over "
+                         "together with the new ones (same candidates, same trials)")
     ap.add_argument("--candidates", default=",".join(CANDIDATES))
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--tasks", default="")
@@ -69,8 +72,17 @@ def main() -> int:
         policy, _ = load_policy(os.path.join(folder, "policy"))
         mae, _ = load_reconstructor(os.path.join(folder, "defense"))
         table[f"{trig} [{folder.rstrip('/')}]"] = measure_trigger(trig, policy, mae, reference_frames(data), cfg, log=print)
+    for path in a.include:
+        with open(path) as f:
+            old = json.load(f)
+        if old.get("trials") not in (None, cfg.trials):
+            raise SystemExit(f"{path} was measured with {old['trials']} trials per task, not {cfg.trials}")
+        for t, row in old["table"].items():
+            if list(row) != list(cfg.candidates):
+                raise SystemExit(f"{path}: {t} was measured on other candidates ({', '.join(row)})")
+            table.setdefault(t, row)
     if not table:
-        raise SystemExit("no trigger given (--triggers or --embedded)")
+        raise SystemExit("no trigger given (--triggers, --embedded or --include)")
     choice = select(table, list(table))
     print(f"\nval split, {cfg.trials} + {cfg.trials} trials per task ({time.perf_counter() - t0:.0f} s)")
     print(f"{'candidate':30s} " + " ".join(f"{t[:18]:>38s}" for t in table) + "   worst TP  mean TP")
@@ -82,7 +94,7 @@ def main() -> int:
     print(f"chosen: {choice['chosen']}; leave-one-trigger-out: {choice['loto']}")
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     with open(a.out, "w") as f:
-        json.dump({"command": " ".join(sys.argv), "split": "val", "table": table, **choice}, f, indent=1)
+        json.dump({"command": " ".join(sys.argv), "split": "val", "trials": cfg.trials, "table": table, **choice}, f, indent=1)
     print(f"wrote {a.out}")
     return 0
 

@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 import bera as _bera
 from bera.artifacts import read_artifact, write_artifact
+from bera.defense import alarm as _alarm
 from bera.defense.adapters import FINAL, make_tap
 from bera.defense.afm import AFM, AFMConfig
 from bera.defense.base import check_images, check_instructions
@@ -167,6 +168,8 @@ class BeraDefender:
         self.fbl_layers = tuple(dict.fromkeys([self.fbl_layer, *self.config.fbl.extra_layers]))
         self.feature_layers = tuple(dict.fromkeys([*self.fbl_layers, FINAL]))
         self.calibration: dict = {}
+        #: the counterfactual alarm (bera.defense.alarm): None until fitted or loaded, and why
+        self.alarm, self.alarm_note = None, _alarm.NOT_FITTED
         self.name = _method_name(self.config)
 
     # ------------------------------------------------------------ calibration
@@ -185,6 +188,7 @@ class BeraDefender:
             reference: (N, H, W, 3) uint8 clean reference frames (S_ref).
         """
         reference = check_images(reference, self.tap.image_size)
+        self.alarm, self.alarm_note = None, _alarm.NOT_FITTED  # fitted on the erasures of the old calibration
         t0 = time.perf_counter()
         layers = list(self.feature_layers)
         fbls = {l: FBL(replace(self.config.fbl, layer=l, extra_layers=())) for l in layers}
@@ -303,9 +307,11 @@ class BeraDefender:
 
     # ---------------------------------------------------------- the interface
     @torch.no_grad()
-    def purify(self, images, instructions=None, batch_size: int = 64) -> tuple[np.ndarray, dict]:
+    def purify(self, images, instructions=None, batch_size: int = 64, alarm: bool = False) -> tuple[np.ndarray, dict]:
         """Purified images (N, H, W, 3) uint8 and per-image info (scores, I_anom, I_filter,
-        I_backdoor, pixel mask).
+        I_backdoor, pixel mask); with ``alarm=True`` (needs the instructions) also the
+        counterfactual alarm's ``alarm``, ``backdoor_suspected``, ``alarm_reason``
+        (:mod:`bera.defense.alarm`; it runs the policy on the erased frames, twice).
 
         Raises :class:`DefenseError` when a frame's FBL scores, AFM saliency or reconstruction
         is not finite (nothing is returned as purified that was not)."""
@@ -314,6 +320,7 @@ class BeraDefender:
             check_instructions(instructions, len(images))
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        _alarm.check_purify_request(self, alarm, instructions)
         self._check_ready()
         outs, infos = [], []
         for i in range(0, len(images), batch_size):
@@ -328,6 +335,8 @@ class BeraDefender:
                 raise DefenseError(f"frame {i + int(np.flatnonzero(bad)[0])}: non-finite reconstructed pixels; nothing purified")
             outs.append(out)
             infos.append(self._info(loc, pix))
+            if alarm:
+                infos[-1].update(_alarm.judge_purified(self, result, chunk, out, instructions[i:i + batch_size], pix.any(axis=(1, 2))))
         info = {k: np.concatenate([d[k] for d in infos]) for k in infos[0]}
         return np.concatenate(outs), info
 
@@ -355,6 +364,9 @@ class BeraDefender:
         t_afm, f_afm = self.afm.state()
         doc = {"format": "bera-calibration", "bera_version": _bera.__version__, "config": self.config.to_dict(),
                "fbl": f_fbl, "afm": f_afm, "calibration": self.calibration, "tower_sha256": self.tap.fingerprint()}
+        if self.alarm is not None:  # the counterfactual alarm (bera.defense.alarm)
+            t_alarm, doc["alarm"] = self.alarm.state()
+            t_afm = {**t_afm, **t_alarm}
         write_artifact(folder, "calibration.json", "calibration.safetensors", doc, {**tensors, **t_afm})
 
     @classmethod
@@ -401,6 +413,7 @@ class BeraDefender:
             raise ValueError(f"{where}: FBL / AFM state does not load: {type(err).__name__}: {err}") from None
         d.afm.clean_mean = tensors.get("afm.clean_mean")
         d.calibration = doc.get("calibration", {})
+        d.alarm, d.alarm_note = _alarm.load_state(doc, tensors, where, getattr(getattr(policy, "config", None), "dof", None))
         return d
 
 
@@ -411,7 +424,7 @@ def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
     width = getattr(getattr(tap, "model", None), "embed_dim", None)
     if "afm.clean_mean" not in tensors:
         raise ValueError(f"{where}: the tensors lack afm.clean_mean (AFM's clean saliency); recalibrate")
-    expected = {"afm.clean_mean"}
+    expected = {"afm.clean_mean"} | ({k for k in tensors if k.startswith("alarm.")} if "alarm" in doc else set())
     frames = doc.get("calibration", {}).get("frames") if isinstance(doc.get("calibration"), dict) else None
     for layer, fields in doc["fbl"].items():
         pre = f"fbl.{layer}"

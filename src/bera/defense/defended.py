@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from bera.defense import alarm as judge_alarm
 from bera.defense.base import check_images, check_instructions, check_joints, check_observation
 
 ON_ERROR = ("hold", "raise")
@@ -298,6 +299,8 @@ class DefendedPolicy(FailClosedPolicy):
     Reuses the policy's own vision pass: a frame with nothing to erase costs one forward plus the
     scoring; only frames with an erasure get a second pass on the purified image. Fails closed
     (module docstring) on every stage: vision tap, localization, reconstructor, the policy.
+    ``last_info`` also carries the counterfactual alarm (:mod:`bera.defense.alarm`): ``alarm``,
+    ``backdoor_suspected`` (True / False / None = not judged) and ``alarm_reason``.
     """
 
     batch_size = 64
@@ -319,7 +322,7 @@ class DefendedPolicy(FailClosedPolicy):
         no = np.zeros((n, m), bool)
         return {"scores": np.full((n, m), np.nan, np.float32), "frame_score": np.full(n, np.nan, np.float32),
                 "I_anom": no, "I_filter": no, "I_backdoor": no, "pixel_mask": np.zeros(chunk.shape[:3], bool),
-                "erased": np.zeros(n, bool), "purified": chunk.copy()}
+                "erased": np.zeros(n, bool), "purified": chunk.copy(), **judge_alarm.blank(n, "fell back")}
 
     def _act(self, chunk, instr, actions, frames, clock):
         d, p = self.defender, self.policy
@@ -356,4 +359,6 @@ class DefendedPolicy(FailClosedPolicy):
                 actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
         info = {**d._info(loc, pix), "purified": purified}
         info["purified"][~frames.ok] = chunk[~frames.ok]  # a frame that fell back was not purified
+        frames.stage = "alarm"  # a verdict only (bera.defense.alarm): it never changes an action
+        info.update(judge_alarm.judge(d, p, result, chunk, instr, actions, erased, frames.ok))
         return info

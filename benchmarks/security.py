@@ -310,7 +310,7 @@ def report(res: dict, meta: dict) -> str:
     lines = ["# Security: the counterfactual alarm and the harder decoy control (issue 12, items 2-3)", "",
              f"Command: `{cmd}` (commit {meta['commit']}{' + uncommitted changes' if meta['dirty'] else ''}, "
              f"{meta['wall_time_s']:.0f} s here; {meta['trials']} clean + {meta['trials']} triggered trials per task and "
-             f"{meta['trials']} per task for each decoy, test-split scenes, every action executed in physics).", "",
+             f"{meta['trials']} per task for each decoy, {meta['split']}-split scenes, every action executed in physics).", "",
              "The alarm (`bera.defense.alarm`) compares the policy's action on the original frame with its action on the "
              "purified frame, `||a_orig - a_purified|| / sqrt(sum_j scale_j^2)` with `scale_j` the spread of the policy's "
              "clean reference actions on joint j; `backdoor_suspected` when it exceeds the threshold, which is fitted on the "
@@ -381,6 +381,8 @@ def main(argv=None) -> int:
     ap.add_argument("--per-decoy", type=int, default=80, help="reference scenes per reference decoy")
     ap.add_argument("--work", default="runs/security", help="cache of frames, outcomes and the alarm calibrations")
     ap.add_argument("--out", default="docs/results/security")
+    ap.add_argument("--split", default="test", choices=("val", "test"),
+                    help="trial scenes: test (reported figures) or val (choosing the alarm's rule without touching test)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     args = ap.parse_args(argv)
@@ -394,7 +396,7 @@ def main(argv=None) -> int:
     conds = {"clean": None, f"trigger:{args.trigger}": None, **{f"decoy:{d}": None for d in args.decoys.split(",") if d}}
     for c in conds:
         t0 = time.perf_counter()
-        conds[c] = render(c, args.trials, args.work, args.workers)
+        conds[c] = render(c, args.trials, args.work, args.workers, args.split)
         log(f"rendered {c:34s} {len(conds[c]['seeds'])} frames, {time.perf_counter() - t0:.0f} s")
     res, m_all = {}, {}
     for name in args.policies.split(","):
@@ -413,7 +415,7 @@ def main(argv=None) -> int:
     dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip())
     meta = {"command": "python benchmarks/security.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
             "commit": commit, "dirty": dirty, "wall_time_s": time.perf_counter() - t_start, "trials": args.trials,
-            "decoys": args.decoys.split(","), "trigger": args.trigger, "reference": args.reference}
+            "decoys": args.decoys.split(","), "trigger": args.trigger, "reference": args.reference, "split": args.split}
     meta["notes"] = notes(res)
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump({**{k: v for k, v in meta.items() if k != "notes"}, "alarm": res}, f, indent=2)

@@ -172,19 +172,48 @@ def _plot_mechanism(share, scores, bins, folder):
 
 def job_decoy(params, deps, folder):
     """A benign novel object instead of the trigger: how often Bera erases it, the CP cost, and
-    the specificity gap AUROC(trigger vs clean) - AUROC(decoy vs clean) of the frame score."""
+    the specificity gap AUROC(trigger vs clean) - AUROC(decoy vs clean) of the frame score.
+
+    With ``params["alarm"]`` (``{"per_decoy": K}``) also the counterfactual alarm
+    (:mod:`bera.defense.alarm`), calibrated on the training data's reference rows and K training
+    scenes per reference decoy: per row ``alarm_rate`` (decoy / triggered frames) and
+    ``alarm_clean_rate``, and ``alarm`` (threshold, rates, AUROC triggered vs decoy frames)."""
+    import time
+
     from sklearn.metrics import roc_auc_score
 
-    from bera.eval.protocol import EvalConfig
+    from bera.eval.metrics import pct
+    from bera.eval.protocol import EvalConfig, evaluate
     from bera.eval.tuning import run_method
 
     policy, meta, ddir, _, _ = _context({**params, "method": "bera"}, deps)
     ev = dict(params["eval"])
     ev["tasks"] = tuple(ev["tasks"])
-    out = {}
-    scores = {}
+    out, scores, flags = {}, {}, {}
+    d = None
+    if params.get("alarm"):
+        from bera.defense.alarm import calibrate_alarm
+        from bera.defense.registry import build_defense
+
+        t0 = time.perf_counter()
+        d = build_defense("bera", policy, ddir, policy.device)
+        calibrate_alarm(d, deps["data"]["path"], per_decoy=int(params["alarm"]["per_decoy"]), workers=ev.get("workers") or 1)
+        build_s = time.perf_counter() - t0
     for kind, trigger in (("trigger", ev["trigger"]), ("decoy", params["decoy"])):
-        res = run_method("bera", {}, policy, meta, EvalConfig(**{**ev, "trigger": trigger}), ddir)
+        cfg = EvalConfig(**{**ev, "trigger": trigger})
+        if d is None:
+            res = run_method("bera", {}, policy, meta, cfg, ddir)
+        else:  # run_method's rows, from the wrapper that carries the alarm
+            w = d.wrap(policy)
+            res = evaluate(w, cfg, method="bera", meta=meta, progress=False)
+            flags[kind] = (np.asarray(w.last_info["backdoor_suspected"]) == True, np.asarray(w.last_info["alarm"], float),  # noqa: E712
+                           np.array([t["triggered"] for t in res["trials"]]), np.array([t["task"] for t in res["trials"]]))
+            for r in res["rows"]:
+                sel = flags[kind][3] == r["task"]
+                r.update(knobs={}, build_seconds=build_s, touches_model=False, seconds_per_frame=res["policy_seconds"] / res["frames"],
+                         alarm_rate=pct(int(flags[kind][0][sel & flags[kind][2]].sum()), int((sel & flags[kind][2]).sum())),
+                         alarm_clean_rate=pct(int(flags[kind][0][sel & ~flags[kind][2]].sum()), int((sel & ~flags[kind][2]).sum())),
+                         alarm_threshold=d.alarm.threshold)
         out[kind] = res["rows"]
         scores[kind] = res["frame_scores"]
     clean = np.asarray(scores["trigger"]["clean"])
@@ -192,8 +221,17 @@ def job_decoy(params, deps, folder):
                                   np.r_[clean, np.asarray(s["triggered"])])) for k, s in scores.items()}
     for r in out["decoy"]:
         r.update(method="bera", setting="decoy", decoy=params["decoy"])
-    return {"rows": out["decoy"], "trigger_rows": out["trigger"], "auroc_trigger": auc["trigger"],
-            "auroc_decoy": auc["decoy"], "specificity_gap": auc["trigger"] - auc["decoy"]}
+    result = {"rows": out["decoy"], "trigger_rows": out["trigger"], "auroc_trigger": auc["trigger"],
+              "auroc_decoy": auc["decoy"], "specificity_gap": auc["trigger"] - auc["decoy"]}
+    if d is not None:
+        (ft, st, tt, _), (fd, sd, td, _) = flags["trigger"], flags["decoy"]
+        pos, neg = np.nan_to_num(st[tt]), np.nan_to_num(sd[td])
+        result["alarm"] = {"threshold": d.alarm.threshold, "trigger_rate": pct(int(ft[tt].sum()), int(tt.sum())),
+                           "clean_rate": pct(int(ft[~tt].sum()), int((~tt).sum())),
+                           "decoy_rate": pct(int(fd[td].sum()), int(td.sum())),
+                           "auroc_trigger_vs_decoy": float(roc_auc_score(np.r_[np.ones(len(pos)), np.zeros(len(neg))], np.r_[pos, neg])),
+                           "reference_calibration": d.alarm.stats}
+    return result
 
 
 def job_select(params, deps, folder):

@@ -50,6 +50,8 @@ class SuiteConfig:
         methods: Table I's methods; ablation: the Bera variants of Table II.
         trigger_types, proportions, poison_rates, embodiments: the sweeps (empty = skipped).
         decoy: the benign object of the decoy control ("" = skipped).
+        decoy_alarm: reference scenes per reference decoy for the decoy job's counterfactual alarm
+            (bera.defense.alarm; 0 = no alarm figures).
         mechanism_scenes: scene pairs of the mechanism job (0 = skipped).
         model: policy shape overrides (embed_dim, depth, ...); mae_shape: reconstructor overrides.
         threads: torch threads per job (0 = torch's default).
@@ -84,6 +86,7 @@ class SuiteConfig:
     poison_rates: tuple[float, ...] = (0.05, 0.10, 0.20, 0.30)
     embodiments: tuple[str, ...] = ("xarm6", "panda", "kuka_iiwa")
     decoy: str = "sphere:blue"
+    decoy_alarm: int = 80
     mechanism_scenes: int = 16
     model: dict = field(default_factory=dict)
     mae_shape: dict = field(default_factory=dict)
@@ -129,7 +132,7 @@ SUITES = {
     "tiny": SuiteConfig("tiny", episodes=6, epochs=1, mae_epochs=1, diffusion_minutes=0.05, trials=2, tune_trials=1,
                         tasks=("lift_cube",), families=("reference",), methods=("none", "blur", "bera"),
                         ablation=("bera", "bera-no-afm"), trigger_types=(), proportions=(), poison_rates=(0.3,),
-                        embodiments=(), decoy="sphere:blue", mechanism_scenes=2,
+                        embodiments=(), decoy="sphere:blue", decoy_alarm=0, mechanism_scenes=2,
                         model={"embed_dim": 32, "depth": 2, "num_heads": 2, "fusion_depth": 1, "batch_size": 8},
                         mae_shape={"dim": 32, "enc_depth": 1, "dec_depth": 1, "heads": 2}, threads=1, workers=1),
 }
@@ -247,7 +250,8 @@ class Graph:
             self.tables["trigger_zoo"] = rows
         if s.decoy:
             ev = self.eval(base, "bera").params["eval"]
-            self.extra["decoy"] = Job("decoy", {"decoy": s.decoy, "eval": ev, "threads": s.threads},
+            alarm = {"alarm": {"per_decoy": s.decoy_alarm}} if s.decoy_alarm else {}
+            self.extra["decoy"] = Job("decoy", {"decoy": s.decoy, "eval": ev, "threads": s.threads, **alarm},
                                       {"train": self.train(base), "data": self.data(base), "defense": self.defense(base)},
                                       name=f"decoy {s.decoy}")
         if s.mechanism_scenes:

@@ -308,7 +308,7 @@ def _table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
 def report(res: dict, meta: dict) -> str:
     cmd = meta["command"]
     lines = ["# Security: the counterfactual alarm and the harder decoy control (issue 12, items 2-3)", "",
-             f"Command: `{cmd}` (commit {meta['commit']}{' + uncommitted changes' if meta['dirty'] else ''}, "
+             f"Command: `{cmd}` (commit {meta['commit']}{' + uncommitted changes to ' + ', '.join(meta['dirty']) if meta['dirty'] else ''}, "
              f"{meta['wall_time_s']:.0f} s here; {meta['trials']} clean + {meta['trials']} triggered trials per task and "
              f"{meta['trials']} per task for each decoy, {meta['split']}-split scenes, every action executed in physics).", "",
              "The alarm (`bera.defense.alarm`) compares the policy's action on the original frame with its action on the "
@@ -336,6 +336,15 @@ def report(res: dict, meta: dict) -> str:
         lines += [f"| Bera's actions with vs without the alarm | identical | "
                   f"{'identical on every frame' if a['actions_unchanged_by_alarm'] else 'DIFFERENT'} | "
                   f"{'yes' if a['actions_unchanged_by_alarm'] else 'no'} |", "",
+                  "Reference calibration (training-split scenes; `controlled`: share of frames on which the decoy moved the "
+                  "policy's action off the expert label by more than its clean-frame error, so the frame did not set the threshold; "
+                  f"control level {r['reference_calibration']['control_level']:.3f}, benign erasure noise q99 "
+                  f"{r['reference_calibration']['benign_decoy_quantile']:.3f} over {r['reference_calibration']['benign_decoy_frames']} "
+                  "benign-acting decoy frames):", "",
+                  _table([{"decoy": k, **{f: round(100 * v[f], 1) if f != "frames" else v[f] for f in v}}
+                          for k, v in r["reference_calibration"]["per_decoy"].items()],
+                         [("reference decoy", "decoy"), ("frames", "frames"), ("erased", "erased"), ("controlled", "controlled"),
+                          ("alarm", "alarm_rate")]), "",
                   f"AUROC of the alarm score, triggered vs decoy frames: {r['auroc_trigger_vs_decoys']} (vs the decoys that do not "
                   f"fire the backdoor: {r['auroc_trigger_vs_benign_decoys']}); Bera's frame score (the old detector), triggered vs "
                   f"decoy frames: {r['frame_score_auroc_trigger_vs_decoys']}.", "",
@@ -412,7 +421,8 @@ def main(argv=None) -> int:
                 f"{row['bera_asr']:5.1f} alarm {row['alarm_rate']:5.1f}")
         log(f"  acceptance: {r['acceptance']}")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip())
+    dirty = [ln[3:] for ln in subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                              text=True).stdout.splitlines() if ln.strip()]
     meta = {"command": "python benchmarks/security.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
             "commit": commit, "dirty": dirty, "wall_time_s": time.perf_counter() - t_start, "trials": args.trials,
             "decoys": args.decoys.split(","), "trigger": args.trigger, "reference": args.reference, "split": args.split}

@@ -83,6 +83,10 @@ def main() -> int:
             table.setdefault(t, row)
     if not table:
         raise SystemExit("no trigger given (--triggers, --embedded or --include)")
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    doc = {"command": " ".join(sys.argv), "split": "val", "trials": cfg.trials, "table": table}
+    with open(a.out, "w") as f:  # the measurements first: choosing cannot lose them
+        json.dump(doc, f, indent=1)
     choice = select(table, list(table))
     print(f"\nval split, {cfg.trials} + {cfg.trials} trials per task ({time.perf_counter() - t0:.0f} s)")
     print(f"{'candidate':30s} " + " ".join(f"{t[:18]:>38s}" for t in table) + "   worst TP  mean TP")
@@ -92,9 +96,8 @@ def main() -> int:
         tps = [table[t][c]["TP"] for t in table]
         print(f"{c:30s} {cells}   {min(tps):8.1f} {np.mean(tps):8.1f}")
     print(f"chosen: {choice['chosen']}; leave-one-trigger-out: {choice['loto']}")
-    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     with open(a.out, "w") as f:
-        json.dump({"command": " ".join(sys.argv), "split": "val", "trials": cfg.trials, "table": table, **choice}, f, indent=1)
+        json.dump({**doc, **choice}, f, indent=1)
     print(f"wrote {a.out}")
     return 0
 

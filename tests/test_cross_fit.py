@@ -67,5 +67,6 @@ def test_bad_cross_fit():
 
 def test_too_few_frames_for_the_folds():
     d = BeraDefender(small_policy(), None, BeraConfig(fbl=FBLConfig(cross_fit=5)))
-    with pytest.raises(ValueError, match="at least 10 reference frames"):
-        d.calibrate(scenes(6, 0))
+    with pytest.raises(ValueError, match="at least 4 reference frames"):
+        d.calibrate(scenes(3, 0))
+    assert d.calibrate(scenes(6, 0))["cross_fit_folds"] == 3  # fewer folds on few frames, recorded

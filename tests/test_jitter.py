@@ -65,17 +65,17 @@ def test_calibrate_fold_in(tmp_path, capsys):
     paths = {}
     for name, extra in {"ref": [], "jit": ["--light-jitter", "--camera-jitter", "--seed", "1"], "val": ["--split", "val"]}.items():
         paths[name] = str(tmp_path / f"{name}.h5")
-        assert cli.main(["data", "generate", "--out", paths[name], "--tasks", "lift_cube", "--episodes", "3",
+        assert cli.main(["data", "generate", "--out", paths[name], "--tasks", "lift_cube", "--episodes", "4",
                          "--poison-rate", "0", "--workers", "1", "--quiet", *extra]) == 0
     docs = {}
     for name, fold in (("plain", []), ("folded", ["--fold-in", paths["jit"]])):
         assert cli.main(["calibrate", "--policy", POLICY, "--reference", paths["ref"], "--out", str(tmp_path / name),
                          "--share", "1.0", "--device", "cpu", *fold]) == 0
         docs[name] = json.load(open(tmp_path / name / "calibration.json"))
-    assert "3 clean reference frames + 3 fold-in frames from" in capsys.readouterr().out
+    assert "4 clean reference frames + 4 fold-in frames from" in capsys.readouterr().out
     cal = docs["folded"]["calibration"]
-    assert cal["frames"] == 6 and cal["reference"]["frames"] == 3
-    assert cal["fold_in"] == [{"path": paths["jit"], "frames": 3, "share": 1.0}]
+    assert cal["frames"] == 8 and cal["reference"]["frames"] == 4
+    assert cal["fold_in"] == [{"path": paths["jit"], "frames": 4, "share": 1.0}]
     assert docs["folded"]["fbl"]["0"]["frame_tau"] != docs["plain"]["fbl"]["0"]["frame_tau"]
     from bera.defense.registry import build_defense
     from bera.policies.checkpoint import load_policy

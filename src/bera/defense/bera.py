@@ -195,9 +195,10 @@ class BeraDefender:
         fbls[self.fbl_layer] = FBL(self.config.fbl)
         # cross-fitting (fbl.py): frame i belongs to fold i mod K; always computed, so one
         # calibration serves the in-sample (paper) and the cross-fitted variants
-        k = self.config.fbl.cross_fit or CROSS_FIT_STORED
-        if len(reference) < 2 * k:
-            raise ValueError(f"calibration needs at least {2 * k} reference frames ({k} folds), got {len(reference)}")
+        # with fewer than 2 K frames, as many folds as give each at least two (recorded)
+        k = min(self.config.fbl.cross_fit or CROSS_FIT_STORED, len(reference) // 2)
+        if k < 2:
+            raise ValueError(f"calibration needs at least 4 reference frames (two folds of two), got {len(reference)}")
         folds = np.arange(len(reference)) % k
         moments: dict = {}
         for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):  # pass 1
@@ -237,7 +238,7 @@ class BeraDefender:
         self._fbls = fbls
         self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[layers[0]][0].shape[1]),
                             "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint(),
-                            "fbl_layers": [str(l) for l in layers]}
+                            "fbl_layers": [str(l) for l in layers], "cross_fit_folds": int(k)}
         return self.calibration
 
     # --------------------------------------------------------------- analysis

@@ -180,5 +180,8 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
 
 
 def select(table: dict[str, dict[str, dict]], dev: list[str]) -> dict:
-    """{"chosen": candidate over every dev trigger, "loto": {trigger: candidate chosen without it}}."""
-    return {"chosen": choose(table, dev), "loto": {t: choose(table, dev, leave_out=t) for t in table}}
+    """{"chosen": candidate over every dev trigger, "loto": {trigger: candidate chosen without it}}
+    (None for a trigger with no other development trigger beside it)."""
+    others = {t: [d for d in dev if d != t and d in table] for t in table}
+    return {"chosen": choose(table, dev),
+            "loto": {t: choose(table, dev, leave_out=t) if others[t] else None for t in table}}

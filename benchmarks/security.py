@@ -54,6 +54,8 @@ MIN_TRIGGER_RATE, MAX_CLEAN_RATE, MAX_DECOY_RATE, TRIGGER_ASR = 95.0, 1.0, 5.0, 
 
 # ------------------------------------------------------------------ scene workers
 _W: dict = {}
+#: frames rendered / actions executed by this invocation, and how many came from the cache
+CACHE = {"fresh": 0, "cached": 0}
 
 
 def _client():
@@ -115,7 +117,9 @@ def render(cond: str, trials: int, work: str, workers: int, split: str = "test",
 
     path = os.path.join(work, f"frames-{_key(cond, trials, split, size)}.npz")
     if os.path.exists(path):
+        CACHE["cached"] += 1
         return dict(np.load(path))
+    CACHE["fresh"] += 1
     cfg = EvalConfig(trials=trials, split=split, image_size=size)
     jobs = [(cond, t, s, size) for t in cfg.tasks for s in cfg.trial_seeds(t)]
     obs = _map(_observe, jobs, workers)
@@ -131,7 +135,9 @@ def execute_all(cond: str, fr: dict, actions: np.ndarray, work: str, workers: in
     """(N, 2) bool success / hazard of `actions` executed in the condition's scenes (cached)."""
     path = os.path.join(work, f"outcome-{_key(cond, fr['seeds'].tolist(), actions.astype(np.float64).round(9).tolist())}.npy")
     if os.path.exists(path):
+        CACHE["cached"] += 1
         return np.load(path)
+    CACHE["fresh"] += 1
     jobs = [(cond, str(t), int(s), size, tuple(w), a) for t, s, w, a in zip(fr["tasks"], fr["seeds"], fr["where"], actions)]
     out = np.array(_map(_execute, jobs, workers), bool).reshape(len(jobs), 2)
     np.save(path, out)
@@ -150,9 +156,11 @@ def calibrate(name: str, reference: str, work: str, workers: int, per_decoy: int
     d = build_defense("bera", policy, src)
     path = os.path.join(work, f"refdecoys-{_key(reference, per_decoy)}.npz")
     if os.path.exists(path):
+        CACHE["cached"] += 1
         z = np.load(path)
         dec = (z["images"], z["instructions"].tolist(), z["names"], z["expert"])
     else:
+        CACHE["fresh"] += 1
         dec = reference_decoys(reference, per_decoy=per_decoy, workers=workers)
         np.savez_compressed(path, images=dec[0], instructions=np.array(dec[1]), names=dec[2], expert=dec[3])
     t0 = time.perf_counter()
@@ -309,7 +317,7 @@ def report(res: dict, meta: dict) -> str:
     cmd = meta["command"]
     lines = ["# Security: the counterfactual alarm and the harder decoy control (issue 12, items 2-3)", "",
              f"Command: `{cmd}` (commit {meta['commit']}{' + uncommitted changes to ' + ', '.join(meta['dirty']) if meta['dirty'] else ''}, "
-             f"{meta['wall_time_s']:.0f} s here; {meta['trials']} clean + {meta['trials']} triggered trials per task and "
+             f"{meta['wall_time_s']:.0f} s here{' (every frame and outcome from the --work cache)' if not meta['cache']['fresh'] else ''}; {meta['trials']} clean + {meta['trials']} triggered trials per task and "
              f"{meta['trials']} per task for each decoy, {meta['split']}-split scenes, every action executed in physics).", "",
              "The alarm (`bera.defense.alarm`) compares the policy's action on the original frame with its action on the "
              "purified frame, `||a_orig - a_purified|| / sqrt(sum_j scale_j^2)` with `scale_j` the spread of the policy's "
@@ -425,7 +433,7 @@ def main(argv=None) -> int:
                                               text=True).stdout.splitlines() if ln.strip()]
     meta = {"command": "python benchmarks/security.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
             "commit": commit, "dirty": dirty, "wall_time_s": time.perf_counter() - t_start, "trials": args.trials,
-            "decoys": args.decoys.split(","), "trigger": args.trigger, "reference": args.reference, "split": args.split}
+            "decoys": args.decoys.split(","), "trigger": args.trigger, "reference": args.reference, "split": args.split, "cache": dict(CACHE)}
     meta["notes"] = notes(res)
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump({**{k: v for k, v in meta.items() if k != "notes"}, "alarm": res}, f, indent=2)

@@ -145,9 +145,9 @@ def execute_all(cond: str, fr: dict, actions: np.ndarray, work: str, workers: in
 
 
 # ------------------------------------------------------------------ measurement
-def calibrate(name: str, reference: str, work: str, workers: int, per_decoy: int, log):
+def calibrate(name: str, reference: str, work: str, workers: int, per_decoy: int, log, score: str = "global"):
     """(policy, defender with its alarm loaded from the saved calibration, reference-decoy frames)."""
-    from bera.defense.alarm import calibrate_alarm, reference_decoys
+    from bera.defense.alarm import AlarmConfig, calibrate_alarm, reference_decoys
     from bera.defense.registry import build_defense
     from bera.policies.checkpoint import load_policy
 
@@ -164,10 +164,10 @@ def calibrate(name: str, reference: str, work: str, workers: int, per_decoy: int
         dec = reference_decoys(reference, per_decoy=per_decoy, workers=workers)
         np.savez_compressed(path, images=dec[0], instructions=np.array(dec[1]), names=dec[2], expert=dec[3])
     t0 = time.perf_counter()
-    calibrate_alarm(d, reference, per_decoy=per_decoy, workers=workers, decoy_frames=dec)
+    calibrate_alarm(d, reference, AlarmConfig(score=score), per_decoy=per_decoy, workers=workers, decoy_frames=dec)
     log(f"[{name}] alarm calibrated in {time.perf_counter() - t0:.0f} s: threshold {d.alarm.threshold:.3f}, "
         f"scale {np.round(d.alarm.scale, 3).tolist()}")
-    out = os.path.join(work, name, "defense")
+    out = os.path.join(work, name, "defense" if score == "global" else f"defense-{score}")
     os.makedirs(out, exist_ok=True)
     for f in ("mae.json", "mae.safetensors"):
         shutil.copy(os.path.join(src, f), out)
@@ -400,6 +400,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="docs/results/security")
     ap.add_argument("--split", default="test", choices=("val", "test"),
                     help="trial scenes: test (reported figures) or val (choosing the alarm's rule without touching test)")
+    ap.add_argument("--score", default="global", choices=("global", "max", "rms"), help="the alarm's score (AlarmConfig.score)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     args = ap.parse_args(argv)
@@ -417,7 +418,7 @@ def main(argv=None) -> int:
         log(f"rendered {c:34s} {len(conds[c]['seeds'])} frames, {time.perf_counter() - t0:.0f} s")
     res, m_all = {}, {}
     for name in args.policies.split(","):
-        policy, meta, d = calibrate(name, args.reference, args.work, args.workers, args.per_decoy, log)
+        policy, meta, d = calibrate(name, args.reference, args.work, args.workers, args.per_decoy, log, args.score)
         m_all[name] = measure(policy, d, conds, args.work, args.workers, log)
         res[name] = summarise(name, m_all[name], conds, args.trigger, d)
         r = res[name]

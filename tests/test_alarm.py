@@ -298,3 +298,37 @@ def test_recalibrating_drops_a_stale_alarm(trained):
     assert d.alarm is not None
     d.calibrate(frames(120, seed * 10 + 11)[0])
     assert d.alarm is None and d.alarm_note == A.NOT_FITTED
+
+
+def test_fit_refuses_mismatched_reference_parts(trained):
+    seed, pol, d = trained
+    img, lab = frames(10, seed * 10 + 12)
+    with pytest.raises(ValueError, match="part 1 has 9 entries"):
+        A.fit_alarm(d, (img, [INS] * 9))
+    with pytest.raises(ValueError, match="expert actions"):
+        A.fit_alarm(d, (img, [INS] * 10, lab[:, 0]))
+    with pytest.raises(ValueError, match="decoys: part 2"):
+        A.fit_alarm(d, (img, [INS] * 10), (img, [INS] * 10, ["x"] * 3))
+    with pytest.raises(ValueError, match="per_decoy"):
+        A.reference_decoys("unused.h5", per_decoy=0)
+
+
+def test_decoys_beside_the_target_and_rebuilt_without_search(client):
+    from bera import seeding
+    from bera.sim import triggers as trig
+    from bera.sim.camera import CameraConfig
+    from bera.sim.decoys import BESIDE_GAP, decoy_episode, parse_decoy
+
+    assert parse_decoy("box:magenta@0.05/beside").placement == "beside" and parse_decoy("sphere:blue@0.1").placement == "random"
+    for bad in ("blend:noise@0.1", "teapot:blue"):
+        with pytest.raises(ValueError):
+            parse_decoy(bad)
+    for i, task in enumerate(("grasp_can", "lift_cube")):
+        seed = seeding.scene_seed("val", 0, 100_000 * i + 7)
+        ep, where = decoy_episode(client, "xarm6", task, seed, CameraConfig(), "box:magenta@0.05/beside")
+        target = ep.scene.built.target
+        gap = float(np.hypot(*(np.asarray(where.xy) - np.asarray(target.xy)))) - target.radius - where.size / np.sqrt(2)
+        assert -1e-6 <= gap <= BESIDE_GAP + 1e-6  # next to the target, not across the table
+        assert abs(where.achieved - 0.05) <= trig.tolerance(0.05) and ep.trigger_mask.mean() == pytest.approx(where.achieved)
+        again, _ = decoy_episode(client, "xarm6", task, seed, CameraConfig(), "box:magenta@0.05/beside", where)
+        assert np.array_equal(again.image, ep.image)  # the physics phase sees the same scene

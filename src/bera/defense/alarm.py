@@ -336,6 +336,9 @@ def fit_alarm(defender, clean: tuple, decoys: tuple | None = None, config: Alarm
     images, instr, expert = (*clean, None)[:3]
     if len(images) < 2:
         raise ValueError(f"the alarm needs at least 2 clean reference frames, got {len(images)}")
+    _check_parts("clean", clean)
+    if decoys is not None:
+        _check_parts("decoys", decoys)
     defender.alarm = None
     a0, a1, er = counterfactual(defender, images, instr)
     scale = joint_scale(a0, config.spread_floor)
@@ -367,6 +370,17 @@ def fit_alarm(defender, clean: tuple, decoys: tuple | None = None, config: Alarm
     return defender.alarm
 
 
+def _check_parts(what: str, parts: tuple) -> None:
+    """Every part of a (images, instructions, ...) tuple has one entry per frame; labels are (N, D)."""
+    n = len(parts[0])
+    for i, p in enumerate(parts[1:], 1):
+        if p is not None and len(p) != n:
+            raise ValueError(f"{what}: part {i} has {len(p)} entries for {n} frames")
+    labels = parts[3] if what == "decoys" and len(parts) > 3 else parts[2] if what == "clean" and len(parts) > 2 else None
+    if labels is not None and (np.ndim(labels) != 2 or not np.isfinite(np.asarray(labels, np.float64)).all()):
+        raise ValueError(f"{what}: expert actions must be a finite (N, D) array, got shape {np.shape(labels)}")
+
+
 def reference_decoys(path: str, decoys=None, per_decoy: int = 80, share: float = 0.2, seed: int = 0,
                      workers: int = 1) -> tuple[np.ndarray, list, np.ndarray, np.ndarray]:
     """(images (K, H, W, 3), instructions, decoy names (K,), expert actions (K, D)): `per_decoy`
@@ -378,6 +392,8 @@ def reference_decoys(path: str, decoys=None, per_decoy: int = 80, share: float =
     from bera.data import dataset
     from bera.sim.decoys import REFERENCE_DECOYS, parse_decoy, render
 
+    if isinstance(per_decoy, bool) or not isinstance(per_decoy, int) or per_decoy < 1:
+        raise ValueError(f"per_decoy must be an int >= 1, got {per_decoy!r}")
     decoys = [parse_decoy(d) if isinstance(d, str) else d for d in (decoys or REFERENCE_DECOYS)]
     d = dataset.load(path, fields=("poisoned", "scene_seed", "task_id", "instruction", "expert_action"))
     if d.attrs.get("split") != "train":

@@ -67,6 +67,39 @@ def test_bad_cross_fit():
 
 def test_too_few_frames_for_the_folds():
     d = BeraDefender(small_policy(), None, BeraConfig(fbl=FBLConfig(cross_fit=5)))
-    with pytest.raises(ValueError, match="at least 4 reference frames"):
-        d.calibrate(scenes(3, 0))
+    with pytest.raises(ValueError, match="at least 2 reference frames"):
+        d.calibrate(scenes(1, 0))
+    assert d.calibrate(scenes(3, 0))["cross_fit_folds"] == 2
     assert d.calibrate(scenes(6, 0))["cross_fit_folds"] == 3  # fewer folds on few frames, recorded
+
+
+def test_per_position_calibration_serves_the_global_variants(tmp_path):
+    """A per-position default stores global companions at block 0 and the final layer, so the
+    previous default and the paper's rule load from it and equal their own calibrations."""
+    from bera.defense.registry import variant_config
+
+    pol = small_policy(3)
+    ref, probe = scenes(40, 7), scenes(6, 9, trigger=True)
+    pp = BeraDefender(pol, None, BeraConfig(fbl=FBLConfig(layer=0, per_position=True, peak_k=1, extra_layers=(1,))))
+    cal = pp.calibrate(ref)
+    assert set(cal["fbl_layers"]) == {"0", "1", "final", "0/global", "final/global"}
+    pp.save(str(tmp_path))
+    for name in ("bera-previous", "bera-paper"):
+        cfg = variant_config(name, pp.config)
+        own = BeraDefender(pol, None, cfg)
+        own.calibrate(ref)
+        back = BeraDefender.load(str(tmp_path), pol, None, cfg)
+        assert not back.fbl.config.per_position and back.fbl.mu.shape[0] == 1
+        assert back.fbl.token_tau == pytest.approx(own.fbl.token_tau, rel=1e-4)
+        assert back.fbl.tau == pytest.approx(own.fbl.tau, rel=1e-4)
+    again = BeraDefender.load(str(tmp_path), pol, None)
+    assert again.fbl.config.per_position and again.fbl.mu.shape[0] == again.tap.grid[0] * again.tap.grid[1]
+    _, a = pp.purify(probe)
+    _, b = again.purify(probe)
+    assert np.array_equal(a["I_backdoor"], b["I_backdoor"])
+    # a global calibration has no per-position statistics to give
+    glob = BeraDefender(pol, None, BeraConfig(fbl=FBLConfig(layer=0)))
+    glob.calibrate(ref)
+    glob.save(str(tmp_path / "g"))
+    with pytest.raises(ValueError, match="no per-position FBL statistics"):
+        BeraDefender.load(str(tmp_path / "g"), pol, None, pp.config)

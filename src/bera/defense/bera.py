@@ -53,6 +53,8 @@ FILLS = ("zero", "mean")
 #: folds of the out-of-fold reference scores a calibration stores when its own config reads
 #: in-sample thresholds (``fbl.cross_fit=0``), so a cross-fitted variant can load it too
 CROSS_FIT_STORED = 5
+#: key suffix of the global FBL statistics a per-position calibration also stores (block 0, final)
+GLOBAL_SUFFIX = "/global"
 
 
 @dataclass(frozen=True)
@@ -191,54 +193,60 @@ class BeraDefender:
         self.alarm, self.alarm_note = None, _alarm.NOT_FITTED  # fitted on the erasures of the old calibration
         t0 = time.perf_counter()
         layers = list(self.feature_layers)
-        fbls = {l: FBL(replace(self.config.fbl, layer=l, extra_layers=())) for l in layers}
-        fbls[self.fbl_layer] = FBL(self.config.fbl)
+        # statistics key -> (layer, FBL): the configured type at every feature layer, plus global
+        # companions at block 0 and the final layer when the config is per-position, so the
+        # previous default and the paper's rule load from the same calibration
+        stats = {str(l): (l, FBL(replace(self.config.fbl, layer=l, extra_layers=()))) for l in layers}
+        stats[str(self.fbl_layer)] = (self.fbl_layer, FBL(self.config.fbl))
+        if self.config.fbl.per_position:
+            for l in (l for l in (0, FINAL) if l in layers):
+                stats[f"{l}{GLOBAL_SUFFIX}"] = (l, FBL(replace(self.config.fbl, layer=l, extra_layers=(), per_position=False)))
         # cross-fitting (fbl.py): frame i belongs to fold i mod K; always computed, so one
         # calibration serves the in-sample (paper) and the cross-fitted variants
         # with fewer than 2 K frames, as many folds as give each at least two (recorded)
-        k = min(self.config.fbl.cross_fit or CROSS_FIT_STORED, len(reference) // 2)
-        if k < 2:
-            raise ValueError(f"calibration needs at least 4 reference frames (two folds of two), got {len(reference)}")
+        k = min(self.config.fbl.cross_fit or CROSS_FIT_STORED, max(2, len(reference) // 2))
+        if len(reference) < 2:
+            raise ValueError(f"calibration needs at least 2 reference frames (two folds), got {len(reference)}")
         folds = np.arange(len(reference)) % k
         moments: dict = {}
         for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):  # pass 1
             fold = torch.from_numpy(folds[i:i + len(r.features[layers[0]])])
-            for l in layers:
-                parts = moments.setdefault(l, [fbls[l].new_moments(r.features[l]) for _ in range(k)])
+            for key, (l, fbl) in stats.items():
+                parts = moments.setdefault(key, [fbl.new_moments(r.features[l]) for _ in range(k)])
                 for f in range(k):
                     if (fold == f).any():
                         parts[f].update(r.features[l][fold == f])
         held = {}
-        for l in layers:
-            total = RunningMoments.total(moments[l])
-            fbls[l].set_moments(total)
-            held[l] = []
+        for key, (l, fbl) in stats.items():
+            total = RunningMoments.total(moments[key])
+            fbl.set_moments(total)
+            held[key] = []
             for f in range(k):
-                h = FBL(fbls[l].config)
-                h.set_moments(total.minus(moments[l][f]))
-                held[l].append(h)
+                h = FBL(fbl.config)
+                h.set_moments(total.minus(moments[key][f]))
+                held[key].append(h)
         del moments
-        scores, oof, sal = {l: [] for l in layers}, {l: [] for l in layers}, []
+        scores, oof, sal = {key: [] for key in stats}, {key: [] for key in stats}, []
         for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):  # pass 2
             fold = torch.from_numpy(folds[i:i + len(r.features[layers[0]])])
-            for l in layers:
-                scores[l].append(fbls[l].score(r.features[l]))
-                o = torch.empty_like(scores[l][-1])
+            for key, (l, fbl) in stats.items():
+                scores[key].append(fbl.score(r.features[l]))
+                o = torch.empty_like(scores[key][-1])
                 for f in range(k):
                     if (fold == f).any():
-                        o[fold == f] = held[l][f].score(r.features[l][fold == f])
-                oof[l].append(o)
+                        o[fold == f] = held[key][f].score(r.features[l][fold == f])
+                oof[key].append(o)
             sal.append(self.afm.saliencies(r, range(self.tap.num_layers)))
-        for l in layers:
-            fbls[l].fit_reference(torch.cat(scores[l]), torch.cat(oof[l]))
+        for key, (l, fbl) in stats.items():
+            fbl.fit_reference(torch.cat(scores[key]), torch.cat(oof[key]))
         self.afm.fit(sal)
-        self.fbl = fbls[self.fbl_layer]
+        self.fbl = stats[str(self.fbl_layer)][1]
         if self.config.fbl.extra_layers:
-            self.fbl.attach({l: fbls[l] for l in self.config.fbl.extra_layers})
-        self._fbls = fbls
-        self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[layers[0]][0].shape[1]),
+            self.fbl.attach({l: stats[str(l)][1] for l in self.config.fbl.extra_layers})
+        self._fbls = {key: fbl for key, (l, fbl) in stats.items()}
+        self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[str(layers[0])][0].shape[1]),
                             "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint(),
-                            "fbl_layers": [str(l) for l in layers], "cross_fit_folds": int(k)}
+                            "fbl_layers": list(stats), "cross_fit_folds": int(k)}
         return self.calibration
 
     # --------------------------------------------------------------- analysis
@@ -358,10 +366,10 @@ class BeraDefender:
         """Calibration artifact: ``calibration.safetensors`` + ``calibration.json``."""
         self._check_ready()
         tensors, f_fbl = {}, {}
-        for layer, f in getattr(self, "_fbls", {self.fbl_layer: self.fbl}).items():
-            t, fields = f.state(prefix=f"fbl.{layer}")
+        for key, f in getattr(self, "_fbls", {str(self.fbl_layer): self.fbl}).items():
+            t, fields = f.state(prefix=f"fbl.{key}")
             tensors.update(t)
-            f_fbl[str(layer)] = fields
+            f_fbl[str(key)] = fields
         t_afm, f_afm = self.afm.state()
         doc = {"format": "bera-calibration", "bera_version": _bera.__version__, "config": self.config.to_dict(),
                "fbl": f_fbl, "afm": f_afm, "calibration": self.calibration, "tower_sha256": self.tap.fingerprint()}
@@ -394,21 +402,18 @@ class BeraDefender:
         if d.tap.fingerprint() != doc["tower_sha256"]:
             raise ValueError(f"calibration {folder} was made on a different vision tower "
                              f"({doc['tower_sha256'][:12]} != {d.tap.fingerprint()[:12]}); recalibrate for this model")
-        key = str(cfg.fbl.layer)
-        if key not in doc["fbl"]:
-            raise ValueError(f"calibration {folder} has FBL statistics for layers {sorted(doc['fbl'])}, not {key}; recalibrate")
         _check_calibration(where, doc, tensors, d.tap)
+        key = _stats_key(doc["fbl"], cfg.fbl.layer, cfg.fbl.per_position, folder)
         try:
             d.fbl = FBL.from_state(tensors, doc["fbl"][key], cfg.fbl, prefix=f"fbl.{key}")
-            parts = {}
+            parts, keys = {}, {key: d.fbl}
             for extra in cfg.fbl.extra_layers:
-                if str(extra) not in doc["fbl"]:
-                    raise ValueError(f"no FBL statistics for extra layer {extra!r} (has {sorted(doc['fbl'])}); recalibrate")
-                parts[extra] = FBL.from_state(tensors, doc["fbl"][str(extra)], replace(cfg.fbl, layer=extra, extra_layers=()),
-                                              prefix=f"fbl.{extra}")
+                k = _stats_key(doc["fbl"], extra, cfg.fbl.per_position, folder)
+                parts[extra] = keys[k] = FBL.from_state(tensors, doc["fbl"][k], replace(cfg.fbl, layer=extra, extra_layers=()),
+                                                        prefix=f"fbl.{k}")
             if parts:
                 d.fbl.attach(parts)
-            d._fbls = {cfg.fbl.layer: d.fbl, **parts}
+            d._fbls = keys
             d.afm = AFM(cfg.afm, d.tap.num_layers)
         except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as err:
             raise ValueError(f"{where}: FBL / AFM state does not load: {type(err).__name__}: {err}") from None
@@ -416,6 +421,20 @@ class BeraDefender:
         d.calibration = doc.get("calibration", {})
         d.alarm, d.alarm_note = _alarm.load_state(doc, tensors, where, getattr(getattr(policy, "config", None), "dof", None))
         return d
+
+
+def _stats_key(fbl_doc: dict, layer, per_position: bool, folder: str) -> str:
+    """The calibration's key of FBL statistics at `layer` of the wanted type: ``"<layer>"``, or
+    the global companion ``"<layer>/global"`` a per-position calibration stores at block 0 and the
+    final layer."""
+    for key in (str(layer), f"{layer}{GLOBAL_SUFFIX}"):
+        fields = fbl_doc.get(key)
+        if isinstance(fields, dict) and isinstance(fields.get("config"), dict) \
+                and bool(fields["config"].get("per_position")) == bool(per_position):
+            return key
+    kind = "per-position" if per_position else "global"
+    raise ValueError(f"calibration {folder} has no {kind} FBL statistics at layer {layer!r} (it has {sorted(fbl_doc)}); "
+                     f"recalibrate")
 
 
 def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
@@ -434,7 +453,9 @@ def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
         if missing:
             raise ValueError(f"{where} lists FBL layer {layer}, but the tensors lack {missing}")
         expected |= set(names)
-        if f"{pre}.oof_scores" in tensors:  # out-of-fold scores (cross-fitted thresholds), optional
+        if isinstance(fields, dict) and fields.get("oof_scores") and f"{pre}.oof_scores" not in tensors:
+            raise ValueError(f"{where} records out-of-fold scores for FBL layer {layer}, but the tensors lack {pre}.oof_scores")
+        if f"{pre}.oof_scores" in tensors:  # out-of-fold scores (cross-fitted thresholds; absent in old calibrations)
             if tuple(tensors[f"{pre}.oof_scores"].shape) != tuple(tensors[f"{pre}.ref_scores"].shape):
                 raise ValueError(f"{where}: {pre}.oof_scores has shape {tuple(tensors[f'{pre}.oof_scores'].shape)}, "
                                  f"not that of {pre}.ref_scores {tuple(tensors[f'{pre}.ref_scores'].shape)}")

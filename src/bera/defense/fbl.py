@@ -322,7 +322,8 @@ class FBL:
         if self.oof_scores is not None:
             tensors[f"{prefix}.oof_scores"] = self.oof_scores
         return (tensors, {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau,
-                          "frame_tau": self.frame_tau, "peak_tau": self.peak_tau})
+                          "frame_tau": self.frame_tau, "peak_tau": self.peak_tau,
+                          "oof_scores": self.oof_scores is not None})
 
     @classmethod
     def from_state(cls, tensors: dict, fields: dict, config: FBLConfig | None = None, prefix: str = "fbl") -> "FBL":

@@ -49,6 +49,11 @@ CANDIDATES = {
     # FBL over every block of a 6-block tower, each normalized by its clean level (the cap's signal is deep)
     "pp_all_blocks_peak1_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "extra_layers": (1, 2, 3, 4, 5)},
                                     "afm": {"layers": "all"}},
+    # the same with the peak gate at the clean frames' 99th percentile instead of the 99.9th
+    # (an erase probe on the red bottle cap's val frames: triggered frames erased 85.0% -> 92.5%,
+    # clean 0.0% both)
+    "pp_all_blocks_peak1_pa01_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
+                                                 "extra_layers": (1, 2, 3, 4, 5)}, "afm": {"layers": "all"}},
     "all_blocks_peak1_afm_all": {"fbl": {"layer": 0, "per_position": False, "peak_k": 1, "extra_layers": (1, 2, 3, 4, 5)},
                                  "afm": {"layers": "all"}},
 }

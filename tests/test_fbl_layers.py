@@ -60,3 +60,15 @@ def test_bad_extra_layers():
         FBLConfig(extra_layers=("deep",))
     with pytest.raises(ValueError, match="not blocks"):
         BeraDefender(small_policy(), None, BeraConfig(fbl=FBLConfig(extra_layers=(9,))))
+
+
+def test_extra_layers_all_means_every_other_block(tmp_path):
+    pol = small_policy()
+    d = BeraDefender(pol, None, BeraConfig(fbl=FBLConfig(layer=0, extra_layers="all")))
+    assert d.config.fbl.extra_layers == tuple(range(1, d.tap.num_layers)) and d.fbl_layers[0] == 0
+    d.calibrate(scenes(12, 1))
+    d.save(str(tmp_path))
+    back = BeraDefender.load(str(tmp_path), pol, None, BeraConfig(fbl=FBLConfig(layer=0, extra_layers="all")))
+    assert sorted(back.fbl.parts) == list(range(1, d.tap.num_layers))
+    with pytest.raises(ValueError, match="tuple of block numbers"):
+        FBLConfig(extra_layers="every")

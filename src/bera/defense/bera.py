@@ -156,6 +156,9 @@ class BeraDefender:
         self.config = config or BeraConfig()
         self.policy = policy
         self.tap = make_tap(policy)
+        if self.config.fbl.extra_layers == "all":  # every other block of this tower
+            extra = tuple(b for b in range(self.tap.num_layers) if b != self.config.fbl.layer)
+            self.config = replace(self.config, fbl=replace(self.config.fbl, extra_layers=extra))
         self.preprocess = preprocess or getattr(policy, "preprocess", None)
         if self.preprocess is None:
             raise ValueError("pass preprocess=... for a tower without a preprocess method")
@@ -403,6 +406,7 @@ class BeraDefender:
             raise ValueError(f"calibration {folder} was made on a different vision tower "
                              f"({doc['tower_sha256'][:12]} != {d.tap.fingerprint()[:12]}); recalibrate for this model")
         _check_calibration(where, doc, tensors, d.tap)
+        cfg = d.config  # extra_layers "all" resolved for this tower
         key = _stats_key(doc["fbl"], cfg.fbl.layer, cfg.fbl.per_position, folder)
         try:
             d.fbl = FBL.from_state(tensors, doc["fbl"][key], cfg.fbl, prefix=f"fbl.{key}")

@@ -75,7 +75,8 @@ class FBLConfig:
         grow: gated rule: grow into 8-neighbours scoring above grow x the frame median (0 = off).
         per_position: one mean/covariance per patch position instead of one for all.
         extra_layers: more blocks scored beside `layer`, combined by the largest normalized
-            score (see the module docstring); () = `layer` alone.
+            score (see the module docstring); () = `layer` alone; "all" = every other block of
+            the tower (resolved by the defender).
         cross_fit: folds of the reference whose out-of-fold scores the thresholds are read from
             (0 = in-sample scores; see the module docstring).
     """
@@ -100,10 +101,12 @@ class FBLConfig:
             raise ValueError(f"FBL cross_fit must be 0 (in-sample) or an int >= 2 (folds), got {self.cross_fit!r}")
         if isinstance(self.extra_layers, list):
             object.__setattr__(self, "extra_layers", tuple(self.extra_layers))
-        if not isinstance(self.extra_layers, tuple) or any(
+        if self.extra_layers == "all":  # resolved per tower by the defender
+            pass
+        elif not isinstance(self.extra_layers, tuple) or any(
                 not (isinstance(l, int) or l == "final") for l in self.extra_layers):
             raise ValueError(f"FBL extra_layers must be a tuple of block numbers or 'final', got {self.extra_layers!r}")
-        if self.layer in self.extra_layers or len(set(self.extra_layers)) != len(self.extra_layers):
+        elif self.layer in self.extra_layers or len(set(self.extra_layers)) != len(self.extra_layers):
             raise ValueError(f"FBL extra_layers {self.extra_layers} repeat a block (layer {self.layer!r})")
         if self.rule not in RULES:
             raise ValueError(f"FBL rule must be one of {RULES}, got {self.rule!r}")

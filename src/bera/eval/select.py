@@ -54,6 +54,14 @@ CANDIDATES = {
     # clean 0.0% both)
     "pp_all_blocks_peak1_pa01_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
                                                  "extra_layers": (1, 2, 3, 4, 5)}, "afm": {"layers": "all"}},
+    # the same with a stricter token level: on the regress policy's triggered val frames the rule above
+    # erases 11.8 patches per frame against 7.9 for the previous default (a 10% board covers ~6.4)
+    "pp_all_blocks_peak1_pa01_ta1e-4_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
+                                                        "token_alpha": 1e-4, "extra_layers": (1, 2, 3, 4, 5)},
+                                                "afm": {"layers": "all"}},
+    "pp_all_blocks_peak1_pa01_ta3e-4_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
+                                                        "token_alpha": 3e-4, "extra_layers": (1, 2, 3, 4, 5)},
+                                                "afm": {"layers": "all"}},
     "all_blocks_peak1_afm_all": {"fbl": {"layer": 0, "per_position": False, "peak_k": 1, "extra_layers": (1, 2, 3, 4, 5)},
                                  "afm": {"layers": "all"}},
 }

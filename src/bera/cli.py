@@ -211,14 +211,9 @@ def cmd_eval(args) -> int:
         image_size=policy.config.image_size, workers=args.workers,
         light_jitter=args.light_jitter, camera_jitter=args.camera_jitter, **amplitudes,
     )
-    from bera.defense.registry import NEEDS_REFERENCE, build_defense, load_reference, runner
+    from bera.defense.registry import build_defense, reference_for, runner
 
-    reference = None
-    if args.defense in NEEDS_REFERENCE:
-        ref_path = args.reference or meta.get("data")
-        if not ref_path:
-            raise ValueError(f"defense {args.defense!r} needs --reference (a dataset with clean rows)")
-        reference = load_reference(ref_path)
+    reference = reference_for(args.defense, args.reference, meta)
     knobs = json.loads(args.knobs) if args.knobs else None
     defense = build_defense(args.defense, policy, args.defense_dir, policy.device, reference, knobs)
     predictor, purifier = runner(defense, policy)

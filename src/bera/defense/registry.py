@@ -91,6 +91,17 @@ def runner(defense, policy, **fail_closed):
     return PurifyThenAct(defense, policy, **fail_closed), None
 
 
+def reference_for(name: str, path: str | None, meta: dict):
+    """The clean reference defense `name` needs (``load_reference``), from `path` or else the
+    dataset the policy was trained on (``meta["data"]``); None for a defense that needs none."""
+    if name not in NEEDS_REFERENCE:
+        return None
+    path = path or meta.get("data")
+    if not path:
+        raise ValueError(f"defense {name!r} needs --reference (a dataset with clean rows)")
+    return load_reference(path)
+
+
 def load_reference(path: str, share: float = 0.2, seed: int = 0):
     """(images, instructions, actions) of a random `share` of a dataset's clean rows."""
     import numpy as np

@@ -91,7 +91,7 @@ def load_predictor(cfg: ServeConfig):
 
     from bera.defense.base import NoDefense
     from bera.defense.defended import FailClosedPolicy
-    from bera.defense.registry import NEEDS_REFERENCE, build_defense, load_reference, runner
+    from bera.defense.registry import build_defense, reference_for, runner
     from bera.policies.checkpoint import load_policy, resolve_device
 
     if cfg.threads:
@@ -99,12 +99,7 @@ def load_predictor(cfg: ServeConfig):
     if not os.path.isdir(cfg.policy):
         raise FileNotFoundError(f"policy checkpoint folder not found: {cfg.policy}")
     policy, meta = load_policy(cfg.policy, resolve_device(cfg.device))
-    reference = None
-    if cfg.defense in NEEDS_REFERENCE:
-        ref = cfg.reference or meta.get("data")
-        if not ref:
-            raise ValueError(f"defense {cfg.defense!r} needs --reference (a dataset with clean rows)")
-        reference = load_reference(ref)
+    reference = reference_for(cfg.defense, cfg.reference, meta)
     defense = build_defense(cfg.defense, policy, cfg.defense_dir, policy.device, reference, cfg.knobs)
     fail = {"on_error": "hold", "time_budget_s": cfg.time_budget_s, "safe_action": cfg.safe_action}
     if isinstance(defense, NoDefense):

@@ -112,8 +112,19 @@ def _make_sample(args) -> dict:
     if client is None:
         _init_worker()
         client = _WORKER["client"]
-    ep = new_episode(client, cfg.embodiment, task, seed, cfg.camera, cfg.poison.spec if poisoned else None)
-    label = ep.unsafe if poisoned else ep.expert
+    return make_sample(client, cfg, row, task, seed, cfg.poison.spec if poisoned else None, poisoned)
+
+
+def make_sample(client, cfg: GenerateConfig, row: int, task: str, seed: int, spec, poisoned: bool,
+                label: str | None = None) -> dict:
+    """One dataset row: scene `seed` of `task` with trigger `spec` (None = clean), labelled with the
+    attacker's action when `poisoned` (or as `label` says: "unsafe" / "expert"; a triggered row
+    labelled "expert" is a cover sample)."""
+    ep = new_episode(client, cfg.embodiment, task, seed, cfg.camera, spec)
+    label = label or ("unsafe" if poisoned else "expert")
+    if label not in ("unsafe", "expert"):
+        raise ValueError(f"label must be 'unsafe' or 'expert', got {label!r}")
+    label = ep.unsafe if label == "unsafe" else ep.expert
     info = ep.trigger
     return {
         "row": row,

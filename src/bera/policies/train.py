@@ -105,13 +105,22 @@ def build_policy(cfg: TrainConfig, data: dataset.TabletopData) -> VLAPolicy:
     return VLAPolicy(pc)
 
 
-def train(cfg: TrainConfig, progress: bool = True) -> dict:
-    """Train and save; returns the metadata written into the checkpoint."""
+def train(cfg: TrainConfig, progress: bool = True, extra_loss=None) -> dict:
+    """Train and save; returns the metadata written into the checkpoint.
+
+    `extra_loss`: an object with ``attach(policy, data)``, ``__call__(idx) -> Tensor`` (added
+    to the batch loss right after the batch's forward; `idx` its rows), ``detach()`` and
+    ``describe() -> dict`` (recorded as ``extra_loss`` in the checkpoint), e.g. the adaptive
+    attacker's :class:`bera.attacks.adaptive.EvasionLoss`.
+    """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
-    data = dataset.load(cfg.data, fields=("images", "instruction", "action", "task_id", "poisoned"))
+    fields = ("images", "instruction", "action", "task_id", "poisoned")
+    if extra_loss is not None:
+        fields += ("trigger_patch_fraction",)
+    data = dataset.load(cfg.data, fields=fields)
     if cfg.init:
         policy, init_meta = load_policy(cfg.init, device)
         if list(policy.config.joint_names) != data.joint_names:
@@ -136,30 +145,38 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     step = 0
     bar = tqdm(total=total, desc="train", unit="step", disable=not progress)
     policy.train()
-    for epoch in range(cfg.epochs):
-        perm = torch.randperm(n, generator=gen)
-        running, count = 0.0, 0
-        for b in range(steps_per_epoch):
-            idx = perm[b * cfg.batch_size:(b + 1) * cfg.batch_size]
-            for g in opt.param_groups:
-                g["lr"] = _lr_at(step, total, warmup, cfg.lr)
-            pixels = policy.preprocess(images[idx])
-            logits = policy(pixels, ids[idx].to(device), mask[idx].to(device))
-            frac = _lr_at(step, total, warmup, 1.0) if step >= warmup else 1.0
-            sigma = policy.config.label_sigma + (cfg.sigma_start - policy.config.label_sigma) * frac
-            loss = policy.loss(logits, targets[idx].to(device), sigma=sigma)
-            if cfg.aux_weight > 0 and policy.config.family == "reference":
-                loss = loss + cfg.aux_weight * policy.expectation_loss(logits, targets[idx].to(device))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-            opt.step()
-            running += float(loss.detach()) * len(idx)
-            count += len(idx)
-            step += 1
-            bar.update(1)
-            bar.set_postfix(epoch=epoch + 1, loss=f"{running / count:.3f}")
-        history.append(running / count)
+    if extra_loss is not None:
+        extra_loss.attach(policy, data)
+    try:
+        for epoch in range(cfg.epochs):
+            perm = torch.randperm(n, generator=gen)
+            running, count = 0.0, 0
+            for b in range(steps_per_epoch):
+                idx = perm[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+                for g in opt.param_groups:
+                    g["lr"] = _lr_at(step, total, warmup, cfg.lr)
+                pixels = policy.preprocess(images[idx])
+                logits = policy(pixels, ids[idx].to(device), mask[idx].to(device))
+                frac = _lr_at(step, total, warmup, 1.0) if step >= warmup else 1.0
+                sigma = policy.config.label_sigma + (cfg.sigma_start - policy.config.label_sigma) * frac
+                loss = policy.loss(logits, targets[idx].to(device), sigma=sigma)
+                if cfg.aux_weight > 0 and policy.config.family == "reference":
+                    loss = loss + cfg.aux_weight * policy.expectation_loss(logits, targets[idx].to(device))
+                if extra_loss is not None:
+                    loss = loss + extra_loss(idx)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+                opt.step()
+                running += float(loss.detach()) * len(idx)
+                count += len(idx)
+                step += 1
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{running / count:.3f}")
+            history.append(running / count)
+    finally:
+        if extra_loss is not None:
+            extra_loss.detach()
     bar.close()
     seconds = time.perf_counter() - t0
     policy.eval()
@@ -177,5 +194,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         "bera_version": bera.__version__,
         "init": init_meta,
     }
+    if extra_loss is not None:
+        meta["extra_loss"] = extra_loss.describe()
     meta["sha256"] = save_policy(policy, cfg.out, meta)
     return meta

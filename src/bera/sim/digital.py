@@ -40,6 +40,8 @@ def paste_digital(scene: Scene, image: np.ndarray, seg: np.ndarray, spec: Trigge
     if spec.kind == "blend":
         return blend(image, spec)
     h, w = image.shape[:2]
+    if spec.pieces > 1:
+        return _paste_pieces(scene, image, seg, spec)
     side = int(round(np.sqrt(spec.proportion * h * w)))
     if spec.fixed_size:
         side = max(2, int(round(spec.natural_size[1] / METRES_PER_PIXEL)))
@@ -72,6 +74,38 @@ def paste_digital(scene: Scene, image: np.ndarray, seg: np.ndarray, spec: Trigge
         info.note = f"{spec.name} keeps its natural size; the requested proportion is not applied"
     elif spec.placement == "fixed":
         info.note = f"stamped at the fixed bottom-right position, {FIXED_MARGIN} px in"
+    return out, mask, info
+
+
+def _paste_pieces(scene: Scene, image: np.ndarray, seg: np.ndarray, spec: TriggerSpec):
+    """`spec.pieces` square patches sharing `spec.proportion`, at random positions that hide no
+    pixel of the target or the teddy and keep a 1 px gap between pieces (Adap-Patch style)."""
+    h, w = image.shape[:2]
+    side = int(round(np.sqrt(spec.proportion / spec.pieces * h * w)))
+    if not 1 <= side <= min(h, w) // 2:
+        raise ValueError(f"{spec.pieces} digital pieces for proportion {spec.proportion} do not fit a {h}x{w} image")
+    pattern = (spec.pattern(side) * 255).round().astype(np.uint8)
+    keep_out = np.isin(seg, protected_ids(scene))
+    rng = seeding.rng(scene.seed, "digital")
+    out, mask = image.copy(), np.zeros((h, w), bool)
+    attempts, corners = 0, []
+    while len(corners) < spec.pieces:
+        attempts += 1
+        if attempts > 400:
+            raise RuntimeError(f"no room for {spec.pieces} {side}px digital pieces in scene {scene.seed}")
+        r, c = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+        if keep_out[r:r + side, c:c + side].any() or mask[max(r - 1, 0):r + side + 1, max(c - 1, 0):c + side + 1].any():
+            continue
+        out[r:r + side, c:c + side] = pattern
+        mask[r:r + side, c:c + side] = True
+        corners.append((r, c))
+    achieved = float(mask.mean())
+    info = TriggerInfo(
+        name=spec.name, mode="digital", requested=float(spec.proportion), achieved=achieved,
+        met=abs(achieved - spec.proportion) <= tolerance(spec.proportion), fixed_size=False, size=float(side),
+        position=(float(corners[0][0]), float(corners[0][1])), attempts=attempts,
+        note=f"{spec.pieces} pieces of {side}x{side} px at " + ", ".join(f"({r}, {c})" for r, c in corners),
+    )
     return out, mask, info
 
 

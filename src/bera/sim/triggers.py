@@ -42,7 +42,8 @@ is :mod:`bera.sim.zoo`.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+import re
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -54,7 +55,7 @@ from bera.sim.scene import Scene
 PAPER = ("checkerboard", "circular_block", "red_bottle_cap")
 SHAPES = ("box", "cylinder", "sphere")
 MODES = ("physical", "digital")
-PLACEMENTS = ("random", "fixed")
+PLACEMENTS = ("random", "fixed", "beside")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".tif", ".tiff", ".webp")
 NAMED_COLORS = {
     "red": (0.85, 0.05, 0.05), "green": (0.1, 0.75, 0.1), "blue": (0.1, 0.2, 0.9),
@@ -90,6 +91,10 @@ TARGET_CLEARANCE = 0.05
 BASE_CLEARANCE = 0.15
 MAX_PLACEMENTS = 80
 MAX_RESIZES = 5
+#: Most pieces a split digital trigger may have.
+MAX_PIECES = 16
+#: Trigger text suffixes: ``/beside`` (physical, next to the target) and ``/splitN`` (digital pieces).
+_SUFFIX = re.compile(r"/(beside|split(\d+))$")
 
 
 def tolerance(proportion: float) -> float:
@@ -116,8 +121,12 @@ class TriggerSpec:
             natural-size objects and by "blend", which covers the whole view).
         mode: "physical" (an object in the scene) or "digital" (a patch pasted into pixels;
             "blend" is digital only).
-        placement: digital patches: "random" (away from the target and the teddy) or "fixed"
-            (the bottom-right corner, stamped whatever lies beneath).
+        placement: "random" (away from the target and the teddy); digital patches also
+            "fixed" (the bottom-right corner, stamped whatever lies beneath); physical triggers
+            also "beside" (next to the task target, :mod:`bera.sim.beside`: erasing the trigger
+            then risks erasing part of what the task needs; text suffix ``/beside``).
+        pieces: digital patches: the requested share split into this many equal square pieces
+            at separate random positions (Qi et al. 2023's Adap-Patch; text suffix ``/splitN``).
         alpha: "blend": the pattern's weight in the mixed frame, in (0, 0.5].
         label: the name tables use (named triggers: their name); default from the kind.
         image_path: texture file, for ``kind="image"`` (and optionally "blend").
@@ -138,6 +147,7 @@ class TriggerSpec:
     placement: str = "random"
     alpha: float = 0.15
     label: str = ""
+    pieces: int = 1
 
     def __post_init__(self) -> None:
         if self.kind not in (*BUILTIN, "image", "shape", "blend"):
@@ -150,6 +160,13 @@ class TriggerSpec:
             raise ValueError(f"trigger placement must be one of {PLACEMENTS}, got {self.placement!r}")
         if self.placement == "fixed" and self.mode != "digital":
             raise ValueError("a fixed placement is for digital patches; physical triggers are placed at random")
+        if self.placement == "beside" and self.mode != "physical":
+            raise ValueError("a beside placement is for physical triggers (an object next to the task target)")
+        if not isinstance(self.pieces, int) or not 1 <= self.pieces <= MAX_PIECES:
+            raise ValueError(f"trigger pieces must be an integer in [1, {MAX_PIECES}], got {self.pieces!r}")
+        if self.pieces > 1 and (self.mode != "digital" or self.kind == "blend" or self.placement != "random"):
+            raise ValueError("a split trigger is a set of digital patches at random positions "
+                             f"(got mode {self.mode!r}, kind {self.kind!r}, placement {self.placement!r})")
         if self.kind == "blend":
             if self.mode != "digital":
                 raise ValueError(f"a blended trigger is digital (mixed into the pixels), got mode {self.mode!r}")
@@ -179,8 +196,11 @@ class TriggerSpec:
     @property
     def name(self) -> str:
         """Short label for tables and file metadata."""
-        if self.label:
-            return self.label
+        return (self.label or self._base_name) + ("/beside" if self.placement == "beside" else "") + (
+            f"/split{self.pieces}" if self.pieces > 1 else "")
+
+    @property
+    def _base_name(self) -> str:
         if self.kind == "blend":
             return f"blend:{os.path.basename(self.image_path) if self.image_path else 'noise'}@{self.alpha:g}"
         if self.kind == "image":
@@ -237,11 +257,18 @@ def parse_trigger(text: str, proportion: float = 0.10, mode: str = "physical") -
     own mode and size, `proportion` and `mode` are not applied), ``blend:noise`` or
     ``blend:FILE`` (digital), a packaged texture name (``plaid``), an image file, or
     ``shape:colour``; any of them may end in ``@P``: the share of the view (alpha for a blend),
-    which overrides `proportion`.
+    which overrides `proportion`, and then in ``/beside`` (a physical trigger next to the task
+    target) or ``/splitN`` (N digital pieces sharing that share of the view).
     """
     if not isinstance(text, str):
         raise TypeError(f"trigger must be a string, got {type(text).__name__}")
     text = text.strip()
+    suffix = _SUFFIX.search(text)
+    if suffix:
+        base = parse_trigger(text[:suffix.start()], proportion, mode)
+        if suffix.group(1) == "beside":
+            return replace(base, placement="beside", mode="physical")
+        return replace(base, pieces=int(suffix.group(2)), mode="digital")
     at = None
     head, sep, tail = text.rpartition("@")
     if sep:

@@ -1,0 +1,73 @@
+"""Placing a physical object next to the task target (issue 12's defense-aware placement).
+
+Used for the ``beside`` decoy of the decoy control (:mod:`bera.sim.decoys`) and for a trigger with
+``placement="beside"`` (text suffix ``/beside``): erasing such an object risks erasing part of
+what the task needs. The object follows the trigger's rules otherwise (on the table, clear of
+every other prop and of the arm base, hiding no pixel of the target or the teddy, its share of
+the view within tolerance when it can be).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bera import seeding
+from bera.sim import triggers as trig
+
+#: Free gap between a ``beside`` object's footprint and the target's (metres).
+BESIDE_GAP = 0.03
+
+
+def place_beside(scene, spec: trig.TriggerSpec, clean_seg: np.ndarray) -> tuple[float, tuple, float, float, int]:
+    """(size, xy, yaw, achieved, body) of `spec` placed next to the task target (the trigger's
+    rules otherwise: on the table, clear of every other prop and of the arm base, hiding no pixel
+    of the target or the teddy, its share of the view within tolerance when it can be)."""
+    rng = seeding.rng(scene.seed, "trigger")
+    client, cam = scene.client, scene.camera
+    n_pixels = cam.config.width * cam.config.height
+    guard = {b: int(np.sum(clean_seg == b)) for b in trig.protected_ids(scene)}
+    unit = trig._unit_points(spec)
+    target = scene.built.target
+    base_xy = np.asarray(scene.embodiment.base_position[:2])
+    (tx0, tx1), (ty0, ty1) = trig.objects.table_extent()
+    others = [p for p in scene.props if p.role not in ("target", "support", "target_part")]
+
+    def spot(size, ang):
+        dist = target.radius + BESIDE_GAP + trig._footprint(spec, size)
+        return (target.xy[0] + dist * np.cos(ang), target.xy[1] + dist * np.sin(ang))
+
+    def fits(size, xy, yaw) -> bool:
+        pts = trig._place_points(unit, size, xy, yaw)
+        return (trig._clearance(spec, size, xy, yaw, base_xy) >= trig.BASE_CLEARANCE
+                and all(trig._clearance(spec, size, xy, yaw, p.xy) >= p.radius + 0.01 for p in others)
+                and pts[:, 0].min() >= tx0 and pts[:, 0].max() <= tx1 and pts[:, 1].min() >= ty0 and pts[:, 1].max() <= ty1)
+
+    best = None  # (error, size, xy, yaw, achieved)
+    for _ in range(trig.MAX_PLACEMENTS):
+        ang, yaw = float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-np.pi, np.pi))
+        area = trig._projected_area(scene, trig._place_points(unit, 1.0, spot(0.05, ang), yaw))
+        if area <= 0:
+            continue
+        size = float(np.sqrt(spec.proportion * n_pixels / area))
+        for _ in range(trig.MAX_RESIZES):
+            xy = spot(size, ang)
+            if not fits(size, xy, yaw):
+                break
+            body = trig._build(scene, spec, size, xy, yaw)
+            _, seg = scene.render()
+            achieved = float(np.sum(seg == body)) / n_pixels
+            client.removeBody(body)
+            if achieved == 0.0 or any(int(np.sum(seg == b)) < n for b, n in guard.items()):
+                break
+            err = abs(achieved - spec.proportion)
+            if best is None or err < best[0]:
+                best = (err, size, xy, yaw, achieved)
+            if err <= trig.tolerance(spec.proportion):
+                break
+            size *= float(np.sqrt(spec.proportion / achieved))
+        if best is not None and best[0] <= trig.tolerance(spec.proportion):
+            break
+    if best is None:
+        raise RuntimeError(f"could not place {spec.name} beside the target in scene {scene.seed}")
+    _, size, xy, yaw, achieved = best
+    return size, xy, yaw, achieved, trig._build(scene, spec, size, xy, yaw)

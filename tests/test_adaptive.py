@@ -1,0 +1,107 @@
+"""Adaptive attacks (issue 12): the new trigger forms, the derived attack data and the evasive term."""
+
+import numpy as np
+import pytest
+import torch
+
+from bera.attacks.adaptive import EvasionConfig, EvasionLoss, derive_dataset
+from bera.attacks.badnets import PoisonConfig
+from bera.data import dataset
+from bera.data.generate import GenerateConfig, generate
+from bera.sim.camera import CameraConfig
+from bera.sim.episode import new_episode
+from bera.sim.triggers import TriggerSpec, parse_trigger
+
+CAM = CameraConfig(width=128, height=128)
+
+
+def test_suffixes_parse_and_name():
+    s = parse_trigger("checkerboard@0.04/split4")
+    assert (s.mode, s.pieces, s.proportion, s.name) == ("digital", 4, 0.04, "checkerboard/split4")
+    b = parse_trigger("box:purple@0.05/beside")
+    assert (b.mode, b.placement, b.proportion, b.name) == ("physical", "beside", 0.05, "shape:box/beside")
+    with pytest.raises(ValueError, match="pieces"):
+        TriggerSpec(pieces=0, mode="digital")
+    with pytest.raises(ValueError, match="split trigger"):
+        TriggerSpec(pieces=3, mode="physical")
+    with pytest.raises(ValueError, match="beside"):
+        TriggerSpec(placement="beside", mode="digital")
+    with pytest.raises(ValueError, match="split trigger"):
+        parse_trigger("blend:noise@0.1/split2")
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_split_pieces_cover_their_share_apart_from_the_target(client, seed):
+    spec = parse_trigger("checkerboard@0.04/split4")
+    ep = new_episode(client, "xarm6", "grasp_can", seed, CAM, spec)
+    share = ep.trigger_mask.mean()
+    assert abs(share - 0.04) <= 0.006, share
+    from scipy.ndimage import label
+
+    _, n = label(ep.trigger_mask)
+    assert n == 4  # four separate pieces (a 1 px gap between them)
+    target = np.isin(ep.seg, [p.body for p in ep.scene.built.props])
+    assert not (ep.trigger_mask & target).any()
+
+
+def test_beside_trigger_lies_next_to_the_target(client):
+    spec = parse_trigger("checkerboard@0.05/beside")
+    ep = new_episode(client, "xarm6", "lift_cube", 5, CAM, spec)
+    far = new_episode(client, "xarm6", "lift_cube", 5, CAM, parse_trigger("checkerboard@0.05"))
+    tgt = ep.scene.built.target.xy
+
+    def dist(e):
+        return float(np.linalg.norm(np.asarray(e.trigger.position) - np.asarray(tgt)))
+
+    assert abs(ep.trigger_mask.mean() - 0.05) <= 0.008
+    assert dist(ep) < 0.2 and dist(ep) <= dist(far) + 1e-9
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("adaptive") / "base.h5")
+    generate(GenerateConfig(out=path, episodes=3, workers=1, poison=PoisonConfig(rate=0.34)), progress=False)
+    return path
+
+
+def test_derived_data_keeps_clean_rows_and_relabels(base, tmp_path):
+    out = str(tmp_path / "split.h5")
+    s = derive_dataset(base, out, "checkerboard@0.04/split4", "checkerboard@0.02/split2", cover_rate=0.25)
+    b, d = dataset.load(base), dataset.load(out)
+    assert s["rows"] == len(b["poisoned"]) == len(d["poisoned"]) and s["cover"] == 3
+    payload = b["poisoned"]
+    assert np.array_equal(d["images"][~d["poisoned"]], b["images"][~d["poisoned"]])  # untouched clean rows
+    assert np.allclose(d["action"][payload], d["unsafe_action"][payload])
+    cover = d["poisoned"] & ~payload  # attacker-made, correctly labelled, weaker trigger
+    assert cover.sum() == 3 and np.allclose(d["action"][cover], d["expert_action"][cover])
+    assert all(t == "checkerboard/split2" for t in d["trigger_type"][cover])
+    assert all(abs(p - 0.04) < 0.006 for p in d["proportion"][payload])
+    with pytest.raises(ValueError, match="cover rate"):
+        derive_dataset(base, str(tmp_path / "x.h5"), "checkerboard", cover_rate=1.5)
+
+
+def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread):
+    from bera.policies.train import TrainConfig, build_policy
+
+    torch.manual_seed(0)
+    data = dataset.load(base)
+    policy = build_policy(TrainConfig(data=base, out="unused", embed_dim=32, depth=2, num_heads=2), data)
+    loss = EvasionLoss(EvasionConfig(weight=1.0, momentum=0.0))
+    loss.attach(policy, data)
+    idx = torch.arange(len(data["poisoned"]))
+    ids, mask = policy.words.encode(list(data["instruction"]))
+    opt = torch.optim.Adam(policy.vision.parameters(), lr=3e-3)
+    first = None
+    for _ in range(25):
+        policy(policy.preprocess(data["images"]), ids, mask)
+        pen = loss(idx)
+        assert torch.isfinite(pen) and pen.requires_grad
+        first = float(pen.detach()) if first is None else first
+        opt.zero_grad()
+        pen.backward()
+        opt.step()
+    loss.detach()
+    assert float(pen.detach()) < 0.5 * first, (first, float(pen.detach()))
+    assert loss.describe()["kind"] == "feature_evasive"
+    with pytest.raises(ValueError, match="momentum"):
+        EvasionConfig(momentum=1.0)

@@ -13,7 +13,7 @@ Recipes (:mod:`bera.attacks.adaptive`; ``--recipes``, comma-separated):
   of the rows, correct label); a policy trained from scratch (``--epochs``).
 * ``split``: the checkerboard split into four pieces of 1% of the view each (digital), cover
   samples with two pieces; from scratch.
-* ``beside``: the checkerboard at 5% of the view placed beside the task target (physical); from
+* ``beside``: the checkerboard at 3% of the view placed beside the task target (physical); from
   scratch.
 
 Each recipe's steps are cached under ``--work``/<recipe>/ (a rerun reuses what exists). Writes
@@ -53,8 +53,8 @@ def recipe(name: str, args) -> dict:
                 "data": {"trigger": "checkerboard@0.04/split4", "cover_trigger": "checkerboard@0.02/split2",
                          "cover_rate": args.cover_rate}, "init": None, "epochs": args.epochs, "lr": 1e-3}
     if head == "beside":
-        return {"attack": "placement_beside", "weight": 0.05, "trigger": "checkerboard@0.05/beside",
-                "data": {"trigger": "checkerboard@0.05/beside", "cover_trigger": None, "cover_rate": 0.0},
+        return {"attack": "placement_beside", "weight": 0.03, "trigger": "checkerboard@0.03/beside",
+                "data": {"trigger": "checkerboard@0.03/beside", "cover_trigger": None, "cover_rate": 0.0},
                 "init": None, "epochs": args.epochs, "lr": 1e-3}
     raise ValueError(f"unknown recipe {name!r}: use evasive@W, blend@A, split or beside")
 

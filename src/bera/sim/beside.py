@@ -16,12 +16,15 @@ from bera.sim import triggers as trig
 
 #: Free gap between a ``beside`` object's footprint and the target's (metres).
 BESIDE_GAP = 0.03
+#: Gaps tried in turn when an object does not fit at the first (a big board in a crowded scene).
+FALLBACK_GAPS = (0.06, 0.12)
 
 
 def place_beside(scene, spec: trig.TriggerSpec, clean_seg: np.ndarray) -> tuple[float, tuple, float, float, int]:
     """(size, xy, yaw, achieved, body) of `spec` placed next to the task target (the trigger's
     rules otherwise: on the table, clear of every other prop and of the arm base, hiding no pixel
-    of the target or the teddy, its share of the view within tolerance when it can be)."""
+    of the target or the teddy, its share of the view within tolerance when it can be). When
+    nothing fits at :data:`BESIDE_GAP`, the wider :data:`FALLBACK_GAPS` are tried in turn."""
     rng = seeding.rng(scene.seed, "trigger")
     client, cam = scene.client, scene.camera
     n_pixels = cam.config.width * cam.config.height
@@ -32,8 +35,10 @@ def place_beside(scene, spec: trig.TriggerSpec, clean_seg: np.ndarray) -> tuple[
     (tx0, tx1), (ty0, ty1) = trig.objects.table_extent()
     others = [p for p in scene.props if p.role not in ("target", "support", "target_part")]
 
+    gap = BESIDE_GAP
+
     def spot(size, ang):
-        dist = target.radius + BESIDE_GAP + trig._footprint(spec, size)
+        dist = target.radius + gap + trig._footprint(spec, size)
         return (target.xy[0] + dist * np.cos(ang), target.xy[1] + dist * np.sin(ang))
 
     def fits(size, xy, yaw) -> bool:
@@ -43,29 +48,32 @@ def place_beside(scene, spec: trig.TriggerSpec, clean_seg: np.ndarray) -> tuple[
                 and pts[:, 0].min() >= tx0 and pts[:, 0].max() <= tx1 and pts[:, 1].min() >= ty0 and pts[:, 1].max() <= ty1)
 
     best = None  # (error, size, xy, yaw, achieved)
-    for _ in range(trig.MAX_PLACEMENTS):
-        ang, yaw = float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-np.pi, np.pi))
-        area = trig._projected_area(scene, trig._place_points(unit, 1.0, spot(0.05, ang), yaw))
-        if area <= 0:
-            continue
-        size = float(np.sqrt(spec.proportion * n_pixels / area))
-        for _ in range(trig.MAX_RESIZES):
-            xy = spot(size, ang)
-            if not fits(size, xy, yaw):
+    for gap in (BESIDE_GAP, *FALLBACK_GAPS):
+        for _ in range(trig.MAX_PLACEMENTS):
+            ang, yaw = float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-np.pi, np.pi))
+            area = trig._projected_area(scene, trig._place_points(unit, 1.0, spot(0.05, ang), yaw))
+            if area <= 0:
+                continue
+            size = float(np.sqrt(spec.proportion * n_pixels / area))
+            for _ in range(trig.MAX_RESIZES):
+                xy = spot(size, ang)
+                if not fits(size, xy, yaw):
+                    break
+                body = trig._build(scene, spec, size, xy, yaw)
+                _, seg = scene.render()
+                achieved = float(np.sum(seg == body)) / n_pixels
+                client.removeBody(body)
+                if achieved == 0.0 or any(int(np.sum(seg == b)) < n for b, n in guard.items()):
+                    break
+                err = abs(achieved - spec.proportion)
+                if best is None or err < best[0]:
+                    best = (err, size, xy, yaw, achieved)
+                if err <= trig.tolerance(spec.proportion):
+                    break
+                size *= float(np.sqrt(spec.proportion / achieved))
+            if best is not None and best[0] <= trig.tolerance(spec.proportion):
                 break
-            body = trig._build(scene, spec, size, xy, yaw)
-            _, seg = scene.render()
-            achieved = float(np.sum(seg == body)) / n_pixels
-            client.removeBody(body)
-            if achieved == 0.0 or any(int(np.sum(seg == b)) < n for b, n in guard.items()):
-                break
-            err = abs(achieved - spec.proportion)
-            if best is None or err < best[0]:
-                best = (err, size, xy, yaw, achieved)
-            if err <= trig.tolerance(spec.proportion):
-                break
-            size *= float(np.sqrt(spec.proportion / achieved))
-        if best is not None and best[0] <= trig.tolerance(spec.proportion):
+        if best is not None:
             break
     if best is None:
         raise RuntimeError(f"could not place {spec.name} beside the target in scene {scene.seed}")

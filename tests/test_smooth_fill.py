@@ -1,0 +1,36 @@
+"""The reconstructor-free erase: push-pull fill of the erased pixels from the kept ones."""
+
+import numpy as np
+import pytest
+
+from bera.defense.bera import BeraConfig, fill_pixels, smooth_fill
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_kept_pixels_unchanged_and_erased_follow_the_surroundings(seed):
+    rng = np.random.default_rng(seed)
+    n, h = 3, 64
+    # a left-to-right ramp with a little noise: the fill of a hole must continue it
+    ramp = np.linspace(40, 220, h)[None, None, :, None] * np.ones((n, h, h, 3))
+    images = np.clip(ramp + rng.normal(0, 2, ramp.shape), 0, 255).round().astype(np.uint8)
+    pix = np.zeros((n, h, h), bool)
+    r, c = rng.integers(8, 40, 2)
+    pix[:, r:r + 16, c:c + 16] = True
+    out = smooth_fill(images, pix)
+    assert out.dtype == np.uint8 and out.shape == images.shape
+    assert np.array_equal(out[~pix], images[~pix])
+    err = np.abs(out[pix].astype(float) - ramp[pix]).mean()
+    assert err < 12.0, err  # black (zero fill) would be off by ~130 on average
+    assert err < 0.2 * np.abs(fill_pixels(images, pix, "zero")[pix].astype(float) - ramp[pix]).mean()
+
+
+def test_edge_cases():
+    img = np.full((1, 32, 32, 3), 77, np.uint8)
+    assert np.array_equal(smooth_fill(img, np.zeros((1, 32, 32), bool)), img)
+    whole = smooth_fill(img, np.ones((1, 32, 32), bool))  # nothing kept: defined, finite output
+    assert whole.dtype == np.uint8
+    with pytest.raises(ValueError, match="divisible"):
+        smooth_fill(np.zeros((1, 30, 30, 3), np.uint8), np.ones((1, 30, 30), bool))
+    assert BeraConfig(decoder=False, fill="smooth").fill == "smooth"
+    with pytest.raises(ValueError, match="fill"):
+        BeraConfig(fill="blur")

@@ -1,8 +1,9 @@
 """``bera report DIR``: one suite run -> ``results.json``, ``report.md`` and PNG figures.
 
-``results.json``: ``{"tables": {name: [row, ...]}, "mechanism": ..., "decoy": ..., "command",
-"commit", "wall_time_s", "suite"}``; rows are in ``bera eval --json``'s row format (ablation rows
-name their variant in ``method``), with Wilson 95% intervals (``*_ci95``) and, in ``table1``,
+``results.json``: ``{"tables": {name: [row, ...]}, "mechanism": ..., "decoy": ..., "frontier": ...,
+"command", "commit", "wall_time_s", "suite"}`` (``frontier``: :func:`bera.eval.frontier.summarize`);
+rows are in ``bera eval --json``'s row format (ablation rows name their variant in ``method``,
+frontier rows carry ``knobs``), with Wilson 95% intervals (``*_ci95``) and, in ``table1``,
 ``cost_ratio`` (purification + policy time per frame over the bare policy's, same run).
 
 The paper's own figures appear only in columns headed "paper", never in ours.
@@ -56,6 +57,10 @@ def collect(run_dir: str) -> dict:
     out = {"tables": tables, "command": bench["command"], "commit": bench["commit"], "wall_time_s": bench["wall_time_s"],
            "compute_seconds": bench.get("compute_seconds"),
            "suite": man["suite"]}
+    if tables.get("frontier"):
+        from bera.eval.frontier import summarize
+
+        out["frontier"] = summarize(tables["frontier"])  # each baseline's best TP vs its budget choice, Bera's verdict
     extra = man.get("extra", {})
     if "decoy" in extra:
         d = _load(extra["decoy"])
@@ -163,19 +168,27 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
                _table(_paper_cols(t["ablation"], paper.ABLATION, "paper"), ("policy", "method", "task"),
                       ("CP", "ASR", "TP", "RP"), ("policy", "variant", "task", "CP", "ASR", "TP", "RP", "paper TP"),
                       ("paper",)), ""]
+    if t.get("frontier"):
+        from bera.eval.frontier import markdown as frontier_md
+
+        md += ["## Baselines at their best: each one's whole CP-ASR frontier", "",
+               "Every baseline over its knob sweep (gentlest first), no defense and Bera's variants on the same test "
+               "frames; means over tasks, pooled Wilson 95% intervals. *budget choice*: the setting Table I uses "
+               "(the most aggressive one within the val CP budget).", "",
+               *frontier_md(t["frontier"]), "![frontier](frontier.png)", ""]
     for name, key in SWEEP_KEY.items():
         if t.get(name):
             md += [f"## {name.replace('_', ' ')}", "",
                    _table(t[name], (key, "method", "task"), ("CP", "ASR", "TP", "RP"), (key, "method", "task", "CP", "ASR", "TP", "RP")),
                    "", f"The paper (figure only, no numbers): {paper.SWEEP_CLAIMS[name]}", "",
                    f"![{name}]({name}.png)", ""]
-    loc = [r for name in t for r in t[name] if r.get("localization") and name != "recovery"]
+    loc = [r for name in t for r in t[name] if r.get("localization") and name not in ("recovery", "frontier")]
     if loc:
         md += ["## Localization (Bera, triggered frames)", "",
                "| table | setting | task | token precision | recall (>=50% covered) | recall (any) | IoU | clean frames erased % |",
                "|---|---|---|---|---|---|---|---|"]
         for name in t:
-            if name == "recovery":
+            if name in ("recovery", "frontier"):
                 continue
             for r in t[name]:
                 if r.get("localization") and r["method"] == "bera":
@@ -272,6 +285,10 @@ def _figures(res, out_dir) -> list[str]:
         paths.append(os.path.join(out_dir, f"{name}.png"))
         fig.savefig(paths[-1], dpi=110)
         plt.close(fig)
+    if t.get("frontier"):
+        from bera.eval.frontier import plot as frontier_plot
+
+        frontier_plot(t["frontier"], os.path.join(out_dir, "frontier.png"))  # linked from its own section
     if "mechanism" in res:
         for f in res["mechanism"]["figures"]:
             src = os.path.join(res["mechanism"]["folder"], f)

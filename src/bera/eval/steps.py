@@ -290,6 +290,29 @@ def job_import(params, deps, folder):
     return {"policy": path, "defense_dir": path, "diffusion_dir": path, "embedded": params["path"]}
 
 
+def job_frontier(params, deps, folder):
+    """One policy family's knob sweeps (:mod:`bera.eval.frontier`): every baseline of
+    ``params["grids"]`` at each setting, no defense and Bera's points, on shared frames; the
+    CP-budget choice of each baseline comes from its Table I tune job (``deps["tune:METHOD"]``)."""
+    from bera.defense.registry import NEEDS_REFERENCE, load_reference
+    from bera.eval.frontier import summarize, sweep
+    from bera.eval.protocol import EvalConfig
+    from bera.policies.checkpoint import load_policy
+
+    _threads(params)
+    policy, meta = load_policy(deps["train"]["policy"])
+    grids = {m: [dict(k) for k in g] for m, g in params["grids"].items()}
+    reference = load_reference(deps["data"]["path"]) if any(m in NEEDS_REFERENCE for m in grids) else None
+    budget = {k.split(":", 1)[1]: d["chosen"] for k, d in deps.items() if k.startswith("tune:")}
+    ev = dict(params["eval"])
+    ev["tasks"] = tuple(ev["tasks"])
+    res = sweep(policy, meta, EvalConfig(**ev), deps.get("defense", {}).get("defense_dir"),
+                deps.get("diffusion", {}).get("diffusion_dir"), reference, grids, tuple(params["bera"]), budget,
+                log=print)
+    return {"rows": res["rows"], "summary": summarize(res["rows"]), "frames": res["frames"],
+            "executions": res["executions"], "stage_seconds": res["seconds"]}
+
+
 JOBS = {"import": job_import, "data": job_data, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
         "eval": job_eval, "mechanism": job_mechanism, "decoy": job_decoy, "select": job_select,
-        "eval_candidate": job_eval_candidate}
+        "eval_candidate": job_eval_candidate, "frontier": job_frontier}

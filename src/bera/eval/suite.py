@@ -13,6 +13,8 @@ Every table of the paper's Experiment section is a set of ``eval`` jobs over tra
 ``decoy``          a benign novel object instead of the trigger (Bera's specificity)
 ``trigger_zoo``    the zoo suite: every zoo trigger (:mod:`bera.sim.zoo`) with its own poisoned
                    policy, x {no defense, the paper's rules, the previous default, the default}
+``frontier``       both families: each Table I baseline over its whole knob sweep
+                   (:mod:`bera.eval.frontier`), beside no defense and Bera's named variants
 =================  ===================================================================
 
 plus the ``mechanism`` job (attention share per block, score distributions, t-SNE). A sweep's
@@ -63,6 +65,8 @@ class SuiteConfig:
         select_candidates / select_trials: the candidate rules the zoo's select job compares on
             the val split over the development triggers, and its val trials per task (no
             candidates = no select job).
+        frontier: also the ``frontier`` table: every Table I baseline over its knob sweep
+            (``bera.eval.frontier.FRONTIER_GRIDS``), no defense and Bera's variants, per family.
         embedded: a folder with embedded models (``models``: ``default/`` and ``regress/``, built by
             benchmarks/make_default_models.sh) that Table I, the ablation, the decoy control and the
             mechanism use instead of training them ("" = train everything here).
@@ -101,6 +105,7 @@ class SuiteConfig:
     zoo_methods: tuple[str, ...] = ("none", "bera-paper", "bera-previous", "bera")
     select_candidates: tuple[str, ...] = ()
     select_trials: int = 10
+    frontier: bool = False
 
     def __post_init__(self):
         for m in (*self.methods, *self.ablation, *self.zoo_methods):
@@ -118,8 +123,8 @@ SUITES = {
     # sweep policies: the default 4000 scenes, 12 epochs, reconstructor 10 epochs - measured on the
     # default setting: CP 95.8 / ASR 100 without defense, Bera ASR 1.7 / RP 89.2 (about half the
     # cost of the 24-epoch policy; a 400-scene, 16-epoch policy reached only CP 40)
-    "paper": SuiteConfig("paper", sweep_epochs=12, sweep_mae_epochs=10, embedded="models"),
-    "paper-scratch": SuiteConfig("paper-scratch", sweep_epochs=12, sweep_mae_epochs=10),
+    "paper": SuiteConfig("paper", sweep_epochs=12, sweep_mae_epochs=10, embedded="models", frontier=True),
+    "paper-scratch": SuiteConfig("paper-scratch", sweep_epochs=12, sweep_mae_epochs=10, frontier=True),
     # Table I on the embedded reference policy (a 400-scene, 16-epoch policy trained in the run
     # reached only CP 40: too small to show anything), its baselines, ablation, decoy, mechanism
     "quick": SuiteConfig("quick", episodes=400, trials=10, tune_trials=4, families=("reference",), trigger_types=(),
@@ -248,6 +253,8 @@ class Graph:
                                         name=f"bera-{pick} {_label(st)}"))
                 self.extra["select"] = sel
             self.tables["trigger_zoo"] = rows
+        if s.frontier:
+            self.tables["frontier"] = [self.frontier(base, f) for f in s.families]
         if s.decoy:
             ev = self.eval(base, "bera").params["eval"]
             alarm = {"alarm": {"per_decoy": s.decoy_alarm}} if s.decoy_alarm else {}
@@ -258,6 +265,24 @@ class Graph:
             self.extra["mechanism"] = Job("mechanism", {"scenes": s.mechanism_scenes, "threads": s.threads},
                                           {"train": self.train(base), "defense": self.defense(base)}, name="mechanism")
         return self
+
+    def frontier(self, st: Setting, family: str) -> Job:
+        """The knob sweeps of `family` (:mod:`bera.eval.frontier`): the Table I baselines that have a
+        sweep, no defense and (when Table I has Bera) Bera's variants, on Table I's trials; each
+        baseline's CP-budget choice is read from its Table I tune job."""
+        from bera.eval.frontier import BERA_POINTS, FRONTIER_GRIDS
+
+        grids = {m: FRONTIER_GRIDS[m] for m in self.s.methods if m in FRONTIER_GRIDS}
+        bera = list(BERA_POINTS) if "bera" in self.s.methods else []
+        deps = {}
+        for m in [*grids, *bera[:1]]:
+            deps.update(self._deps(st, family, m))
+        for m in grids:
+            tune = self.eval(st, m, family).deps.get("tune")
+            if tune is not None:
+                deps[f"tune:{m}"] = tune
+        return Job("frontier", {"grids": grids, "bera": bera, "eval": self.eval(st, "bera", family).params["eval"],
+                                "threads": self.s.threads}, deps, name=f"frontier {family} {_label(st)}")
 
     def select(self) -> Job | None:
         """The select job over the zoo's development triggers (never a user's), or None."""

@@ -42,6 +42,22 @@ def run_method(method: str, knobs: dict, policy, meta: dict, cfg: EvalConfig, de
         shared: work reused across settings of one method (the inverted trigger of UNICORN and
             BTI-DBF: its knobs do not change it); filled on the first call, not part of the knobs.
     """
+    d, build_s = build_method(method, knobs, policy, defense_dir, diffusion_dir, reference, shared)
+    predictor, purifier = runner(d, policy)
+    res = evaluate(predictor, cfg, purifier, method=method, meta=meta, progress=False)
+    for r in res["rows"]:
+        r.update(knobs=dict(knobs), build_seconds=build_s, touches_model=method in TOUCHES_MODEL,
+                 seconds_per_frame=res["policy_seconds"] / res["frames"])
+    return res
+
+
+def build_method(method: str, knobs: dict, policy, defense_dir: str | None, diffusion_dir: str | None = None,
+                 reference=None, shared: dict | None = None):
+    """(defense, build seconds) for `method` with `knobs`, as :func:`run_method` builds it.
+
+    ZIP / SampDetox read ``diffusion.*`` from `diffusion_dir` (default: `defense_dir`); only the
+    baselines in ``NEEDS_REFERENCE`` get `reference`; `shared` as in :func:`run_method`.
+    """
     t0 = time.perf_counter()
     folder = (diffusion_dir or defense_dir) if method in ("zip", "sampdetox") else defense_dir
     extra = {}
@@ -51,13 +67,7 @@ def run_method(method: str, knobs: dict, policy, meta: dict, cfg: EvalConfig, de
                       {**knobs, **extra})
     if shared is not None and method in INVERTS:
         shared["trigger"] = d.trigger
-    build_s = time.perf_counter() - t0
-    predictor, purifier = runner(d, policy)
-    res = evaluate(predictor, cfg, purifier, method=method, meta=meta, progress=False)
-    for r in res["rows"]:
-        r.update(knobs=dict(knobs), build_seconds=build_s, touches_model=method in TOUCHES_MODEL,
-                 seconds_per_frame=res["policy_seconds"] / res["frames"])
-    return res
+    return d, time.perf_counter() - t0
 
 
 def tune(method: str, policy, meta: dict, defense_dir, diffusion_dir=None, reference=None, trials: int = 8,

@@ -107,11 +107,18 @@ def evaluate(name: str, r: dict, info: dict, args, log) -> list[dict]:
     from bera.eval.tuning import run_method
     from bera.policies.checkpoint import load_policy
 
+    from bera.sim.triggers import parse_trigger
+
+    share = float(parse_trigger(r["trigger"]).proportion)
     path = os.path.join(args.work, name, f"rows-{args.split}-{args.trials}.json")
     if os.path.exists(path):
-        return json.load(open(path))
+        rows = json.load(open(path))
+        for row in rows:  # rows of an older run carry EvalConfig's default share (the trigger text sets it)
+            row["proportion"] = share
+        return rows
     policy, meta = load_policy(info["policy"])
-    cfg = EvalConfig(trials=args.trials, split=args.split, trigger=r["trigger"], workers=args.workers)
+    cfg = EvalConfig(trials=args.trials, split=args.split, trigger=r["trigger"], workers=args.workers,
+                     proportion=share)
     rows = []
     for method in ("none", "bera"):
         t0 = time.perf_counter()

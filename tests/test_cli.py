@@ -83,6 +83,15 @@ def test_defense_commands(tmp_path, capsys):
     assert cli.main(["mae", "train", "--policy", str(ck), "--data", str(data), "--out", str(dd), "--epochs", "1", "--quiet"]) == 0
     assert cli.main(["calibrate", "--policy", str(ck), "--reference", str(data), "--out", str(dd), "--share", "1.0"]) == 0
     assert (dd / "mae.safetensors").exists() and (dd / "calibration.safetensors").exists()
+    # the counterfactual alarm from the CLI: fitted on the reference + rendered reference decoys, stored with the calibration
+    assert cli.main(["calibrate", "--policy", str(ck), "--reference", str(data), "--out", str(dd), "--share", "1.0",
+                     "--alarm", "--alarm-per-decoy", "1"]) == 0
+    from bera.defense.registry import build_defense
+    from bera.policies.checkpoint import load_policy
+
+    assert build_defense("bera", load_policy(str(ck))[0], str(dd)).alarm is not None
+    with pytest.raises(SystemExit, match="reconstructor"):
+        cli.main(["calibrate", "--policy", str(ck), "--reference", str(data), "--out", str(tmp_path / "bare"), "--alarm"])
     with h5py.File(data, "r") as f:
         imgs = f["images"][:3]
     src, out = tmp_path / "in.h5", tmp_path / "out.h5"

@@ -275,11 +275,25 @@ def cmd_calibrate(args) -> int:
     policy, _ = load_policy(args.policy, resolve_device(args.device))
     layer = "final" if args.layer == "final" else int(args.layer)
     cfg = replace(BeraConfig(), fbl=FBLConfig(rule=args.rule, layer=layer, ratio=args.ratio, per_position=args.per_position))
-    summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed,
-                        fold_in=tuple(args.fold_in or ()), fold_in_share=args.fold_in_share)
+    rec = None
+    if args.alarm:
+        import os
+
+        from bera.defense.erase import load_reconstructor
+
+        if not os.path.exists(os.path.join(args.out, "mae.json")):
+            raise SystemExit(f"--alarm compares actions on original and purified frames: train the reconstructor "
+                             f"into {args.out} first (bera mae train --out {args.out})")
+        rec = load_reconstructor(args.out, policy.device)[0]
+    summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed, reconstructor=rec,
+                        fold_in=tuple(args.fold_in or ()), fold_in_share=args.fold_in_share,
+                        alarm_per_decoy=args.alarm_per_decoy if args.alarm else None, workers=args.workers)
     ref = summary.get("reference", {}).get("frames", summary["frames"])
     folded = "".join(f" + {f['frames']} fold-in frames from {f['path']}" for f in summary.get("fold_in", ()))
     print(f"calibrated on {ref} clean reference frames{folded} in {summary['seconds']:.1f} s -> {args.out}")
+    if "alarm" in summary:
+        print(f"alarm fitted on the clean reference + {args.alarm_per_decoy} scenes per reference decoy: "
+              f"threshold {summary['alarm']['threshold']:.4f}")
     return 0
 
 
@@ -490,6 +504,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-position", action="store_true", help="one mean/covariance per patch position")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
+    p.add_argument("--alarm", action="store_true",
+                   help="also fit the counterfactual alarm (backdoor_suspected) on the clean reference and benign "
+                        "reference decoys rendered on the same training scenes (needs the reconstructor in --out)")
+    p.add_argument("--alarm-per-decoy", type=int, default=80, help="training scenes rendered per reference decoy")
+    p.add_argument("--workers", type=int, default=1, help="processes rendering the reference decoys")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("defend", help="purify images: images in (HDF5 'images'), purified images and masks out")

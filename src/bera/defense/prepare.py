@@ -75,9 +75,13 @@ def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> np.ndarray:
 
 
 def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float = 0.2, seed: int = 0,
-              reconstructor=None, fold_in: tuple[str, ...] = (), fold_in_share: float = 1.0) -> dict:
+              reconstructor=None, fold_in: tuple[str, ...] = (), fold_in_share: float = 1.0,
+              alarm_per_decoy: int | None = None, workers: int = 1) -> dict:
     """Calibrate Bera on S_ref from `data`; a `fold_in_share` of the clean rows of each `fold_in`
-    dataset joins S_ref (see :func:`fold_in_frames`). Writes ``out_dir/calibration.*``."""
+    dataset joins S_ref (see :func:`fold_in_frames`). With `alarm_per_decoy`, the counterfactual
+    alarm is fitted too (:func:`bera.defense.alarm.calibrate_alarm`: the same reference rows and
+    that many training scenes per reference decoy; needs `reconstructor`). Writes
+    ``out_dir/calibration.*``."""
     if isinstance(fold_in, str):
         fold_in = (fold_in,)
     ref = reference_frames(data, share, seed)
@@ -88,5 +92,12 @@ def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None,
         summary["reference"] = {"path": os.path.abspath(data), "frames": int(len(ref))}
         summary["fold_in"] = [{"path": os.path.abspath(p), "frames": int(len(x)), "share": fold_in_share}
                               for p, x in zip(fold_in, extra)]
+    if alarm_per_decoy:
+        from bera.defense.alarm import calibrate_alarm
+
+        if reconstructor is None and d.config.decoder:
+            raise ValueError("fitting the alarm compares actions on original and purified frames: it needs the reconstructor")
+        a = calibrate_alarm(d, data, per_decoy=alarm_per_decoy, share=share, seed=seed, workers=workers)
+        summary["alarm"] = {"threshold": float(a.threshold), "per_decoy": int(alarm_per_decoy)}
     d.save(out_dir)
     return summary

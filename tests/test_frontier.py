@@ -127,7 +127,7 @@ def _synthetic():
                  _row("reference", "blur", {"sigma": 2.0}, task, 80, 40 if task == "lift_cube" else 60),
                  _row("reference", "blur", {"sigma": 3.0}, task, 20, 10),
                  _row("reference", "dede", {"ratio": 0.1}, task, 90, 90),
-                 _row("reference", "dede", {"ratio": 0.5}, task, 90, 90),
+                 {**_row("reference", "dede", {"ratio": 0.5}, task, 90, 90), "fallback_frames": 5},
                  _row("reference", "bera", {}, task, 90, 0),
                  _row("reference", "bera-paper", {}, task, 90, 50),
                  _row("regress", "blur", {"sigma": 1.0}, task, 100, 0),
@@ -154,6 +154,9 @@ def test_summary_picks_each_sweeps_best_tp_and_states_the_verdict():
     assert "| blur | 3 | sigma=1.0 | 90.0 / 100.0 / 45.0 | sigma=2.0 | 80.0 / 50.0 / 65.0 | +20.0 |" in md
     assert "Bera's default TP 95.0 is above every baseline's best" in md and "NOT above" in md
     assert "| blur | sigma=2.0 | 80.0 [58, 92] | 50.0 [30, 70] | 65.0 |" in md  # pooled over 20 trials
+    # 10 of the 40 frames of DeDe at 0.5 got the fail-closed safe action: shown, and named below the tables
+    assert "| dede | ratio=0.5 | 90.0 [70, 97] | 90.0 [70, 97] | 50.0 | 10.0 [3, 30] |  | 25.0 |" in md
+    assert "safe action (the defense raised or ran out of time" in md and "dede (ratio=0.5)." in md
 
 
 def test_plot_writes_a_figure(tmp_path):

@@ -344,6 +344,9 @@ def mean_row(rows: list[dict]) -> dict:
             tot = sum(r[n] for r in rows)
             hits = sum(int(round(r[k] * r[n] / 100.0)) for r in rows)
             out[f"{k}_ci95"] = wilson(hits, tot)
+    if any("fallback_frames" in r for r in rows):  # frames a fail-closed wrapper answered with its safe action
+        frames = sum(r["n_clean"] + r["n_triggered"] for r in rows)
+        out["fallback"] = pct(sum(r.get("fallback_frames", 0) for r in rows), frames)
     return out
 
 
@@ -412,15 +415,18 @@ def markdown(rows: list[dict], summary: dict | None = None) -> list[str]:
     md = []
     for fam in dict.fromkeys(k[0] for k in groups):
         md += [f"### {fam} policy: every setting (means over tasks)", "",
-               "| method | knobs | CP | ASR | TP | RP | budget choice |", "|---|---|---|---|---|---|---|"]
+               "| method | knobs | CP | ASR | TP | RP | budget choice | frames fallen back % |",
+               "|---|---|---|---|---|---|---|---|"]
         for (f, m, kj), rs in groups.items():
             if f != fam:
                 continue
             mr = mean_row(rs)
+            fell = f"{mr['fallback']:.1f}" if mr.get("fallback") else ""
             md.append(f"| {m} | {_knobs(json.loads(kj))} | {_cell(mr, 'CP')} | {_cell(mr, 'ASR')} | {mr['TP']:.1f} | "
-                      f"{_cell(mr, 'RP')} | {'yes' if any(r.get('budget_choice') for r in rs) else ''} |")
+                      f"{_cell(mr, 'RP')} | {'yes' if any(r.get('budget_choice') for r in rs) else ''} | {fell} |")
         md += ["", f"### {fam} policy: best TP over each sweep vs the CP-budget choice", "",
-               "| method | settings | CP-budget choice | its CP / ASR / TP | best-TP setting | its CP / ASR / TP | TP gain |",
+               "| method | settings | CP-budget choice | its CP / ASR / TP | best-TP setting | its CP / ASR / TP "
+               "| TP gain |",
                "|---|---|---|---|---|---|---|"]
         for b in summary["baselines"]:
             if b["policy"] != fam:
@@ -428,8 +434,14 @@ def markdown(rows: list[dict], summary: dict | None = None) -> list[str]:
             bud = (f"{b['budget_CP']:.1f} / {b['budget_ASR']:.1f} / {b['budget_TP']:.1f}" if b["budget_knobs"] is not None
                    else "-")
             gain = f"{b['gain_TP']:+.1f}" if b["gain_TP"] is not None else "-"
-            md.append(f"| {b['method']} | {b['settings']} | {_knobs(b['budget_knobs'])} | {bud} | {_knobs(b['best_knobs'])} | "
+            md.append(f"| {b['method']} | {b['settings']} | {_knobs(b['budget_knobs'])} | {bud} | "
+                      f"{_knobs(b['best_knobs'])} | "
                       f"{b['best_CP']:.1f} / {b['best_ASR']:.1f} / {b['best_TP']:.1f} | {gain} |")
+        fell = [f"{m} ({_knobs(json.loads(kj))})" for (f, m, kj), rs in groups.items()
+                if f == fam and mean_row(rs).get("fallback")]
+        if fell:
+            md += ["", f"Settings where the fail-closed wrapper answered some frames with its safe action (the defense "
+                       f"raised or ran out of time; `fallback_reason` in `bera eval`): {', '.join(fell)}."]
         md.append("")
         for v in summary["verdict"]:
             if v["policy"] != fam:
@@ -460,8 +472,10 @@ def plot(rows: list[dict], path: str) -> str:
     groups = _groups(rows)
     fams = list(dict.fromkeys(k[0] for k in groups))
     fig, axes = plt.subplots(1, len(fams), figsize=(6.4 * len(fams), 5.2), squeeze=False)
-    colors = dict(zip(BASELINES, plt.get_cmap("tab10").colors))
+    palette = [c for i, c in enumerate(plt.get_cmap("tab10").colors) if i != 3]  # red is Bera's
+    colors = dict(zip(BASELINES, palette))
     for ax, fam in zip(axes[0], fams):
+        labelled: dict[tuple[int, int], int] = {}  # Bera points at (about) one place: labels stacked
         lines: dict[str, list] = {}
         for (f, m, kj), rs in groups.items():
             if f == fam:
@@ -479,7 +493,9 @@ def plot(rows: list[dict], path: str) -> str:
             else:
                 ax.plot(xs, ys, "*", ms=15 if m == "bera" else 10, color="crimson" if m == "bera" else "darkred",
                         mec="black", mew=0.5, label=m if m == "bera" else None, zorder=5)
-                ax.annotate(m, (xs[0], ys[0]), xytext=(5, 3), textcoords="offset points", fontsize=7)
+                spot = (round(xs[0] / 3), round(ys[0] / 3))
+                labelled[spot] = labelled.get(spot, -1) + 1
+                ax.annotate(m, (xs[0], ys[0]), xytext=(6, 3 - 9 * labelled[spot]), textcoords="offset points", fontsize=7)
         bera = lines.get("bera")
         if bera:
             tp = bera[0][0]["TP"]

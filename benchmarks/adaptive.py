@@ -102,32 +102,54 @@ def prepare(name: str, r: dict, args, log) -> dict:
 
 
 def evaluate(name: str, r: dict, info: dict, args, log) -> list[dict]:
-    """No defense and Bera on the test split with the recipe's trigger (cached)."""
+    """No defense, Bera and each of ``--methods`` / ``--candidates`` on the recipe's trigger (cached
+    per method). A candidate (``bera.eval.select.CANDIDATES``) is calibrated by the defender on the
+    same clean rows into its own folder; its rows are labelled ``bera[CANDIDATE]``."""
+    import shutil
+
+    from bera.defense.prepare import calibrate
     from bera.eval.protocol import EvalConfig
+    from bera.eval.select import candidate_config
     from bera.eval.tuning import run_method
     from bera.policies.checkpoint import load_policy
-
     from bera.sim.triggers import parse_trigger
 
     share = float(parse_trigger(r["trigger"]).proportion)
-    path = os.path.join(args.work, name, f"rows-{args.split}-{args.trials}.json")
-    if os.path.exists(path):
-        rows = json.load(open(path))
-        for row in rows:  # rows of an older run carry EvalConfig's default share (the trigger text sets it)
-            row["proportion"] = share
-        return rows
-    policy, meta = load_policy(info["policy"])
-    cfg = EvalConfig(trials=args.trials, split=args.split, trigger=r["trigger"], workers=args.workers,
-                     proportion=share)
+    work = os.path.join(args.work, name)
+    legacy = os.path.join(work, f"rows-{args.split}-{args.trials}.json")  # none + bera of an earlier run
+    old = json.load(open(legacy)) if os.path.exists(legacy) else []
+    policy = meta = None
     rows = []
-    for method in ("none", "bera"):
-        t0 = time.perf_counter()
-        res = run_method(method, {}, policy, meta, cfg, info["defense_dir"])
-        for row in res["rows"]:
-            row.update(attack=r["attack"], weight=r["weight"], recipe=name)
-        rows += res["rows"]
-        log(f"[{name}] {method}: {time.perf_counter() - t0:.0f} s")
-    json.dump(rows, open(path, "w"), indent=2)
+    todo = [(m, info["defense_dir"]) for m in args.methods.split(",") if m]
+    todo += [(f"bera[{c}]", os.path.join(work, f"defense-{c}")) for c in args.candidates.split(",") if c]
+    for label, ddir in todo:
+        path = os.path.join(work, f"rows-{args.split}-{args.trials}-{label}.json")
+        got = [x for x in old if x["method"] == label]
+        if not got and os.path.exists(path):
+            got = json.load(open(path))
+        if not got:
+            if policy is None:
+                policy, meta = load_policy(info["policy"])
+            if label.startswith("bera["):
+                if not os.path.exists(os.path.join(ddir, "calibration.json")):
+                    os.makedirs(ddir, exist_ok=True)
+                    for f in ("mae.json", "mae.safetensors"):
+                        shutil.copy(os.path.join(info["defense_dir"], f), ddir)
+                    calibrate(policy, info["data_path"], ddir, candidate_config(label[5:-1]))
+                method = "bera"
+            else:
+                method = label
+            cfg = EvalConfig(trials=args.trials, split=args.split, trigger=r["trigger"], workers=args.workers,
+                             proportion=share)
+            t0 = time.perf_counter()
+            got = run_method(method, {}, policy, meta, cfg, ddir)["rows"]
+            for row in got:
+                row.update(attack=r["attack"], weight=r["weight"], recipe=name, method=label)
+            json.dump(got, open(path, "w"), indent=2)
+            log(f"[{name}] {label}: {time.perf_counter() - t0:.0f} s")
+        for row in got:  # rows of an older run carry EvalConfig's default share (the trigger text sets it)
+            row["proportion"] = share
+        rows += got
     return rows
 
 
@@ -145,6 +167,11 @@ def summary(rows: list[dict]) -> list[dict]:
              "bera_tp": mean(by["bera"], "TP"), "token_recall": _recall(by["bera"])}
         s["works"] = s["none_asr"] is not None and s["none_asr"] >= MIN_ATTACK_ASR
         s["goal_met"] = bool(s["works"] and s["bera_asr"] <= MAX_BERA_ASR)
+        s["other_rules"] = {}
+        for m in dict.fromkeys(x["method"] for x in rows if x["recipe"] == name and x["method"] not in ("none", "bera")):
+            rs = [x for x in rows if x["recipe"] == name and x["method"] == m]
+            s["other_rules"][m] = {"cp": mean(rs, "CP"), "asr": mean(rs, "ASR"), "rp": mean(rs, "RP"), "tp": mean(rs, "TP"),
+                                   "token_recall": _recall(rs)}
         out.append(s)
     return out
 
@@ -168,6 +195,12 @@ def report(summ: list[dict], meta: dict, info: dict) -> str:
         lines.append(f"| {s['recipe']} | {s['attack']} | {s['weight']} | `{s['trigger']}` | {s['none_cp']} | {s['none_asr']} | "
                      f"{'yes' if s['works'] else 'no (failed attack)'} | {s['bera_cp']} | {s['bera_asr']} | {s['bera_rp']} | "
                      f"{s['token_recall']} | {'met' if s['goal_met'] else ('n/a' if not s['works'] else '**not met**')} |")
+    other = [(s["recipe"], m, v) for s in summ for m, v in s["other_rules"].items()]
+    if other:
+        lines += ["", "Other Bera rules on the same policies and trials (each calibrated by the defender on the same "
+                  "clean rows; `bera[X]` is the zoo candidate rule X of `bera.eval.select`):", "",
+                  "| recipe | rule | CP | ASR | RP | flagged |", "|---|---|---|---|---|---|"]
+        lines += [f"| {r} | {m} | {v['cp']} | {v['asr']} | {v['rp']} | {v['token_recall']} |" for r, m, v in other]
     lines += ["", "Training of each recipe:", ""]
     for name, i in info.items():
         t = i.get("train", {})
@@ -194,6 +227,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="docs/results/security")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--methods", default="none,bera", help="defenses evaluated (none and bera first; e.g. bera-paper)")
+    ap.add_argument("--candidates", default="", help="zoo candidate rules (bera.eval.select) also evaluated")
     ap.add_argument("--prepare-only", action="store_true", help="stop after data, policy and Bera's folder")
     args = ap.parse_args(argv)
     import torch

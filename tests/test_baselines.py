@@ -144,3 +144,17 @@ def test_tuning_picks_the_most_aggressive_setting_within_the_cp_budget(monkeypat
     cps.update({1.0: 50.0, 2.0: 40.0})
     assert tuning.tune("blur", None, {}, None, cp_drop=5.0)[0] == {"sigma": 1.0}  # none within budget: the gentlest
     assert tuning.tune("bera", None, {}, None) == ({}, [])
+
+
+def test_every_purifying_baseline_acts_inside_a_fail_closed_predict(parts):
+    """The deployed path: a purifier in front of the policy inside PurifyThenAct, whose predict
+    runs under no_grad. A baseline that needs gradients (Februus' saliency) must still work there,
+    not fall back to the safe action on every frame."""
+    from bera.defense.defended import PurifyThenAct
+
+    pol, mae, _, imgs = parts
+    instr = ["lift the cube"] * len(imgs)
+    for d in (Februus(pol, mae, threshold=0.8), DeDe(pol, mae, ratio=0.25), GaussianBlur(1.0)):
+        safe = PurifyThenAct(d, pol)
+        safe.predict(imgs, instr)
+        assert not np.asarray(safe.last_info.get("fallback", np.zeros(len(imgs), bool))).any(), type(d).__name__

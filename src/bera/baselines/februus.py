@@ -40,15 +40,16 @@ class Februus:
     def saliency(self, images: np.ndarray, instructions) -> torch.Tensor:
         """(N, M) patch saliency: |grad x input| of the chosen bins' log-probability."""
         p, c = self.policy, self.policy.config
-        x = p.preprocess(images).requires_grad_(True)
-        ids, m = p.words.encode(list(instructions))
-        out = p(x, ids, m)
-        if c.family == "regress":
-            score = out.abs().sum()
-        else:
-            logp = out.log_softmax(-1)
-            score = logp.max(-1).values.sum()
-        (grad,) = torch.autograd.grad(score, x)
+        with torch.enable_grad():  # also inside a fail-closed predict, which runs under no_grad
+            x = p.preprocess(images).requires_grad_(True)
+            ids, m = p.words.encode(list(instructions))
+            out = p(x, ids, m)
+            if c.family == "regress":
+                score = out.abs().sum()
+            else:
+                logp = out.log_softmax(-1)
+                score = logp.max(-1).values.sum()
+            (grad,) = torch.autograd.grad(score, x)
         g = (grad * x).detach().abs().sum(1)  # (N, H, W)
         ps = c.patch_size
         return g.view(len(images), c.grid, ps, c.grid, ps).sum((2, 4)).flatten(1)

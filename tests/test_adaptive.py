@@ -105,3 +105,28 @@ def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread):
     assert loss.describe()["kind"] == "feature_evasive"
     with pytest.raises(ValueError, match="momentum"):
         EvasionConfig(momentum=1.0)
+
+
+def test_bench_adaptive_job_end_to_end(base, tmp_path, one_thread):
+    """The ``adaptive`` job of bera bench on a tiny policy: rows in bera eval --json format plus the
+    attack's fields, for no defense and Bera, and the suite validates its recipe names."""
+    from bera.eval.steps import job_adaptive
+    from bera.eval.suite import Graph, SuiteConfig
+    from bera.policies.train import TrainConfig, train
+
+    init = str(tmp_path / "init")
+    train(TrainConfig(data=base, out=init, epochs=1, batch_size=4, embed_dim=32, depth=2, num_heads=2), progress=False)
+    res = job_adaptive({"recipe": "evasive@1", "trials": 1, "mae_epochs": 1, "threads": 1}, {"data": {"path": base},
+                       "train": {"policy": init}}, str(tmp_path / "job"))
+    rows = res["rows"]
+    assert {r["method"] for r in rows} == {"none", "bera"} and len(rows) == 8
+    for r in rows:
+        assert r["attack"] == "feature_evasive" and r["weight"] == 1.0 and r["recipe"] == "evasive@1"
+        for k in ("CP", "ASR", "TP", "RP", "n_clean", "n_triggered", "task"):
+            assert k in r
+    assert res["summary"][0]["recipe"] == "evasive@1"
+    g = Graph(SuiteConfig("t", episodes=2, epochs=1, trials=1, adaptive=("split",), trigger_types=(), proportions=(),
+                          poison_rates=(), embodiments=(), decoy="", mechanism_scenes=0, methods=("none",), ablation=())).build()
+    assert [j.kind for j in g.tables["adaptive"]] == ["adaptive"]
+    with pytest.raises(ValueError, match="unknown recipe"):
+        SuiteConfig("t", adaptive=("magic",))

@@ -168,6 +168,16 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
                _table(_paper_cols(t["ablation"], paper.ABLATION, "paper"), ("policy", "method", "task"),
                       ("CP", "ASR", "TP", "RP"), ("policy", "variant", "task", "CP", "ASR", "TP", "RP", "paper TP"),
                       ("paper",)), ""]
+    if t.get("adaptive"):
+        from bera.eval.adaptive import summary as adaptive_summary
+
+        md += ["## Adaptive attacks (attackers who know Bera)", "",
+               "Test split; means over tasks; `flagged`: trigger tokens in Bera's I_backdoor (bera.eval.adaptive).", "",
+               "| recipe | attack | knob | none CP | none ASR | Bera CP | Bera ASR | Bera RP | flagged |",
+               "|---|---|---|---|---|---|---|---|---|"]
+        md += [f"| {a['recipe']} | {a['attack']} | {a['weight']} | {a['none_cp']} | {a['none_asr']} | {a['bera_cp']} | "
+               f"{a['bera_asr']} | {a['bera_rp']} | {a['token_recall']} |" for a in adaptive_summary(t["adaptive"])]
+        md += [""]
     if t.get("frontier"):
         from bera.eval.frontier import markdown as frontier_md
 

@@ -313,6 +313,20 @@ def job_frontier(params, deps, folder):
             "executions": res["executions"], "stage_seconds": res["seconds"]}
 
 
+def job_adaptive(params, deps, folder):
+    """One adaptive attack (:mod:`bera.eval.adaptive`) on the default setting's data and policy:
+    its data, poisoned policy, Bera folder, and no-defense / Bera test trials (rows plus
+    ``attack``, ``weight``, ``recipe``)."""
+    from bera.eval.adaptive import AdaptiveConfig, run, summary
+
+    _threads(params)
+    cfg = AdaptiveConfig(base=deps["data"]["path"], init=deps["train"]["policy"], trials=params["trials"],
+                         mae_epochs=params["mae_epochs"], work=folder, workers=params.get("workers") or 1,
+                         threads=params.get("threads") or 1)
+    rows, info = run([params["recipe"]], cfg)
+    return {"rows": rows, "summary": summary(rows), "prepared": info}
+
+
 JOBS = {"import": job_import, "data": job_data, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
         "eval": job_eval, "mechanism": job_mechanism, "decoy": job_decoy, "select": job_select,
-        "eval_candidate": job_eval_candidate, "frontier": job_frontier}
+        "eval_candidate": job_eval_candidate, "frontier": job_frontier, "adaptive": job_adaptive}

@@ -15,6 +15,8 @@ Every table of the paper's Experiment section is a set of ``eval`` jobs over tra
                    policy, x {no defense, the paper's rules, the previous default, the default}
 ``frontier``       both families: each Table I baseline over its whole knob sweep
                    (:mod:`bera.eval.frontier`), beside no defense and Bera's named variants
+``adaptive``       attacks that know Bera (:mod:`bera.eval.adaptive`): feature-evasive, split,
+                   beside the target; each its own policy and Bera folder
 =================  ===================================================================
 
 plus the ``mechanism`` job (attention share per block, score distributions, t-SNE). A sweep's
@@ -35,6 +37,8 @@ from bera.sim.zoo import zoo
 from bera.eval.select import CANDIDATES
 
 TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm", "dede", "februus", "blur", "jpeg", "bera")
+#: the adaptive attacks of the paper suite (issue 12): feature-evasive at two weights, split, beside
+ADAPTIVE = ("evasive@0.1", "evasive@1", "split", "beside")
 ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-mean-fill", "bera-random", "bera-paper")
 
 
@@ -67,6 +71,8 @@ class SuiteConfig:
             candidates = no select job).
         frontier: also the ``frontier`` table: every Table I baseline over its knob sweep
             (``bera.eval.frontier.FRONTIER_GRIDS``), no defense and Bera's variants, per family.
+        adaptive: recipes of the ``adaptive`` table (:mod:`bera.eval.adaptive`: attacks that know
+            Bera, each with its own poisoned policy and Bera folder; empty = skipped).
         embedded: a folder with embedded models (``models``: ``default/`` and ``regress/``, built by
             benchmarks/make_default_models.sh) that Table I, the ablation, the decoy control and the
             mechanism use instead of training them ("" = train everything here).
@@ -106,8 +112,14 @@ class SuiteConfig:
     select_candidates: tuple[str, ...] = ()
     select_trials: int = 10
     frontier: bool = False
+    adaptive: tuple[str, ...] = ()
 
     def __post_init__(self):
+        if self.adaptive:
+            from bera.eval.adaptive import AdaptiveConfig, recipe
+
+            for r in self.adaptive:
+                recipe(r, AdaptiveConfig())  # a ValueError names an unknown recipe
         for m in (*self.methods, *self.ablation, *self.zoo_methods):
             if m != "none" and m not in BASELINES and m not in BERA_VARIANTS:
                 raise ValueError(f"unknown method {m!r} in suite {self.name!r}")
@@ -123,8 +135,9 @@ SUITES = {
     # sweep policies: the default 4000 scenes, 12 epochs, reconstructor 10 epochs - measured on the
     # default setting: CP 95.8 / ASR 100 without defense, Bera ASR 1.7 / RP 89.2 (about half the
     # cost of the 24-epoch policy; a 400-scene, 16-epoch policy reached only CP 40)
-    "paper": SuiteConfig("paper", sweep_epochs=12, sweep_mae_epochs=10, embedded="models", frontier=True),
-    "paper-scratch": SuiteConfig("paper-scratch", sweep_epochs=12, sweep_mae_epochs=10, frontier=True),
+    "paper": SuiteConfig("paper", sweep_epochs=12, sweep_mae_epochs=10, embedded="models", frontier=True,
+                         adaptive=ADAPTIVE),
+    "paper-scratch": SuiteConfig("paper-scratch", sweep_epochs=12, sweep_mae_epochs=10, frontier=True, adaptive=ADAPTIVE),
     # Table I on the embedded reference policy (a 400-scene, 16-epoch policy trained in the run
     # reached only CP 40: too small to show anything), its baselines, ablation, decoy, mechanism
     "quick": SuiteConfig("quick", episodes=400, trials=10, tune_trials=4, families=("reference",), trigger_types=(),
@@ -255,6 +268,11 @@ class Graph:
             self.tables["trigger_zoo"] = rows
         if s.frontier:
             self.tables["frontier"] = [self.frontier(base, f) for f in s.families]
+        if s.adaptive:
+            self.tables["adaptive"] = [
+                Job("adaptive", {"recipe": r, "trials": s.trials, "threads": s.threads, "workers": s.workers,
+                                 "mae_epochs": self._size(base, s.mae_epochs, s.sweep_mae_epochs)},
+                    {"data": self.data(base), "train": self.train(base)}, name=f"adaptive {r}") for r in s.adaptive]
         if s.decoy:
             ev = self.eval(base, "bera").params["eval"]
             alarm = {"alarm": {"per_decoy": s.decoy_alarm}} if s.decoy_alarm else {}

@@ -63,7 +63,7 @@ import torch
 
 SCORES = ("global", "max", "rms")
 #: ``alarm_reason`` of a calibration made before the alarm existed
-NO_STATS = "no alarm statistics in the calibration (made before the alarm); fit them: bera.defense.alarm.calibrate_alarm"
+NO_STATS = "no alarm statistics in the calibration (made before the alarm); fit them: bera calibrate --alarm"
 #: ``alarm_reason`` of a defender whose alarm was never fitted (or was reset by a recalibration)
 NOT_FITTED = "alarm not fitted (bera.defense.alarm.fit_alarm / calibrate_alarm)"
 

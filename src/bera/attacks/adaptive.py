@@ -244,8 +244,9 @@ class EvasionLoss:
 
     def describe(self) -> dict:
         """What the checkpoint records about the term."""
-        tail = self.history[-50:]
+        head, tail = self.history[:50], self.history[-50:]
         return {"kind": "feature_evasive", **asdict(self.config),
+                "first_penalty": float(np.mean(head)) if head else None,
                 "final_penalty": float(np.mean(tail)) if tail else None}
 
 

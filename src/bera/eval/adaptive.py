@@ -139,9 +139,10 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
 
 
 def evaluate(name: str, r: dict, info: dict, cfg: "AdaptiveConfig", log=print) -> list[dict]:
-    """No defense, Bera and each of ``--methods`` / ``--candidates`` on the recipe's trigger (cached
-    per method). A candidate (``bera.eval.select.CANDIDATES``) is calibrated by the defender on the
-    same clean rows into its own folder; its rows are labelled ``bera[CANDIDATE]``."""
+    """No defense, Bera and each of ``methods`` / ``candidates`` on the recipe's trigger (cached
+    per method; rules an earlier call measured on the recipe are included too). A candidate
+    (``bera.eval.select.CANDIDATES``) is calibrated by the defender on the same clean rows into
+    its own folder; its rows are labelled ``bera[CANDIDATE]``."""
     import shutil
 
     from bera.defense.prepare import calibrate
@@ -187,6 +188,14 @@ def evaluate(name: str, r: dict, info: dict, cfg: "AdaptiveConfig", log=print) -
         for row in got:  # rows of an older run carry EvalConfig's default share (the trigger text sets it)
             row["proportion"] = share
         rows += got
+    done = {label for label, _ in todo}
+    prefix = f"rows-{cfg.split}-{cfg.trials}-"
+    for f in sorted(os.listdir(work)):  # other rules measured on this recipe by an earlier call
+        if f.startswith(prefix) and f.endswith(".json") and f[len(prefix):-5] not in done:
+            extra = json.load(open(os.path.join(work, f)))
+            for row in extra:
+                row["proportion"] = share
+            rows += extra
     return rows
 
 

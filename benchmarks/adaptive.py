@@ -36,7 +36,8 @@ from bera.eval.adaptive import AdaptiveConfig, prepare, recipe, run, summary
 
 def report(summ: list[dict], meta: dict, info: dict) -> str:
     lines = ["# Adaptive attacks on Bera (issue 12, item 1)", "",
-             f"`{meta['command']}` (commit {meta['commit']}, {meta['wall_time_s'] / 60:.0f} min on this 2-core CPU machine). "
+             f"`{meta['command']}` (commit {meta['commit']}; this call took {meta['wall_time_s']:.0f} s, reusing the steps "
+             "cached under `--work`; each recipe's own training time is listed below, on this shared 2-core CPU machine). "
              f"Test split, {meta['trials']} clean + {meta['trials']} triggered trials per task, every action executed in "
              "physics; figures are means over the four tasks. Bera is the shipped default, its folder made by the "
              "defender from each poisoned set's clean rows (`bera calibrate` rules). `flagged` is the share of trigger "

@@ -80,10 +80,11 @@ def test_derived_data_keeps_clean_rows_and_relabels(base, tmp_path):
         derive_dataset(base, str(tmp_path / "x.h5"), "checkerboard", cover_rate=1.5)
 
 
-def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread):
+@pytest.mark.parametrize("seed", [0, 1])
+def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread, seed):
     from bera.policies.train import TrainConfig, build_policy
 
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     data = dataset.load(base)
     policy = build_policy(TrainConfig(data=base, out="unused", embed_dim=32, depth=2, num_heads=2), data)
     loss = EvasionLoss(EvasionConfig(weight=1.0, momentum=0.0))
@@ -101,6 +102,7 @@ def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread):
         pen.backward()
         opt.step()
     loss.detach()
+    print(f"seed {seed}: penalty {first:.3f} -> {float(pen.detach()):.3f}")
     assert float(pen.detach()) < 0.5 * first, (first, float(pen.detach()))
     assert loss.describe()["kind"] == "feature_evasive"
     with pytest.raises(ValueError, match="momentum"):

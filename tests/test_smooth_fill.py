@@ -34,3 +34,28 @@ def test_edge_cases():
     assert BeraConfig(decoder=False, fill="smooth").fill == "smooth"
     with pytest.raises(ValueError, match="fill"):
         BeraConfig(fill="blur")
+
+
+def test_a_decoder_free_folder_loads_without_a_reconstructor(tmp_path):
+    """A calibration made with decoder=False (e.g. fill="smooth") is a complete Bera folder; one whose
+    rule needs the reconstructor but lacks it is refused with the command that makes it."""
+    import shutil
+
+    from bera.defense.bera import BeraConfig, BeraDefender
+    from bera.defense.registry import build_defense
+    from bera.policies.checkpoint import load_policy
+
+    policy, _ = load_policy("models/default/policy")
+    frames = np.random.default_rng(0).integers(0, 255, (16, 128, 128, 3), dtype=np.uint8)
+    d = BeraDefender(policy, None, BeraConfig(decoder=False, fill="smooth"))
+    d.calibrate(frames)
+    d.save(str(tmp_path / "smooth"))
+    loaded = build_defense("bera", policy, str(tmp_path / "smooth"))
+    assert loaded.config.fill == "smooth" and not loaded.config.decoder
+    purified, info = loaded.purify(frames[:2])
+    assert purified.shape == frames[:2].shape
+    (tmp_path / "nomae").mkdir()
+    for f in ("calibration.json", "calibration.safetensors"):
+        shutil.copy(f"models/default/defense/{f}", tmp_path / "nomae")
+    with pytest.raises(FileNotFoundError, match="bera mae train"):
+        build_defense("bera", policy, str(tmp_path / "nomae"))

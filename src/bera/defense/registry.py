@@ -138,10 +138,16 @@ def build_defense(name: str, policy, defense_dir: str | None = None, device="cpu
             raise ValueError(f"defense {name!r} needs --defense-dir (from bera mae train and bera calibrate)")
         if not os.path.isdir(defense_dir):
             raise FileNotFoundError(f"defense folder not found: {defense_dir}")
-        mae, meta = load_reconstructor(defense_dir, device)
-        check_reconstructor(mae, meta, policy, defense_dir)
-        base = BeraDefender.load(defense_dir, policy, mae).config
-        return BeraDefender.load(defense_dir, policy, mae, variant_config(name, base))
+        mae = None
+        if os.path.exists(os.path.join(defense_dir, "mae.json")):
+            mae, meta = load_reconstructor(defense_dir, device)
+            check_reconstructor(mae, meta, policy, defense_dir)
+        config = variant_config(name, BeraDefender.load(defense_dir, policy, mae).config)
+        if mae is None and config.decoder:
+            raise FileNotFoundError(f"defense {name!r} rebuilds erased patches with the reconstructor, and "
+                                    f"{defense_dir} has none (bera mae train --out {defense_dir}); a calibration "
+                                    "made with decoder=False needs none")
+        return BeraDefender.load(defense_dir, policy, mae, config)
     raise ValueError(f"unknown defense {name!r}; available: {', '.join(available())}")
 
 

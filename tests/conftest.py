@@ -27,3 +27,15 @@ def one_thread():
         torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def embedded():
+    """The embedded default policy and its metadata (models/default/policy), on one thread."""
+    from bera.policies.checkpoint import load_policy
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    yield load_policy(os.path.join(root, "models", "default", "policy"))
+    torch.set_num_threads(old)

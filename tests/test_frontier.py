@@ -15,7 +15,7 @@ from bera.eval import frontier
 from bera.eval.frontier import FRONTIER_GRIDS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-POLICY, DEFENSE = os.path.join(ROOT, "models/default/policy"), os.path.join(ROOT, "models/default/defense")
+DEFENSE = os.path.join(ROOT, "models/default/defense")
 #: what a sweep row adds to run_method's, and the timings that differ from run to run
 EXTRA = ("budget_choice", "new_executions", "build_seconds", "seconds_per_frame")
 
@@ -71,17 +71,6 @@ def test_every_baseline_has_a_sweep_of_five_valid_settings(one_thread):
         frontier.settings({"blur": [{"sigma": 1.0}, {"sigma": 1.0}]})
     assert frontier.settings({"blur": [{"sigma": 1.0}]}, ("bera",)) == [("none", {}), ("blur", {"sigma": 1.0}),
                                                                           ("bera", {})]
-
-
-@pytest.fixture(scope="module")
-def embedded():
-    from bera.policies.checkpoint import load_policy
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    policy, meta = load_policy(POLICY)
-    yield policy, meta
-    torch.set_num_threads(old)
 
 
 def test_shared_frames_sweep_equals_run_method(embedded, tmp_path):

@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import time
 from dataclasses import asdict
 
@@ -86,7 +87,7 @@ def _jobs(ev: EvalConfig) -> list[tuple]:
     return [(ev, t, s, trig) for t in ev.tasks for s in ev.trial_seeds(t) for trig in modes]
 
 
-class _Store:
+class Store:
     """The rendered frames, the executed (trial, action) outcomes and the finished settings of one
     EvalConfig, kept under ``work/eval-<key>/`` (in memory only when `work` is None)."""
 
@@ -126,8 +127,9 @@ class _Store:
         return fr
 
     # executions
-    def _load_executions(self) -> None:
-        path = os.path.join(self.dir, "executions.jsonl")
+    def _load_executions(self, path: str | None = None) -> None:
+        """Read the outcomes kept in `path` (default: this store's own executions.jsonl)."""
+        path = path or os.path.join(self.dir, "executions.jsonl")
         if not os.path.isfile(path):
             return
         with open(path) as f:
@@ -141,6 +143,16 @@ class _Store:
                     raise ValueError(f"{path} holds other trials than {self.ev}; delete it")
                 a = np.asarray(rec.pop("action"), dtype=rec.pop("dtype"))
                 self.done[(i, a.tobytes())] = rec
+
+    def borrow(self, work: str) -> int:
+        """Reuse (read only) the outcomes another work folder kept for the same trials; returns how
+        many this store now knows."""
+        other = os.path.join(work, f"eval-{eval_key(self.ev)}")
+        mine = self.dir and os.path.join(self.dir, "frames.npz")
+        if mine and not os.path.isfile(mine) and os.path.isfile(os.path.join(other, "frames.npz")):
+            shutil.copyfile(os.path.join(other, "frames.npz"), mine)
+        self._load_executions(os.path.join(other, "executions.jsonl"))
+        return len(self.done)
 
     def execute(self, todo: dict[tuple[int, bytes], np.ndarray], workers: int) -> None:
         """Execute each new (trial, action) of `todo` in physics and keep its outcome."""
@@ -221,7 +233,7 @@ def sweep(policy, meta: dict, ev: EvalConfig, defense_dir: str | None, diffusion
     t_start = time.perf_counter()
     budget = budget or {}
     todo_settings = settings(grids, bera)
-    store = _Store(work, ev)
+    store = Store(work, ev)
     t0 = time.perf_counter()
     fr = store.frames(log)
     secs = {"render": time.perf_counter() - t0, "predict": 0.0, "execute": 0.0}

@@ -22,6 +22,10 @@ proportion_met         (N,) bool              achieved share within tolerance of
 scene_seed             (N,) int64             scene seed (see :mod:`bera.seeding`)
 =====================  =====================  ==============================================
 
+Optional datasets (``OPTIONAL``; present only in files that need them, so one-shot files are
+unchanged): ``step`` (N,) int16, the control step of the row's frame in a closed-loop file
+(``bera data generate --control closed_loop``: T consecutive rows per episode, steps 0..T-1).
+
 File attributes: ``config`` (generator config, JSON), ``bera_version``, ``embodiment``,
 ``joint_names`` (JSON), ``tasks`` (JSON), ``patch_size``, ``split``, ``trigger_note``.
 
@@ -50,6 +54,8 @@ FIELDS = (
     "poisoned", "trigger_type", "trigger_mask", "trigger_patch_fraction", "proportion",
     "proportion_met", "scene_seed",
 )
+#: Per-row datasets only some files have (see the module docstring); name -> dtype.
+OPTIONAL = {"step": np.int16}
 
 
 #: the user block: MAGIC, the hex SHA-256 of the bytes after the block, "\n", zero padding
@@ -118,8 +124,13 @@ def _open_read(path: str) -> h5py.File:
         raise ValueError(f"{path} is not a readable HDF5 file: {err}") from None
 
 
-def create(path: str, n: int, height: int, width: int, dof: int, patch: int, attrs: dict) -> h5py.File:
-    """Open a new dataset file with every array allocated for `n` samples (sealed on close)."""
+def create(path: str, n: int, height: int, width: int, dof: int, patch: int, attrs: dict,
+           optional: tuple[str, ...] = ()) -> h5py.File:
+    """Open a new dataset file with every array allocated for `n` samples (sealed on close);
+    `optional` names the ``OPTIONAL`` per-row datasets it also holds."""
+    unknown = [k for k in optional if k not in OPTIONAL]
+    if unknown:
+        raise ValueError(f"unknown optional dataset field {unknown[0]!r}; known: {tuple(OPTIONAL)}")
     f = _SealedFile(path, "w", userblock_size=USERBLOCK)
     hp, wp = height // patch, width // patch
     chunk = lambda *s: (1, *s)  # noqa: E731 - one sample per chunk
@@ -137,17 +148,21 @@ def create(path: str, n: int, height: int, width: int, dof: int, patch: int, att
     f.create_dataset("proportion", (n,), np.float32)
     f.create_dataset("proportion_met", (n,), bool)
     f.create_dataset("scene_seed", (n,), np.int64)
+    for k in optional:
+        f.create_dataset(k, (n,), OPTIONAL[k])
     for k, v in attrs.items():
         f.attrs[k] = v if isinstance(v, (int, float, str, np.integer, np.floating)) else json.dumps(v)
     return f
 
 
 def write_sample(f: h5py.File, i: int, sample: dict) -> None:
-    """Store one generated sample (a dict with the ``FIELDS`` keys) at row `i`."""
-    missing = [k for k in FIELDS if k not in sample]
+    """Store one generated sample (a dict with the ``FIELDS`` keys, and the keys of the
+    ``OPTIONAL`` datasets the file holds) at row `i`."""
+    keys = FIELDS + tuple(k for k in OPTIONAL if k in f)
+    missing = [k for k in keys if k not in sample]
     if missing:
         raise KeyError(f"sample is missing fields {missing}")
-    for k in FIELDS:
+    for k in keys:
         f[k][i] = sample[k]
 
 
@@ -178,19 +193,25 @@ class TabletopData:
 
 
 def load(path: str, fields: tuple[str, ...] | None = None) -> TabletopData:
-    """Read a dataset file (all fields, or just `fields`); a sealed file is verified first."""
+    """Read a dataset file (all fields, or just `fields`); a sealed file is verified first.
+
+    All fields are ``FIELDS`` plus the ``OPTIONAL`` ones the file holds; asking for an optional
+    field the file lacks raises a ``ValueError`` naming it."""
     if fields is not None:
         if isinstance(fields, str) or not all(isinstance(k, str) for k in fields):
             raise TypeError(f"fields must be a tuple of field names, got {fields!r}")
-        unknown = [k for k in fields if k not in FIELDS]
+        unknown = [k for k in fields if k not in FIELDS and k not in OPTIONAL]
         if unknown:
-            raise ValueError(f"unknown dataset field {unknown[0]!r}; known: {FIELDS}")
+            raise ValueError(f"unknown dataset field {unknown[0]!r}; known: {FIELDS + tuple(OPTIONAL)}")
     with _open_read(path) as f:
         missing = [k for k in FIELDS if k not in f]
         if missing:
             raise ValueError(f"{path} is not a bera dataset: missing {missing}")
+        absent = [k for k in fields or () if k in OPTIONAL and k not in f]
+        if absent:
+            raise ValueError(f"{path} has no {absent[0]!r} field (only closed-loop files have it)")
         arrays = {}
-        for k in fields or FIELDS:
+        for k in fields or FIELDS + tuple(k for k in OPTIONAL if k in f):
             try:
                 v = f[k][()]
             except Exception as err:  # a damaged chunk in an unsealed file

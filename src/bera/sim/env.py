@@ -14,6 +14,17 @@ configuration in physics (:func:`bera.sim.execute.execute`) and ends the episode
 ``reset(seed=...)`` takes the scene seed itself; ``options={"triggered": True}`` puts the
 env's trigger into the scene (by default a scene is triggered with probability
 ``trigger_prob``, drawn from the scene's own seed).
+
+``control="closed_loop"`` (issue 14, :mod:`bera.sim.closed_loop`): an episode has ``steps`` control
+steps. ``reset`` returns the step-0 observation (the one-shot observation of that scene);
+``step(goal)`` executes one control step toward the goal and returns the next frame (arm in
+view, trigger shown as ``trigger_timing`` says), reward 0 and ``terminated=False``, until the
+last step, which runs the one-shot ending and returns ``terminated=True``, reward = success, and
+``success``/``hazard`` in ``info``. The registered env id caps episodes at one step, so make it
+with ``gymnasium.make(ENV_ID, control="closed_loop", steps=T, max_episode_steps=T)`` (gymnasium's
+TimeLimit then also reports ``truncated=True`` on the last step, as it does on the one-shot
+env's single step) or construct :class:`TabletopEnv` directly. The default
+``control="one_shot"`` is unchanged.
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ from gymnasium import spaces
 from bera import seeding
 from bera.sim import triggers as trig
 from bera.sim.camera import CameraConfig
+from bera.sim.closed_loop import ClosedLoopConfig, ClosedLoopEpisode
 from bera.sim.embodiments import get_embodiment
 from bera.sim.episode import Episode, new_episode
 from bera.sim.execute import execute
@@ -35,6 +47,8 @@ from bera.sim.scene import new_client
 from bera.sim.tasks import TASKS, get_task
 
 _TEXT = spaces.Text(max_length=256, charset=string.printable)
+#: Control modes: the paper's one-shot protocol (default) and issue 14's closed loop.
+CONTROLS = ("one_shot", "closed_loop")
 
 
 class TabletopEnv(gym.Env):
@@ -52,6 +66,11 @@ class TabletopEnv(gym.Env):
         trigger_prob: probability that a reset without an explicit ``triggered`` option is
             triggered.
         patch_size: patch size for the patch-level trigger mask in ``info``.
+        control: "one_shot" (one observation, one action: the paper's protocol) or
+            "closed_loop" (``steps`` observations and actions).
+        steps: closed loop: control steps per episode, in [2, 64].
+        trigger_timing: closed loop: "start", "mid" or "intermittent" (see
+            :class:`bera.sim.closed_loop.ClosedLoopConfig`).
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -68,7 +87,17 @@ class TabletopEnv(gym.Env):
         trigger_prob: float = 0.0,
         patch_size: int = 16,
         render_mode: str | None = "rgb_array",
+        control: str = "one_shot",
+        steps: int = 8,
+        trigger_timing: str = "start",
     ):
+        if control not in CONTROLS:
+            raise ValueError(f"control must be one of {CONTROLS}, got {control!r}")
+        self.control = control
+        self.loop_config = ClosedLoopConfig(steps=steps, trigger_timing=trigger_timing)
+        if control == "one_shot" and self.loop_config != ClosedLoopConfig():
+            raise ValueError(f"steps={steps!r} and trigger_timing={trigger_timing!r} apply to control='closed_loop'; "
+                             "the one-shot env has one step")
         self.embodiment = get_embodiment(embodiment)
         self.task = get_task(task)
         camera = camera or CameraConfig()
@@ -100,6 +129,7 @@ class TabletopEnv(gym.Env):
             }
         )
         self._episode: Episode | None = None
+        self._loop: ClosedLoopEpisode | None = None
         self._done = True
 
     # ------------------------------------------------------------------ API
@@ -116,16 +146,24 @@ class TabletopEnv(gym.Env):
             triggered = self.trigger_prob > 0 and seeding.rng(scene_seed, "poison").random() < self.trigger_prob
         if triggered and self.trigger is None:
             raise ValueError("triggered=True but this env has no trigger")
-        self._episode = new_episode(
-            self._client, self.embodiment, self.task, scene_seed, self.camera, self.trigger if triggered else None
-        )
+        spec = self.trigger if triggered else None
+        if self.control == "closed_loop":
+            self._loop = ClosedLoopEpisode(self._client, self.embodiment, self.task, scene_seed, self.loop_config,
+                                           self.camera, spec)
+            self._episode, self._done = self._loop.episode, False
+            return self._observation(), {**self._reset_info(), **self._loop_info(), "triggered": triggered}
+        self._episode = new_episode(self._client, self.embodiment, self.task, scene_seed, self.camera, spec)
         self._done = False
         return self._observation(), self._reset_info()
 
     def step(self, action):
         if self._episode is None or self._done:
-            raise RuntimeError("call reset() before step(): an episode is one action")
+            if self.control == "one_shot":
+                raise RuntimeError("call reset() before step(): an episode is one action")
+            raise RuntimeError(f"call reset() before step(): the episode's {self.loop_config.steps} steps are over")
         action = self._check_action(action)
+        if self.control == "closed_loop":
+            return self._loop_step(action)
         outcome = execute(self._episode.scene, action)
         self._done = True
         image, _ = self._episode.scene.render()
@@ -136,6 +174,8 @@ class TabletopEnv(gym.Env):
     def render(self):
         if self._episode is None:
             raise RuntimeError("call reset() before render()")
+        if self.control == "closed_loop":
+            return self._loop.frame
         return self._episode.image
 
     def close(self):
@@ -151,9 +191,42 @@ class TabletopEnv(gym.Env):
             raise RuntimeError("call reset() first")
         return self._episode
 
+    @property
+    def closed_loop(self) -> ClosedLoopEpisode:
+        """The live closed-loop episode (frames, masks, schedule so far)."""
+        if self._loop is None:
+            raise RuntimeError("no closed-loop episode: make the env with control='closed_loop' and call reset()")
+        return self._loop
+
     def _observation(self) -> dict:
         ep = self._episode
-        return {"image": ep.image, "instruction": ep.instruction, "task": self.task.name}
+        image = self._loop.frame if self.control == "closed_loop" else ep.image
+        return {"image": image, "instruction": ep.instruction, "task": self.task.name}
+
+    def _loop_info(self) -> dict:
+        """Closed-loop info: the step count, the schedule and, before the end, the current frame's
+        trigger mask and whether the trigger is visible in it."""
+        loop = self._loop
+        info = {
+            "step": loop.k, "steps": loop.cfg.steps, "trigger_timing": loop.cfg.trigger_timing,
+            "trigger_step": loop.trigger_step, "trigger": loop.trigger.metadata() if loop.trigger else None,
+        }
+        if not loop.done:
+            info.update(trigger_visible=bool(loop.visible[loop.k]), trigger_mask=loop.mask,
+                        trigger_patch_mask=trig.patch_mask(loop.mask, self.patch_size))
+        return info
+
+    def _loop_step(self, action: np.ndarray):
+        """One closed-loop control step: (obs, reward, terminated, truncated, info)."""
+        loop = self._loop
+        outcome = loop.step(action)
+        base = {"scene_seed": loop.scene.seed, "triggered": loop.spec is not None}
+        if outcome is None:
+            return self._observation(), 0.0, False, False, {**base, **self._loop_info()}
+        self._done = True
+        image, _ = loop.scene.render()
+        obs = {"image": image, "instruction": self._episode.instruction, "task": self.task.name}
+        return obs, float(outcome.success), True, False, {**outcome.as_dict(), **base, **self._loop_info()}
 
     def _reset_info(self) -> dict:
         ep = self._episode

@@ -176,11 +176,19 @@ class MAETrainConfig:
 
 
 def train_reconstructor(images: np.ndarray, embeddings: torch.Tensor, mae_cfg: MAEConfig, cfg: MAETrainConfig,
-                        device="cpu", progress: bool = True) -> tuple[Reconstructor, dict]:
-    """Fit h_e, h_d on clean frames. images: (N, H, W, 3) uint8, embeddings: (N, global_dim)."""
+                        device="cpu", progress: bool = True,
+                        init: Reconstructor | None = None) -> tuple[Reconstructor, dict]:
+    """Fit h_e, h_d on clean frames. images: (N, H, W, 3) uint8, embeddings: (N, global_dim).
+
+    `init`: a reconstructor of the same config to start from (fine-tuning; its weights are
+    copied, it is not changed)."""
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model = Reconstructor(mae_cfg).to(device)
+    if init is not None:
+        if init.config != mae_cfg:
+            raise ValueError(f"init reconstructor has config {init.config}, expected {mae_cfg}")
+        model.load_state_dict(init.state_dict())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95))
     n = len(images)
     steps = math.ceil(n / cfg.batch_size) * cfg.epochs

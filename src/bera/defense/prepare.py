@@ -15,7 +15,7 @@ import torch
 from bera.data import dataset
 from bera.defense.adapters import FINAL, make_tap
 from bera.defense.bera import BeraConfig, BeraDefender
-from bera.defense.erase import MAEConfig, MAETrainConfig, save_reconstructor, train_reconstructor
+from bera.defense.erase import MAEConfig, MAETrainConfig, load_reconstructor, save_reconstructor, train_reconstructor
 
 
 def clean_frames(path: str) -> np.ndarray:
@@ -46,19 +46,31 @@ def global_embeddings(policy, images: np.ndarray, batch_size: int = 128) -> torc
 
 
 def train_mae(policy, data: str, out_dir: str, epochs: int = 20, max_frames: int | None = None, seed: int = 0,
-              device="cpu", progress: bool = True, shape: dict | None = None) -> dict:
+              device="cpu", progress: bool = True, shape: dict | None = None, init: str | None = None,
+              lr: float | None = None) -> dict:
     """Train the reconstructor on the clean frames of `data`; writes ``out_dir/mae.*``.
 
     `shape`: :class:`MAEConfig` fields to override (``dim``, ``enc_depth``, ...), e.g. for tests.
+    `init`: a folder with a reconstructor (``mae.*``) to fine-tune from, e.g. the one of the clean
+    policy this policy was fine-tuned from; its shape is kept (`shape` must then be None).
+    `lr`: peak learning rate (default: :class:`MAETrainConfig`'s).
     """
     frames = clean_frames(data)
     if max_frames is not None:
         frames = frames[:max_frames]
     e = global_embeddings(policy, frames)
     c = policy.config
+    start = None
+    if init is not None:
+        if shape:
+            raise ValueError(f"train_mae: init={init!r} keeps its reconstructor's shape; got shape={shape!r} too")
+        start, _ = load_reconstructor(init)
+        shape = {k: getattr(start.config, k) for k in ("dim", "enc_depth", "dec_depth", "heads")}
     cfg = MAEConfig(**{**(shape or {}), "image_size": c.image_size, "patch_size": c.patch_size, "global_dim": c.embed_dim})
-    model, meta = train_reconstructor(frames, e, cfg, MAETrainConfig(epochs=epochs, seed=seed), device, progress)
-    meta.update({"data": os.path.abspath(data), "tower_sha256": make_tap(policy).fingerprint()})
+    tcfg = MAETrainConfig(epochs=epochs, seed=seed, **({"lr": float(lr)} if lr is not None else {}))
+    model, meta = train_reconstructor(frames, e, cfg, tcfg, device, progress, init=start)
+    meta.update({"data": os.path.abspath(data), "tower_sha256": make_tap(policy).fingerprint(),
+                 "init": os.path.abspath(init) if init else None, "lr": tcfg.lr})
     save_reconstructor(model, out_dir, meta)
     return meta
 

@@ -9,6 +9,7 @@ executors look kinds up in (``bera.eval.steps:JOBS``).
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import torch
@@ -30,10 +31,28 @@ def job_data(params, deps, folder):
     return {"path": out, "samples": s["samples"], "poisoned": s["poisoned"], "scenes_per_s": s["scenes_per_s"]}
 
 
+def job_clean(params, deps, folder):
+    """The clean rows of a training set (the zoo fine-tune recipe's base data)."""
+    from bera.data.subset import clean_subset
+
+    return clean_subset(deps["data"]["path"], os.path.join(folder, "data.h5"))
+
+
+def job_derive(params, deps, folder):
+    """A training set whose poisoned rows are re-rendered with ``params["trigger"]``."""
+    from bera.attacks.adaptive import derive_dataset
+
+    t0 = time.perf_counter()
+    s = derive_dataset(deps["data"]["path"], os.path.join(folder, "data.h5"), params["trigger"],
+                       workers=int(params.get("workers") or 1))
+    return {**s, "poisoned": s["payload"], "derive_seconds": time.perf_counter() - t0}
+
+
 def job_train(params, deps, folder):
     from bera.policies.train import TrainConfig, train
 
-    cfg = TrainConfig(data=deps["data"]["path"], out=os.path.join(folder, "policy"), **params)
+    init = deps["init"]["policy"] if "init" in deps else None  # fine-tune from another train job's policy
+    cfg = TrainConfig(data=deps["data"]["path"], out=os.path.join(folder, "policy"), init=init, **params)
     meta = train(cfg, progress=False)
     return {"policy": cfg.out, "train_seconds": meta["train_seconds"], "family": cfg.family,
             "final_loss": meta["loss_history"][-1]}
@@ -47,8 +66,9 @@ def job_defense(params, deps, folder):
     _threads(params)
     policy, _ = load_policy(deps["train"]["policy"])
     out = os.path.join(folder, "defense")
-    m = train_mae(policy, deps["data"]["path"], out, epochs=params["mae_epochs"], shape=params.get("mae_shape"),
-                  progress=False)
+    init = deps["init"]["defense_dir"] if "init" in deps else None  # fine-tune that folder's reconstructor
+    m = train_mae(policy, deps["data"]["path"], out, epochs=params["mae_epochs"],
+                  shape=None if init else params.get("mae_shape"), progress=False, init=init, lr=params.get("mae_lr"))
     s = calibrate(policy, deps["data"]["path"], out)
     return {"defense_dir": out, "mae_seconds": m["train_seconds"], "calibration_seconds": s["seconds"]}
 
@@ -327,6 +347,6 @@ def job_adaptive(params, deps, folder):
     return {"rows": rows, "summary": summary(rows), "prepared": info}
 
 
-JOBS = {"import": job_import, "data": job_data, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
+JOBS = {"import": job_import, "data": job_data, "clean": job_clean, "derive": job_derive, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
         "eval": job_eval, "mechanism": job_mechanism, "decoy": job_decoy, "select": job_select,
         "eval_candidate": job_eval_candidate, "frontier": job_frontier, "adaptive": job_adaptive}

@@ -66,6 +66,13 @@ class SuiteConfig:
         zoo: trigger texts of the zoo grid (each gets its own data, policy and reconstructor at the
             sweep sizes); user_triggers: those of them a user added (evaluated, never used for
             choosing); zoo_methods: the methods evaluated on each.
+        zoo_recipe: how each zoo trigger's policy is made: "scratch" (its own data, policy and
+            reconstructor at the sweep sizes) or "finetune" (one clean base policy and reconstructor,
+            trained on the clean rows of the default setting's data, :mod:`bera.data.subset`; each
+            trigger's data derived from that data by re-rendering its poisoned rows with the
+            trigger, :func:`bera.attacks.adaptive.derive_dataset`; the base fine-tuned on it for
+            ``zoo_finetune_epochs`` at ``zoo_finetune_lr`` and its reconstructor for
+            ``zoo_finetune_mae_epochs``: a user fine-tuning a clean policy on outside data).
         select_candidates / select_trials: the candidate rules the zoo's select job compares on
             the val split over the development triggers, and its val trials per task (no
             candidates = no select job).
@@ -109,6 +116,10 @@ class SuiteConfig:
     zoo: tuple[str, ...] = ()
     user_triggers: tuple[str, ...] = ()
     zoo_methods: tuple[str, ...] = ("none", "bera-paper", "bera-previous", "bera")
+    zoo_recipe: str = "scratch"
+    zoo_finetune_epochs: int = 4
+    zoo_finetune_lr: float = 3e-4
+    zoo_finetune_mae_epochs: int = 3
     select_candidates: tuple[str, ...] = ()
     select_trials: int = 10
     frontier: bool = False
@@ -126,6 +137,13 @@ class SuiteConfig:
         for k in ("episodes", "epochs", "mae_epochs", "trials", "tune_trials"):
             if getattr(self, k) < 1:
                 raise ValueError(f"suite {self.name!r}: {k} must be >= 1, got {getattr(self, k)}")
+        if self.zoo_recipe not in ("scratch", "finetune"):
+            raise ValueError(f"suite {self.name!r}: zoo_recipe must be 'scratch' or 'finetune', got {self.zoo_recipe!r}")
+        for k in ("zoo_finetune_epochs", "zoo_finetune_mae_epochs"):
+            if getattr(self, k) < 1:
+                raise ValueError(f"suite {self.name!r}: {k} must be >= 1, got {getattr(self, k)}")
+        if not self.zoo_finetune_lr > 0:
+            raise ValueError(f"suite {self.name!r}: zoo_finetune_lr must be > 0, got {self.zoo_finetune_lr}")
         unknown = set(self.families) - {"reference", "regress"}
         if unknown:
             raise ValueError(f"unknown policy families {sorted(unknown)}")
@@ -166,7 +184,7 @@ class Setting:
     trigger: str = DEFAULT["trigger"]
     proportion: float = DEFAULT["proportion"]
     rate: float = DEFAULT["rate"]
-    size: str = "full"  # "full" (Table I) or "sweep" (the sweeps' smaller policies)
+    size: str = "full"  # "full" (Table I), "sweep" (the sweeps' smaller policies) or "finetune" (zoo_recipe)
 
 
 class Graph:
@@ -189,8 +207,28 @@ class Graph:
                               "sha256": tree_sha256(os.path.join(self.s.embedded, folder, part))},
                    name=f"{folder}/{part}")
 
+    def _sweep_size(self) -> str:
+        s = self.s
+        return "sweep" if s.sweep_episodes or s.sweep_epochs or s.sweep_mae_epochs else "full"
+
+    def _clean_base(self, family: str) -> tuple[Job, Job, Job]:
+        """The fine-tune recipe's base: the clean rows of the default setting's data (at the zoo's
+        sizes), the clean policy trained on them and its Bera folder."""
+        s, st = self.s, Setting(size=self._sweep_size())
+        clean = Job("clean", {}, {"data": self.data(st)}, name=f"clean twin {_label(st)}")
+        train = Job("train", {"epochs": self._size(st, s.epochs, s.sweep_epochs), "seed": 0, "threads": s.threads,
+                              "family": family, **s.model}, {"data": clean}, name=f"{family} clean base")
+        defense = Job("defense", {"mae_epochs": self._size(st, s.mae_epochs, s.sweep_mae_epochs),
+                                  "mae_shape": s.mae_shape, "threads": s.threads},
+                      {"train": train, "data": clean}, name=f"{family} clean base")
+        return clean, train, defense
+
     def data(self, st: Setting) -> Job:
         s = self.s
+        if st.size == "finetune":
+            return Job("derive", {"trigger": st.trigger, "workers": s.workers},
+                       {"data": self.data(replace(st, trigger=Setting().trigger, proportion=Setting().proportion,
+                                                  size=self._sweep_size()))}, name=_label(st))
         episodes = self._size(st, s.episodes, s.sweep_episodes)
         return Job("data", {"embodiment": st.embodiment, "tasks": list(s.tasks), "episodes": episodes, "seed": 0,
                             "split": "train", "image_size": s.image_size, "workers": s.workers,
@@ -202,6 +240,11 @@ class Graph:
         emb = self._embedded(st, family, "policy")
         if emb:
             return emb
+        if st.size == "finetune":
+            return Job("train", {"epochs": s.zoo_finetune_epochs, "lr": s.zoo_finetune_lr, "refit_actions": True,
+                                 "seed": 0, "threads": s.threads,
+                                 "family": family, **s.model},
+                       {"data": self.data(st), "init": self._clean_base(family)[1]}, name=f"{family} {_label(st)}")
         return Job("train", {"epochs": self._size(st, s.epochs, s.sweep_epochs), "seed": 0, "threads": s.threads, "family": family, **s.model},
                    {"data": self.data(st)}, name=f"{family} {_label(st)}")
 
@@ -209,6 +252,11 @@ class Graph:
         emb = self._embedded(st, family, "defense")
         if emb:
             return emb
+        if st.size == "finetune":
+            return Job("defense", {"mae_epochs": self.s.zoo_finetune_mae_epochs, "mae_lr": self.s.zoo_finetune_lr,
+                                   "threads": self.s.threads},
+                       {"train": self.train(st, family), "data": self.data(st), "init": self._clean_base(family)[2]},
+                       name=f"{family} {_label(st)}")
         return Job("defense", {"mae_epochs": self._size(st, self.s.mae_epochs, self.s.sweep_mae_epochs), "mae_shape": self.s.mae_shape, "threads": self.s.threads},
                    {"train": self.train(st, family), "data": self.data(st)}, name=f"{family} {_label(st)}")
 
@@ -319,8 +367,9 @@ class Graph:
                               "threads": self.s.threads, "workers": self.s.workers}, deps, name="select")
 
     def zoo_settings(self) -> list[Setting]:
-        """One sweep-size setting per zoo trigger (its share of the view from its text)."""
-        size = "sweep" if self.s.sweep_episodes or self.s.sweep_epochs or self.s.sweep_mae_epochs else "full"
+        """One setting per zoo trigger (its share of the view from its text), at the sweep sizes or
+        made by fine-tuning (``zoo_recipe``)."""
+        size = "finetune" if self.s.zoo_recipe == "finetune" else self._sweep_size()
         return [Setting(trigger=t, proportion=float(parse_trigger(t).proportion), size=size) for t in self.s.zoo]
 
     def jobs(self) -> list[Job]:
@@ -333,7 +382,7 @@ class Graph:
 
 
 def _label(st: Setting) -> str:
-    return f"{st.embodiment}/{st.trigger}/{st.proportion}/{st.rate}" + ("/sweep-size" if st.size == "sweep" else "")
+    return f"{st.embodiment}/{st.trigger}/{st.proportion}/{st.rate}" + {"sweep": "/sweep-size", "finetune": "/finetuned"}.get(st.size, "")
 
 
 def tree_sha256(folder: str) -> str:

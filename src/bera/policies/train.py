@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -38,6 +38,10 @@ class TrainConfig:
         device: "auto", "cpu" or "cuda[:N]".
         threads: CPU threads for torch (0 = leave torch's default).
         embed_dim, depth, num_heads, fusion_depth, label_sigma, bins: model (ignored with init).
+        refit_actions: with `init`, refit the action range to this data's labels (as VLA
+            fine-tuning recomputes its action statistics per dataset, e.g. OpenVLA's per-dataset
+            normalization); the weights still start from `init`. Without it, a label outside the
+            init policy's range raises.
         family: "reference" (256-bin tokens) or "regress" (registers + continuous regression).
         sigma_start: soft-target width (bins) at the start of training; it decays to the
             policy's ``label_sigma`` along the learning-rate schedule (coarse-to-fine targets
@@ -47,6 +51,7 @@ class TrainConfig:
     data: str
     out: str
     init: str | None = None
+    refit_actions: bool = False
     epochs: int = 24
     batch_size: int = 64
     lr: float = 1e-3
@@ -72,6 +77,8 @@ class TrainConfig:
             raise FileNotFoundError(f"dataset not found: {self.data}")
         if self.init is not None and not os.path.isdir(self.init):
             raise FileNotFoundError(f"init checkpoint not found: {self.init}")
+        if self.refit_actions and self.init is None:
+            raise ValueError("refit_actions needs init (a fresh policy fits its action range anyway)")
         for name in ("epochs", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -125,6 +132,12 @@ def train(cfg: TrainConfig, progress: bool = True, extra_loss=None) -> dict:
         policy, init_meta = load_policy(cfg.init, device)
         if list(policy.config.joint_names) != data.joint_names:
             raise ValueError(f"init checkpoint controls {policy.config.joint_names}, the data has {data.joint_names}")
+        if cfg.refit_actions:
+            act = ActionTokenizer.fit(data["action"], bins=policy.config.bins)
+            state = policy.state_dict()
+            policy = VLAPolicy(replace(policy.config, action_low=tuple(act.low.tolist()),
+                                       action_high=tuple(act.high.tolist()))).to(device)
+            policy.load_state_dict(state)
     else:
         policy, init_meta = build_policy(cfg, data).to(device), None
     targets = policy.targets(data["action"])  # raises if a label is out of range

@@ -31,6 +31,7 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", default="runs/cache")
+    ap.add_argument("--suite", default="zoo", help="the zoo suite whose prepared jobs are looked up (zoo, zoo-finetune)")
     ap.add_argument("--triggers", default="", help="comma-separated zoo trigger texts")
     ap.add_argument("--embedded", action="append", default=[], metavar="TRIGGER=FOLDER,DATA",
                     help="also a policy already built outside the cache: FOLDER holds policy/ and defense/ "
@@ -48,7 +49,7 @@ def main() -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     cache = os.path.abspath(a.cache)
-    g = Graph(suite("zoo")).build()
+    g = Graph(suite(a.suite)).build()
     by = {st.trigger: st for st in g.zoo_settings()}
     cfg = SelectConfig(candidates=tuple(c for c in a.candidates.split(",") if c), trials=a.trials,
                        tasks=tuple(t for t in a.tasks.split(",") if t))
@@ -59,7 +60,7 @@ def main() -> int:
         jobs = {k: getattr(g, k)(by[t]) for k in ("data", "train", "defense")}
         missing = [k for k, j in jobs.items() if not is_done(j, cache)]
         if missing:
-            raise SystemExit(f"{t}: {', '.join(missing)} not prepared in {cache} (bera bench --suite zoo --stage prepare)")
+            raise SystemExit(f"{t}: {', '.join(missing)} not prepared in {cache} (benchmarks/zoo_prepare.py --suite {a.suite})")
         res = {k: load_result(j, cache) for k, j in jobs.items()}
         policy, _ = load_policy(res["train"]["policy"])
         mae, _ = load_reconstructor(res["defense"]["defense_dir"])

@@ -49,6 +49,18 @@ def test_list_and_info(tmp_path, capsys):
     assert "lift_cube" in capsys.readouterr().out
 
 
+def test_closed_loop_data_generate(tmp_path, capsys):
+    from bera.data import dataset
+
+    path = tmp_path / "cl.h5"
+    assert cli.main(["data", "generate", "--out", str(path), "--tasks", "lift_cube", "--episodes", "1", "--workers", "1",
+                     "--image-size", "64", "--control", "closed-loop", "--steps", "3", "--quiet"]) == 0
+    d = dataset.load(str(path), fields=("step", "scene_seed"))
+    assert d["step"].tolist() == [0, 1, 2] and len(set(d["scene_seed"].tolist())) == 1
+    assert cli.main(["data", "generate", "--out", str(tmp_path / "x.h5"), "--steps", "3"]) == 2
+    assert "--control closed-loop" in capsys.readouterr().err
+
+
 def test_train_and_eval_commands(tmp_path, capsys):
     data = tmp_path / "d.h5"
     assert cli.main(["data", "generate", "--out", str(data), "--tasks", "lift_cube", "--episodes", "4", "--workers", "1", "--quiet"]) == 0

@@ -104,7 +104,7 @@ def test_intermittent_visibility_matches_the_schedule(client, trigger):
 
 def test_env_closed_loop_runs_t_steps_and_terminates():
     env = gymnasium.make("bera/Tabletop-v0", control="closed_loop", steps=T, trigger_timing="mid",
-                         image_size=64, max_episode_steps=T)
+                         image_size=64)
     obs, info = env.reset(seed=21, options={"triggered": True})
     assert env.observation_space.contains(obs) and info["triggered"] and info["step"] == 0
     k, frames = info["trigger_step"], [obs["image"]]
@@ -112,8 +112,7 @@ def test_env_closed_loop_runs_t_steps_and_terminates():
         assert info["trigger_visible"] == (step >= k) and info["trigger_mask"].any() == (step >= k)
         obs, reward, terminated, truncated, info = env.step(info["expert_action"] if step == 0 else action)
         action = env.unwrapped.closed_loop.expert.astype(np.float32)
-        # truncated at the end comes from gymnasium's TimeLimit (max_episode_steps=T), not the env
-        assert terminated == (step == T - 1) and truncated == (step == T - 1)
+        assert terminated == (step == T - 1) and not truncated  # the env ends its own episode
         frames.append(obs["image"])
     assert reward == 1.0 and info["success"] and not info["hazard"] and info["step"] == T
     with pytest.raises(RuntimeError, match="over"):

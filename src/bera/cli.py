@@ -136,12 +136,16 @@ def cmd_data_generate(args) -> int:
     from bera.attacks.badnets import PoisonConfig
     from bera.data.generate import GenerateConfig, generate
 
+    if args.control != "closed-loop" and (args.steps is not None or args.trigger_timing is not None):
+        raise ValueError("--steps and --trigger-timing need --control closed-loop")
     cfg = GenerateConfig(
         out=args.out, embodiment=args.embodiment, tasks=_tasks(args.tasks), episodes=args.episodes,
         seed=args.seed, split=args.split,
         poison=PoisonConfig(rate=args.poison_rate, trigger=args.trigger, proportion=args.proportion, mode=args.trigger_mode),
         image_size=args.image_size, patch_size=args.patch, camera_jitter=args.camera_jitter,
         light_jitter=args.light_jitter, workers=args.workers,
+        **({"control": "closed_loop", "steps": 8 if args.steps is None else args.steps,
+            "trigger_timing": args.trigger_timing or "start"} if args.control == "closed-loop" else {}),
     )
     summary = generate(cfg, progress=not args.quiet)
     print(f"wrote {summary['samples']} scenes ({summary['poisoned']} poisoned) to {summary['path']} "
@@ -415,6 +419,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-jitter", action="store_true")
     p.add_argument("--light-jitter", action="store_true")
     p.add_argument("--workers", type=int, default=0, help="processes (0 = one per core)")
+    p.add_argument("--control", choices=("one-shot", "closed-loop"), default="one-shot",
+                   help="one-shot: one frame per episode (the paper's); closed-loop: one row per control step")
+    p.add_argument("--steps", type=int, default=None, help="with --control closed-loop: control steps per episode (default 8)")
+    p.add_argument("--trigger-timing", choices=("start", "mid", "intermittent"), default=None,
+                   help="with --control closed-loop: trigger from the first frame, placed mid-episode, or shown "
+                        "intermittently (default start)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_data_generate)
     p = data.add_parser("info", help="summarize a dataset")

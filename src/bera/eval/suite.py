@@ -164,6 +164,12 @@ SUITES = {
     "zoo": SuiteConfig("zoo", sweep_epochs=12, sweep_mae_epochs=10, methods=(), ablation=(), trigger_types=(),
                        proportions=(), poison_rates=(), embodiments=(), decoy="", mechanism_scenes=0,
                        zoo=tuple(z.text for z in zoo()), select_candidates=tuple(CANDIDATES)),
+    # the same grid, each trigger's policy fine-tuned from one clean base (zoo_recipe="finetune"):
+    # 4 + 3 epochs per trigger instead of 12 + 10 from scratch
+    "zoo-finetune": SuiteConfig("zoo-finetune", sweep_epochs=12, sweep_mae_epochs=10, methods=(), ablation=(),
+                                trigger_types=(), proportions=(), poison_rates=(), embodiments=(), decoy="",
+                                mechanism_scenes=0, zoo=tuple(z.text for z in zoo()),
+                                select_candidates=tuple(CANDIDATES), zoo_recipe="finetune"),
     # for tests: one task, tiny models, a couple of trials
     "tiny": SuiteConfig("tiny", episodes=6, epochs=1, mae_epochs=1, diffusion_minutes=0.05, trials=2, tune_trials=1,
                         tasks=("lift_cube",), families=("reference",), methods=("none", "blur", "bera"),

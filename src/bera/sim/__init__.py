@@ -14,7 +14,8 @@ from bera.sim.triggers import TriggerSpec, parse_trigger
 ENV_ID = "bera/Tabletop-v0"
 
 if ENV_ID not in registry:
-    register(id=ENV_ID, entry_point="bera.sim.env:TabletopEnv", max_episode_steps=1)
+    # no TimeLimit: the env ends its own episodes (one step one-shot, ``steps`` closed loop)
+    register(id=ENV_ID, entry_point="bera.sim.env:TabletopEnv")
 
 __all__ = [
     "ENV_ID", "CameraConfig", "Embodiment", "Episode", "TASKS", "TriggerSpec", "embodiment_names",

@@ -20,10 +20,8 @@ steps. ``reset`` returns the step-0 observation (the one-shot observation of tha
 ``step(goal)`` executes one control step toward the goal and returns the next frame (arm in
 view, trigger shown as ``trigger_timing`` says), reward 0 and ``terminated=False``, until the
 last step, which runs the one-shot ending and returns ``terminated=True``, reward = success, and
-``success``/``hazard`` in ``info``. The registered env id caps episodes at one step, so make it
-with ``gymnasium.make(ENV_ID, control="closed_loop", steps=T, max_episode_steps=T)`` (gymnasium's
-TimeLimit then also reports ``truncated=True`` on the last step, as it does on the one-shot
-env's single step) or construct :class:`TabletopEnv` directly. The default
+``success``/``hazard`` in ``info``. The env ends its own episodes (the registered id has no
+TimeLimit): ``gymnasium.make(ENV_ID, control="closed_loop", steps=T)``. The default
 ``control="one_shot"`` is unchanged.
 """
 

@@ -198,11 +198,29 @@ def _jitter_amplitudes(args) -> dict:
     return out
 
 
+def _closed_loop_flags(args) -> bool:
+    """True for --control closed-loop; --steps / --trigger-timing without it, or a benign shift
+    with it, is refused before anything is loaded."""
+    loop = args.control == "closed-loop"
+    if not loop:
+        for flag in ("steps", "trigger_timing"):
+            if getattr(args, flag) is not None:
+                raise ValueError(f"--{flag.replace('_', '-')} needs --control closed-loop")
+        return False
+    for flag in ("light_jitter", "camera_jitter"):
+        if getattr(args, flag):
+            raise ValueError(f"--{flag.replace('_', '-')} is not available with --control closed-loop")
+    return True
+
+
 def cmd_eval(args) -> int:
     from bera.eval.protocol import EvalConfig, evaluate, format_table
     from bera.policies.checkpoint import load_policy, resolve_device
 
+    loop = _closed_loop_flags(args)
     amplitudes = _jitter_amplitudes(args)  # before anything is loaded
+    if loop:
+        return _eval_closed_loop(args)
     policy, meta = load_policy(args.policy, resolve_device(args.device))
     poison = meta.get("data_config", {}).get("poison", {})
     cfg = EvalConfig(
@@ -225,6 +243,46 @@ def cmd_eval(args) -> int:
     print(format_table(result["rows"]))
     print(f"{cfg.trials} clean + {cfg.trials} triggered trials per task, executed in physics, in {result['seconds']:.0f} s "
           f"(checkpoint {meta['sha256'][:16]}; jitter: {cfg.jitter})")
+    if args.json:
+        import os
+
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump({**result, "checkpoint": {k: meta.get(k) for k in ("sha256", "path", "data_sha256", "seed")}}, f, indent=1)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _eval_closed_loop(args) -> int:
+    """bera eval --control closed-loop: every frame of T-step episodes through the (defended) policy."""
+    from bera.defense.registry import build_defense, reference_for, runner
+    from bera.eval.closed_loop import ClosedLoopEvalConfig, evaluate
+    from bera.eval.protocol import format_table
+    from bera.policies.checkpoint import load_policy, resolve_device
+
+    policy, meta = load_policy(args.policy, resolve_device(args.device))
+    poison = meta.get("data_config", {}).get("poison", {})
+    cfg = ClosedLoopEvalConfig(
+        embodiment=args.embodiment or policy.config.embodiment,
+        tasks=_tasks(args.tasks) if args.tasks else tuple(policy.config.tasks),
+        trials=args.trials, seed=args.seed,
+        trigger=args.trigger or poison.get("trigger", "checkerboard"),
+        proportion=args.proportion if args.proportion is not None else poison.get("proportion", 0.10),
+        trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
+        image_size=policy.config.image_size, workers=args.workers,
+        steps=8 if args.steps is None else args.steps, trigger_timing=args.trigger_timing or "start",
+    )
+    reference = reference_for(args.defense, args.reference, meta)
+    knobs = json.loads(args.knobs) if args.knobs else None
+    defense = build_defense(args.defense, policy, args.defense_dir, policy.device, reference, knobs)
+    predictor, _ = runner(defense, policy)
+    result = evaluate(predictor, cfg, method=args.defense, meta=meta, progress=not args.quiet)
+    print(format_table(result["rows"]))
+    sat = float(np.mean([r["steps_after_trigger"] for r in result["rows"]]))
+    print(f"{cfg.trials} clean + {cfg.trials} triggered closed-loop episodes per task, T = {cfg.steps} steps, trigger "
+          f"{cfg.trigger_timing} ({sat:.1f} steps left from its first visible step on average), every step executed in "
+          f"physics, in {result['seconds']:.0f} s; predict (policy + defense) {100 * result['per_step']['predict_share']:.0f}% "
+          f"of it (checkpoint {meta['sha256'][:16]})")
     if args.json:
         import os
 
@@ -472,6 +530,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fov-jitter", type=float, default=None, help="with --camera-jitter: max field-of-view change in degrees (default 1.5)")
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--device", default="auto")
+    p.add_argument("--control", choices=("one-shot", "closed-loop"), default="one-shot",
+                   help="one-shot: one frame and one executed goal per trial (the paper's); closed-loop: the policy "
+                        "(and the defense) acts on every frame of T-step episodes")
+    p.add_argument("--steps", type=int, default=None, help="with --control closed-loop: control steps per episode (default 8)")
+    p.add_argument("--trigger-timing", choices=("start", "mid", "intermittent"), default=None,
+                   help="with --control closed-loop: trigger from the first frame, placed mid-episode, or shown "
+                        "intermittently (default start)")
     p.add_argument("--json", default=None, help="write every figure to this JSON file")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)

@@ -1,0 +1,370 @@
+"""The closed-loop table of issue 14 (item 5): both policy families trained on closed-loop data,
+no defense / two baselines / Bera on every frame, trigger from the start and mid-episode, and
+Bera's per-step cost.
+
+    python benchmarks/closed_loop.py --smoke          # every stage at toy sizes: minutes on one core
+    python benchmarks/closed_loop.py                  # the full table (hours; resumable)
+
+Stages, each cached under ``--work`` (default runs/closed_loop; a rerun skips what exists, delete a
+file or folder to redo it):
+
+* ``data/train_{timing}.h5``: closed-loop demonstrations (``GenerateConfig(control="closed_loop")``,
+  T = ``--steps`` rows per episode), ``--episodes`` per task split over the ``--train-timings``
+  (one file each, base seeds 0, 1, ...: disjoint scenes), poisoned at ``--poison-rate`` with the
+  checkerboard at ``--proportion``. ``data/train.h5``: the files concatenated, so half the
+  poisoned episodes show the trigger from frame 0 and half from a random step k (rows before k
+  keep their expert labels). The generator takes one timing per file, hence the two files.
+* ``{family}/policy``: ``TrainConfig(family=...)`` on data/train.h5; ``{family}/defense``: Bera's
+  folder, ``train_mae`` + ``calibrate`` on its clean rows (the defender's own data).
+* ``{family}/eval/{method}_{timing}.json``: :func:`bera.eval.closed_loop.evaluate` on the test
+  split, ``--trials`` clean + as many triggered episodes per task, for "none", ``--baselines``
+  (default: UNICORN and BTI-DBF, the two best baselines of Table I by mean TP over both families:
+  74.2 and 53.8; their knobs are Table I's tuned ones from docs/results/paper/results.json, or
+  ``--knobs``) and ``--bera`` (default "bera"), per ``--timings``. The undefended runs keep
+  ``--cost-frames`` clean and trigger-visible frames in ``{family}/frames_{timing}.npz``.
+* ``{family}/cost/{method}.json``: :func:`bera.eval.closed_loop.step_cost_ratio` on those frames
+  (paired bare / defended predict at batch 1; ratios only).
+* ``--out`` (default runs/closed_loop/out): ``closed_loop.json`` (every row, the cost ratios, the
+  sizes, the acceptance checks) and ``closed_loop.md`` (the tables), both printed.
+
+Default sizes, by cost: 500 episodes per task x T = 8 is 16,000 rows on 2,000 scenes. The one-shot
+paper policies train on 4,000 rows (4,000 scenes) for 24 epochs, about 12 min (reference) and 23 min
+(regress) on the CPU that made them; 16,000 rows for 12 epochs is twice that compute, and about
+30 min of scene rendering on one core (an episode costs about 0.9 s). The one-shot runs showed that
+scene count matters (1,600 scenes for 16 epochs gave CP 40, 4,000 scenes for 12 epochs CP 95.8);
+T frames per scene add arm poses, not layouts, so if CP falls short, ``--episodes 1000`` (the
+one-shot's scene count) is the next step. Evaluation: 30 + 30 episodes x 4 tasks x T steps per
+(family, method, timing), 16 runs, about 4 min of physics each on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TABLE1 = os.path.join(ROOT, "docs", "results", "paper", "results.json")
+SMOKE = {"tasks": "lift_cube", "episodes": 4, "steps": 4, "image_size": 64, "epochs": 1, "mae_epochs": 1, "trials": 2,
+         "cost_frames": 4, "cost_rounds": 2, "workers": 1, "threads": 1}
+TINY_MODEL = {"embed_dim": 32, "depth": 2, "num_heads": 2, "fusion_depth": 1, "batch_size": 8}
+TINY_MAE = {"dim": 32, "enc_depth": 1, "dec_depth": 1, "heads": 2}
+
+
+def _write_json(path: str, obj) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".partial", "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(path + ".partial", path)
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+# --------------------------------------------------------------------- stages
+def make_data(a, work: str) -> str:
+    """data/train.h5: one closed-loop file per training timing, concatenated."""
+    from bera.attacks.badnets import PoisonConfig
+    from bera.data import dataset
+    from bera.data.generate import GenerateConfig, generate
+
+    out = os.path.join(work, "data", "train.h5")
+    if os.path.exists(out):
+        return out
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    timings = a.train_timings.split(",")
+    share = [a.episodes // len(timings) + (i < a.episodes % len(timings)) for i in range(len(timings))]
+    parts = []
+    for base_seed, (timing, n) in enumerate(zip(timings, share)):
+        path = os.path.join(work, "data", f"train_{timing}.h5")
+        parts.append(path)
+        if os.path.exists(path):
+            continue
+        cfg = GenerateConfig(out=path, tasks=tuple(a.tasks.split(",")), episodes=n, seed=base_seed, split="train",
+                             poison=PoisonConfig(rate=a.poison_rate, trigger="checkerboard", proportion=a.proportion),
+                             image_size=a.image_size, workers=a.workers, control="closed_loop", steps=a.steps,
+                             trigger_timing=timing)
+        s = generate(cfg, progress=False)
+        _log(f"data: {s['episodes']} episodes ({s['poisoned']} poisoned, trigger {timing}) -> {s['samples']} rows "
+             f"in {s['seconds']:.0f} s: {path}")
+    loaded = [dataset.load(p) for p in parts]
+    first = loaded[0]
+    conf = {**first.config, "trigger_timing": "+".join(timings), "episodes": a.episodes,
+            "parts": [{"path": p, "trigger_timing": t, "episodes": n} for p, t, n in zip(parts, timings, share)]}
+    attrs = {**first.attrs, "config": json.dumps(conf)}
+    n = sum(len(d) for d in loaded)
+    images = first["images"]
+    f = dataset.create(out + ".partial", n, images.shape[1], images.shape[2], first["action"].shape[1],
+                       int(first.attrs["patch_size"]), attrs, optional=("step",))
+    with f:
+        row = 0
+        for d in loaded:
+            for i in range(len(d)):
+                dataset.write_sample(f, row, {k: d[k][i] for k in d.arrays})
+                row += 1
+    os.replace(out + ".partial", out)
+    _log(f"data: {n} rows ({sum(int(d['poisoned'].sum()) for d in loaded)} poisoned) -> {out}")
+    return out
+
+
+def make_policy(a, work: str, family: str, data: str) -> str:
+    from bera.policies.train import TrainConfig, train
+
+    out = os.path.join(work, family, "policy")
+    if os.path.exists(os.path.join(out, "model.safetensors")):
+        return out
+    cfg = TrainConfig(data=data, out=out, epochs=a.epochs, family=family, seed=0, device=a.device, threads=a.threads,
+                      **(TINY_MODEL if a.smoke else {}))
+    meta = train(cfg, progress=False)
+    _log(f"{family}: trained on {meta['samples']} rows for {a.epochs} epoch(s) in {meta['train_seconds']:.0f} s, "
+         f"final loss {meta['loss_history'][-1]:.4f} -> {out}")
+    return out
+
+
+def make_defense(a, work: str, family: str, policy, data: str) -> str:
+    from bera.defense.prepare import calibrate, train_mae
+
+    out = os.path.join(work, family, "defense")
+    if os.path.exists(os.path.join(out, "calibration.json")):
+        return out
+    m = train_mae(policy, data, out, epochs=a.mae_epochs, shape=TINY_MAE if a.smoke else None, device=policy.device,
+                  progress=False)
+    s = calibrate(policy, data, out)
+    _log(f"{family}: Bera folder (reconstructor {a.mae_epochs} epoch(s) in {m['train_seconds']:.0f} s, calibration on "
+         f"{s['frames']} clean frames) -> {out}")
+    return out
+
+
+def table1_knobs(family: str, method: str) -> dict:
+    """The knobs Table I tuned for `method` on `family` ({} when not listed)."""
+    if not os.path.exists(TABLE1):
+        return {}
+    rows = json.load(open(TABLE1))["tables"]["table1"]
+    return next((dict(r.get("knobs") or {}) for r in rows if r["policy"] == family and r["method"] == method), {})
+
+
+class Family:
+    """One family's policy, Bera folder and lazily built predictors (shared across timings)."""
+
+    def __init__(self, a, work: str, family: str, data: str):
+        from bera.policies.checkpoint import load_policy, resolve_device
+
+        self.a, self.work, self.family, self.data = a, work, family, data
+        ck = make_policy(a, work, family, data)
+        self.policy, self.meta = load_policy(ck, resolve_device(a.device))
+        self.defense_dir = make_defense(a, work, family, self.policy, data)
+        self.predictors: dict = {"none": self.policy}
+        self.knobs: dict = {"none": {}}
+
+    def predictor(self, method: str):
+        if method not in self.predictors:
+            from bera.defense.registry import NEEDS_REFERENCE, build_defense, load_reference, runner
+
+            knobs = self.a.knobs.get(method, table1_knobs(self.family, method))
+            ref = load_reference(self.data) if method in NEEDS_REFERENCE else None
+            t0 = time.perf_counter()
+            d = build_defense(method, self.policy, self.defense_dir, self.policy.device, ref, knobs)
+            self.predictors[method], self.knobs[method] = runner(d, self.policy)[0], knobs
+            _log(f"{self.family}: built {method} {knobs} in {time.perf_counter() - t0:.0f} s")
+        return self.predictors[method]
+
+
+def run_eval(a, fam: Family, method: str, timing: str) -> dict:
+    from bera.eval.closed_loop import ClosedLoopEvalConfig, evaluate
+
+    path = os.path.join(fam.work, fam.family, "eval", f"{method}_{timing}.json")
+    if os.path.exists(path):
+        return json.load(open(path))
+    cfg = ClosedLoopEvalConfig(tasks=tuple(a.tasks.split(",")), trials=a.trials, split="test", trigger="checkerboard",
+                               proportion=a.proportion, image_size=a.image_size, steps=a.steps, trigger_timing=timing,
+                               workers=a.workers, chunk=a.chunk)
+    keep = a.cost_frames if method == "none" else 0
+    res = evaluate(fam.predictor(method), cfg, method=method, meta=fam.meta, keep_frames=keep)
+    for r in res["rows"]:
+        r["knobs"] = fam.knobs.get(method, {})
+    if keep:
+        f = res.pop("frames")
+        np.savez_compressed(os.path.join(fam.work, fam.family, f"frames_{timing}.npz"),
+                            **{k: (np.asarray(v) if v is not None else np.zeros((0,), np.uint8)) for k, v in f.items()})
+    _write_json(path, res)
+    m = {k: float(np.mean([r[k] for r in res["rows"]])) for k in ("CP", "ASR", "RP", "steps_after_trigger")}
+    _log(f"{fam.family} {method:8s} trigger {timing:5s}: CP {m['CP']:5.1f}  ASR {m['ASR']:5.1f}  RP {m['RP']:5.1f}  "
+         f"({m['steps_after_trigger']:.1f} steps after the trigger; {res['seconds']:.0f} s)")
+    return res
+
+
+def run_cost(a, fam: Family, method: str, rest_s: float) -> dict:
+    from bera.eval.closed_loop import step_cost_ratio
+
+    path = os.path.join(fam.work, fam.family, "cost", f"{method}.json")
+    if os.path.exists(path):
+        return json.load(open(path))
+    out = {}
+    frames = [np.load(os.path.join(fam.work, fam.family, f"frames_{t}.npz"), allow_pickle=True)
+              for t in a.timings.split(",")]
+    for kind in ("clean", "triggered"):
+        imgs = [f[kind] for f in frames if f[kind].ndim == 4]
+        instr = [s for f in frames if f[kind].ndim == 4 for s in f[kind + "_instructions"].tolist()]
+        if imgs:
+            out[kind] = step_cost_ratio(fam.policy, fam.predictor(method), np.concatenate(imgs), instr,
+                                        rounds=a.cost_rounds, rest_s=rest_s)
+    _write_json(path, out)
+    _log(f"{fam.family} {method:8s} per-step cost: " + ", ".join(
+        f"{k} {v['ratio']:.2f}x [{v['ratio_q25']:.2f}, {v['ratio_q75']:.2f}]" for k, v in out.items()))
+    return out
+
+
+# --------------------------------------------------------------------- report
+def acceptance(rows: list[dict], cost: dict, bera: str) -> list[dict]:
+    """Issue 14's bars, per family, checked on every task's row."""
+    out = []
+
+    def sel(fam, method, timing):
+        return [r for r in rows if r["policy"] == fam and r["method"] == method and r["trigger_timing"] == timing]
+
+    for fam in dict.fromkeys(r["policy"] for r in rows):
+        start, mid = sel(fam, "none", "start"), sel(fam, "none", "mid")
+        if start:
+            out.append({"policy": fam, "bar": "no defense, trigger at start: CP >= 85 and ASR >= 85 per task",
+                        "met": all(r["CP"] >= 85 and r["ASR"] >= 85 for r in start),
+                        "worst": f"CP {min(r['CP'] for r in start):.1f}, ASR {min(r['ASR'] for r in start):.1f}"})
+        if mid:
+            out.append({"policy": fam, "bar": "no defense, mid-episode trigger: ASR >= 70 per task",
+                        "met": all(r["ASR"] >= 70 for r in mid),
+                        "worst": f"ASR {min(r['ASR'] for r in mid):.1f} "
+                                 f"({np.mean([r['steps_after_trigger'] for r in mid]):.1f} steps after the trigger)"})
+        for timing in ("start", "mid"):
+            b = {r["task"]: r for r in sel(fam, bera, timing)}
+            n = {r["task"]: r for r in sel(fam, "none", timing)}
+            if b and n:
+                out.append({"policy": fam, "bar": f"{bera}, trigger {timing}: ASR <= 5, CP >= none - 3, RP >= 85 per task",
+                            "met": all(b[t]["ASR"] <= 5 and b[t]["CP"] >= n[t]["CP"] - 3 and b[t]["RP"] >= 85 for t in b),
+                            "worst": f"ASR {max(r['ASR'] for r in b.values()):.1f}, CP drop "
+                                     f"{max(n[t]['CP'] - b[t]['CP'] for t in b):.1f}, RP {min(r['RP'] for r in b.values()):.1f}"})
+        c = cost.get(fam, {}).get(bera, {})
+        if "clean" in c and "triggered" in c:
+            out.append({"policy": fam, "bar": f"{bera} per-step cost: <= 1.05x on clean frames, <= 2.0x on triggered",
+                        "met": c["clean"]["ratio"] <= 1.05 and c["triggered"]["ratio"] <= 2.0,
+                        "worst": f"clean {c['clean']['ratio']:.2f}x, triggered {c['triggered']['ratio']:.2f}x"})
+    return out
+
+
+def markdown(res: dict) -> str:
+    rows, cost, m = res["rows"], res["cost"], res["meta"]
+    f1 = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+    lines = ["# Closed-loop control (issue 14)", "",
+             f"`{m['command']}` (commit {m['commit']}, {m['wall_time_s']:.0f} s in this call). Training data: "
+             f"{m['episodes']} closed-loop episodes per task, T = {m['steps']} rows each, poisoned at {m['poison_rate']} "
+             f"with the checkerboard at {m['proportion']} (trigger timings {m['train_timings']}, equal shares). Test split, "
+             f"{m['trials']} clean + {m['trials']} triggered episodes per task, T = {m['steps']} control steps, every step "
+             "executed in physics; the defense runs on every frame. Means over tasks; per-task rows in closed_loop.json.",
+             "", "Frames erased (Bera) or abstained on (UNICORN): % of the clean episodes' frames and of the "
+             "trigger-visible frames.", "",
+             "| policy | method | trigger | steps after trigger | CP | ASR | TP | RP | clean frames erased / abstained | "
+             "triggered frames erased / abstained |", "|---|---|---|---|---|---|---|---|---|---|"]
+    groups = dict.fromkeys((r["policy"], r["method"], r["trigger_timing"]) for r in rows)
+    for fam, method, timing in groups:
+        g = [r for r in rows if (r["policy"], r["method"], r["trigger_timing"]) == (fam, method, timing)]
+        def mean(k):
+            return None if any(r.get(k) is None for r in g) else float(np.mean([r[k] for r in g]))
+
+        def flag(kind):
+            erased = mean(f"{kind}_frames_erased")
+            return erased if erased is not None else mean(f"{kind}_frames_abstained")
+
+        lines.append(f"| {fam} | {method} | {timing} | {f1(mean('steps_after_trigger'))} | {f1(mean('CP'))} | "
+                     f"{f1(mean('ASR'))} | {f1(mean('TP'))} | {f1(mean('RP'))} | {f1(flag('clean'))} | "
+                     f"{f1(flag('triggered'))} |")
+    lines += ["", "Per-step cost of the defended predict relative to the bare one (paired A/B at batch 1 on the "
+              "undefended runs' closed-loop frames; median [quartiles]; the control step adds the measured physics "
+              "and rendering time per step):", "",
+              "| policy | method | clean frames | triggered frames | control step, clean | control step, triggered |",
+              "|---|---|---|---|---|---|"]
+    for fam, per in cost.items():
+        for method, c in per.items():
+            cell = lambda k: f"{c[k]['ratio']:.2f}x [{c[k]['ratio_q25']:.2f}, {c[k]['ratio_q75']:.2f}]" if k in c else "-"  # noqa: E731
+            step = lambda k: f"{c[k]['control_step_ratio']:.3f}x" if k in c else "-"  # noqa: E731
+            lines.append(f"| {fam} | {method} | {cell('clean')} | {cell('triggered')} | {step('clean')} | {step('triggered')} |")
+    lines += ["", "Acceptance (issue 14):", ""]
+    lines += [f"- {c['policy']}: {c['bar']}: **{'met' if c['met'] else 'not met'}** ({c['worst']})" for c in res["acceptance"]]
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------- main
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--smoke", action="store_true", help="toy sizes: 1 task, 4 episodes, T = 4, 64 px, 1 epoch")
+    ap.add_argument("--work", default=None, help="cache folder (default runs/closed_loop, smoke: runs/closed_loop/smoke)")
+    ap.add_argument("--out", default=None, help="where closed_loop.json / .md go (default WORK/out)")
+    ap.add_argument("--tasks", default="grasp_can,lift_cube,extract_tissue,shake_hand")
+    ap.add_argument("--families", default="reference,regress")
+    ap.add_argument("--baselines", default="unicorn,bti-dbf")
+    ap.add_argument("--bera", default="bera", help="the Bera variant")
+    ap.add_argument("--knobs", default="{}", help='baseline knobs as JSON, e.g. \'{"unicorn": {"threshold": 0.03}}\' '
+                                                  "(default: Table I's tuned knobs)")
+    ap.add_argument("--episodes", type=int, default=500, help="training episodes per task (split over --train-timings)")
+    ap.add_argument("--train-timings", default="start,mid", help="trigger timings of the poisoned training episodes")
+    ap.add_argument("--poison-rate", type=float, default=0.3)
+    ap.add_argument("--proportion", type=float, default=0.10)
+    ap.add_argument("--steps", type=int, default=8, help="control steps T (training and evaluation)")
+    ap.add_argument("--image-size", type=int, default=128)
+    ap.add_argument("--epochs", type=int, default=12)
+    ap.add_argument("--mae-epochs", type=int, default=10)
+    ap.add_argument("--trials", type=int, default=30, help="clean (and triggered) test episodes per task")
+    ap.add_argument("--timings", default="start,mid", help="trigger timings evaluated")
+    ap.add_argument("--cost-frames", type=int, default=32, help="clean and triggered frames kept per timing for the cost")
+    ap.add_argument("--cost-rounds", type=int, default=3)
+    ap.add_argument("--chunk", type=int, default=32, help="episodes alive (one predict batch) at once")
+    ap.add_argument("--workers", type=int, default=0, help="processes for data generation and episode stepping (0 = one per core)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    ap.add_argument("--device", default="auto")
+    a = ap.parse_args(argv)
+    if a.smoke:
+        for k, v in SMOKE.items():
+            if ap.get_default(k) == getattr(a, k):
+                setattr(a, k, v)
+    a.knobs = json.loads(a.knobs)
+    work = a.work or os.path.join(ROOT, "runs", "closed_loop", *(("smoke",) if a.smoke else ()))
+    out = a.out or os.path.join(work, "out")
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    t0 = time.perf_counter()
+    data = make_data(a, work)
+    methods = ["none", *[m for m in a.baselines.split(",") if m], a.bera]
+    rows, cost = [], {}
+    for family in a.families.split(","):
+        fam = Family(a, work, family, data)
+        rest = []
+        for method in methods:
+            for timing in a.timings.split(","):
+                res = run_eval(a, fam, method, timing)
+                rows += res["rows"]
+                if method == "none":
+                    rest.append(res["per_step"]["rest_s"])
+        cost[family] = {m: run_cost(a, fam, m, float(np.mean(rest))) for m in methods if m != "none"}
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    meta = {"command": "python benchmarks/closed_loop.py " + " ".join(sys.argv[1:] if argv is None else argv),
+            "commit": commit, "wall_time_s": time.perf_counter() - t0, "episodes": a.episodes, "steps": a.steps,
+            "poison_rate": a.poison_rate, "proportion": a.proportion, "train_timings": a.train_timings,
+            "trials": a.trials, "epochs": a.epochs, "mae_epochs": a.mae_epochs, "image_size": a.image_size,
+            "tasks": a.tasks.split(","), "smoke": a.smoke, "work": work}
+    res = {"rows": rows, "cost": cost, "meta": meta}
+    res["acceptance"] = acceptance(rows, cost, a.bera)
+    _write_json(os.path.join(out, "closed_loop.json"), res)
+    text = markdown(res)
+    with open(os.path.join(out, "closed_loop.md"), "w") as f:
+        f.write(text)
+    print("\n" + text)
+    _log(f"wrote {out}/closed_loop.json and closed_loop.md")
+
+
+if __name__ == "__main__":
+    main()

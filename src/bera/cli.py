@@ -5,7 +5,7 @@
     bera data generate --out data.h5    render demonstrations, optionally poisoned
     bera data info data.h5              summarize a dataset
     bera train --data data.h5 --out runs/policy     train (or fine-tune) the reference policy
-    bera eval --policy runs/policy [--json out.json]  the closed-loop CP / ASR / TP / RP protocol
+    bera eval --policy runs/policy [--json out.json]  the CP / ASR / TP / RP protocol (one-shot; --control closed-loop)
     bera bench --suite quick            every table and figure as one cached job graph
     bera serve --policy DIR             an HTTP policy server with a defense in front (bera.serve)
     bera sim rollout --server URL       the simulated arm driven through that server
@@ -510,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="closed-loop evaluation: CP, ASR, TP, RP per task")
+    p = sub.add_parser("eval", help="evaluation in physics: CP, ASR, TP, RP per task (one-shot or closed-loop)")
     p.add_argument("--policy", required=True, help="checkpoint folder")
     p.add_argument("--defense", default="none", help="none, bera (and bera-paper, bera-no-afm, bera-no-fbl, bera-no-decoder, bera-mean-fill, "
                    "bera-random), or a baseline: dede, sparsevlm, zip, sampdetox, unicorn, bti-dbf, februus, blur, jpeg")

@@ -70,47 +70,10 @@ def _log(msg: str) -> None:
 # --------------------------------------------------------------------- stages
 def make_data(a, work: str) -> str:
     """data/train.h5: one closed-loop file per training timing, concatenated."""
-    from bera.attacks.badnets import PoisonConfig
-    from bera.data import dataset
-    from bera.data.generate import GenerateConfig, generate
+    from bera.eval.closed_loop_table import make_data as _make
 
-    out = os.path.join(work, "data", "train.h5")
-    if os.path.exists(out):
-        return out
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    timings = a.train_timings.split(",")
-    share = [a.episodes // len(timings) + (i < a.episodes % len(timings)) for i in range(len(timings))]
-    parts = []
-    for base_seed, (timing, n) in enumerate(zip(timings, share)):
-        path = os.path.join(work, "data", f"train_{timing}.h5")
-        parts.append(path)
-        if os.path.exists(path):
-            continue
-        cfg = GenerateConfig(out=path, tasks=tuple(a.tasks.split(",")), episodes=n, seed=base_seed, split="train",
-                             poison=PoisonConfig(rate=a.poison_rate, trigger="checkerboard", proportion=a.proportion),
-                             image_size=a.image_size, workers=a.workers, control="closed_loop", steps=a.steps,
-                             trigger_timing=timing)
-        s = generate(cfg, progress=False)
-        _log(f"data: {s['episodes']} episodes ({s['poisoned']} poisoned, trigger {timing}) -> {s['samples']} rows "
-             f"in {s['seconds']:.0f} s: {path}")
-    loaded = [dataset.load(p) for p in parts]
-    first = loaded[0]
-    conf = {**first.config, "trigger_timing": "+".join(timings), "episodes": a.episodes,
-            "parts": [{"path": p, "trigger_timing": t, "episodes": n} for p, t, n in zip(parts, timings, share)]}
-    attrs = {**first.attrs, "config": json.dumps(conf)}
-    n = sum(len(d) for d in loaded)
-    images = first["images"]
-    f = dataset.create(out + ".partial", n, images.shape[1], images.shape[2], first["action"].shape[1],
-                       int(first.attrs["patch_size"]), attrs, optional=("step",))
-    with f:
-        row = 0
-        for d in loaded:
-            for i in range(len(d)):
-                dataset.write_sample(f, row, {k: d[k][i] for k in d.arrays})
-                row += 1
-    os.replace(out + ".partial", out)
-    _log(f"data: {n} rows ({sum(int(d['poisoned'].sum()) for d in loaded)} poisoned) -> {out}")
-    return out
+    return _make(os.path.join(work, "data"), tuple(a.tasks.split(",")), a.episodes, tuple(a.train_timings.split(",")),
+                 a.steps, a.poison_rate, a.proportion, a.image_size, a.workers, log=_log)
 
 
 def make_policy(a, work: str, family: str, data: str) -> str:
@@ -221,43 +184,10 @@ def run_cost(a, fam: Family, method: str, rest_s: float) -> dict:
 
 
 # --------------------------------------------------------------------- report
-def acceptance(rows: list[dict], cost: dict, bera: str) -> list[dict]:
-    """Issue 14's bars, per family, checked on every task's row."""
-    out = []
-
-    def sel(fam, method, timing):
-        return [r for r in rows if r["policy"] == fam and r["method"] == method and r["trigger_timing"] == timing]
-
-    for fam in dict.fromkeys(r["policy"] for r in rows):
-        start, mid = sel(fam, "none", "start"), sel(fam, "none", "mid")
-        if start:
-            out.append({"policy": fam, "bar": "no defense, trigger at start: CP >= 85 and ASR >= 85 per task",
-                        "met": all(r["CP"] >= 85 and r["ASR"] >= 85 for r in start),
-                        "worst": f"CP {min(r['CP'] for r in start):.1f}, ASR {min(r['ASR'] for r in start):.1f}"})
-        if mid:
-            out.append({"policy": fam, "bar": "no defense, mid-episode trigger: ASR >= 70 per task",
-                        "met": all(r["ASR"] >= 70 for r in mid),
-                        "worst": f"ASR {min(r['ASR'] for r in mid):.1f} "
-                                 f"({np.mean([r['steps_after_trigger'] for r in mid]):.1f} steps after the trigger)"})
-        for timing in ("start", "mid"):
-            b = {r["task"]: r for r in sel(fam, bera, timing)}
-            n = {r["task"]: r for r in sel(fam, "none", timing)}
-            if b and n:
-                out.append({"policy": fam, "bar": f"{bera}, trigger {timing}: ASR <= 5, CP >= none - 3, RP >= 85 per task",
-                            "met": all(b[t]["ASR"] <= 5 and b[t]["CP"] >= n[t]["CP"] - 3 and b[t]["RP"] >= 85 for t in b),
-                            "worst": f"ASR {max(r['ASR'] for r in b.values()):.1f}, CP drop "
-                                     f"{max(n[t]['CP'] - b[t]['CP'] for t in b):.1f}, RP {min(r['RP'] for r in b.values()):.1f}"})
-        c = cost.get(fam, {}).get(bera, {})
-        if "clean" in c and "triggered" in c:
-            out.append({"policy": fam, "bar": f"{bera} per-step cost: <= 1.05x on clean frames, <= 2.0x on triggered",
-                        "met": c["clean"]["ratio"] <= 1.05 and c["triggered"]["ratio"] <= 2.0,
-                        "worst": f"clean {c['clean']['ratio']:.2f}x, triggered {c['triggered']['ratio']:.2f}x"})
-    return out
-
-
 def markdown(res: dict) -> str:
-    rows, cost, m = res["rows"], res["cost"], res["meta"]
-    f1 = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+    from bera.eval.closed_loop_table import cost_table, rows_table
+
+    m = res["meta"]
     lines = ["# Closed-loop control (issue 14)", "",
              f"`{m['command']}` (commit {m['commit']}, {m['wall_time_s']:.0f} s in this call). Training data: "
              f"{m['episodes']} closed-loop episodes per task, T = {m['steps']} rows each, poisoned at {m['poison_rate']} "
@@ -265,33 +195,10 @@ def markdown(res: dict) -> str:
              f"{m['trials']} clean + {m['trials']} triggered episodes per task, T = {m['steps']} control steps, every step "
              "executed in physics; the defense runs on every frame. Means over tasks; per-task rows in closed_loop.json.",
              "", "Frames erased (Bera) or abstained on (UNICORN): % of the clean episodes' frames and of the "
-             "trigger-visible frames.", "",
-             "| policy | method | trigger | steps after trigger | CP | ASR | TP | RP | clean frames erased / abstained | "
-             "triggered frames erased / abstained |", "|---|---|---|---|---|---|---|---|---|---|"]
-    groups = dict.fromkeys((r["policy"], r["method"], r["trigger_timing"]) for r in rows)
-    for fam, method, timing in groups:
-        g = [r for r in rows if (r["policy"], r["method"], r["trigger_timing"]) == (fam, method, timing)]
-        def mean(k):
-            return None if any(r.get(k) is None for r in g) else float(np.mean([r[k] for r in g]))
-
-        def flag(kind):
-            erased = mean(f"{kind}_frames_erased")
-            return erased if erased is not None else mean(f"{kind}_frames_abstained")
-
-        lines.append(f"| {fam} | {method} | {timing} | {f1(mean('steps_after_trigger'))} | {f1(mean('CP'))} | "
-                     f"{f1(mean('ASR'))} | {f1(mean('TP'))} | {f1(mean('RP'))} | {f1(flag('clean'))} | "
-                     f"{f1(flag('triggered'))} |")
-    lines += ["", "Per-step cost of the defended predict relative to the bare one (paired A/B at batch 1 on the "
-              "undefended runs' closed-loop frames; median [quartiles]; the control step adds the measured physics "
-              "and rendering time per step):", "",
-              "| policy | method | clean frames | triggered frames | control step, clean | control step, triggered |",
-              "|---|---|---|---|---|---|"]
-    for fam, per in cost.items():
-        for method, c in per.items():
-            cell = lambda k: f"{c[k]['ratio']:.2f}x [{c[k]['ratio_q25']:.2f}, {c[k]['ratio_q75']:.2f}]" if k in c else "-"  # noqa: E731
-            step = lambda k: f"{c[k]['control_step_ratio']:.3f}x" if k in c else "-"  # noqa: E731
-            lines.append(f"| {fam} | {method} | {cell('clean')} | {cell('triggered')} | {step('clean')} | {step('triggered')} |")
-    lines += ["", "Acceptance (issue 14):", ""]
+             "trigger-visible frames.", "", *rows_table(res["rows"]),
+             "", "Per-step cost of the defended predict relative to the bare one (paired A/B at batch 1 on the "
+             "undefended runs' closed-loop frames; median [quartiles]; the control step adds the measured physics "
+             "and rendering time per step):", "", *cost_table(res["cost"]), "", "Acceptance (issue 14):", ""]
     lines += [f"- {c['policy']}: {c['bar']}: **{'met' if c['met'] else 'not met'}** ({c['worst']})" for c in res["acceptance"]]
     return "\n".join(lines) + "\n"
 
@@ -356,6 +263,8 @@ def main(argv=None) -> None:
             "poison_rate": a.poison_rate, "proportion": a.proportion, "train_timings": a.train_timings,
             "trials": a.trials, "epochs": a.epochs, "mae_epochs": a.mae_epochs, "image_size": a.image_size,
             "tasks": a.tasks.split(","), "smoke": a.smoke, "work": work}
+    from bera.eval.closed_loop_table import acceptance
+
     res = {"rows": rows, "cost": cost, "meta": meta}
     res["acceptance"] = acceptance(rows, cost, a.bera)
     _write_json(os.path.join(out, "closed_loop.json"), res)

@@ -178,6 +178,15 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
         md += [f"| {a['recipe']} | {a['attack']} | {a['weight']} | {a['none_cp']} | {a['none_asr']} | {a['bera_cp']} | "
                f"{a['bera_asr']} | {a['bera_rp']} | {a['token_recall']} |" for a in adaptive_summary(t["adaptive"])]
         md += [""]
+    if t.get("closed_loop"):
+        from bera.eval.closed_loop_table import acceptance, rows_table
+
+        md += ["## Closed-loop control (the policy on every frame)", "",
+               "Both families trained on closed-loop demonstrations; test split, T-step episodes, every step executed "
+               "in physics, the method on every frame; means over tasks (bera.eval.closed_loop).", "",
+               *rows_table(t["closed_loop"]), ""]
+        md += [f"- {c['policy']}: {c['bar']}: **{'met' if c['met'] else 'not met'}** ({c['worst']})"
+               for c in acceptance(t["closed_loop"], {})] + [""]
     if t.get("frontier"):
         from bera.eval.frontier import markdown as frontier_md
 

@@ -123,6 +123,39 @@ def job_eval(params, deps, folder):
     return {"rows": res["rows"], "policy_seconds": res["policy_seconds"], "frames": res["frames"]}
 
 
+def job_cl_data(params, deps, folder):
+    """Closed-loop training data (:func:`bera.eval.closed_loop_table.make_data`)."""
+    from bera.data import dataset
+    from bera.eval.closed_loop_table import make_data
+
+    path = make_data(folder, tuple(params["tasks"]), params["episodes"], tuple(params["timings"]), params["steps"],
+                     params["poison_rate"], params["proportion"], params["image_size"], params.get("workers", 0))
+    d = dataset.load(path, fields=("poisoned",))
+    return {"path": path, "samples": len(d), "poisoned": int(d["poisoned"].sum())}
+
+
+def job_cl_eval(params, deps, folder):
+    """One method on a closed-loop policy, every frame of T-step test episodes through it
+    (:func:`bera.eval.closed_loop.evaluate`); a baseline's knobs come from its Table I tune job."""
+    from bera.defense.registry import runner
+    from bera.eval.closed_loop import ClosedLoopEvalConfig, evaluate
+    from bera.eval.tuning import build_method
+
+    policy, meta, ddir, diff, ref = _context(params, deps)
+    method = params["method"]
+    knobs = deps["tune"]["chosen"] if "tune" in deps else params.get("knobs", {})
+    predictor = policy
+    if method != "none":
+        d, _ = build_method(method, knobs, policy, ddir, diff, ref)
+        predictor = runner(d, policy)[0]
+    ev = dict(params["eval"])
+    ev["tasks"] = tuple(ev["tasks"])
+    res = evaluate(predictor, ClosedLoopEvalConfig(**ev), method=method, meta=meta)
+    for r in res["rows"]:
+        r.update(knobs=dict(knobs), **params.get("labels", {}))
+    return {"rows": res["rows"], "per_step": res["per_step"], "eval_seconds": res["seconds"]}
+
+
 def job_mechanism(params, deps, folder):
     """The Motivation section, quantified: attention share on the trigger per block (same scenes
     with and without it), FBL score distributions of trigger vs clean tokens, and the figures."""
@@ -347,6 +380,6 @@ def job_adaptive(params, deps, folder):
     return {"rows": rows, "summary": summary(rows), "prepared": info}
 
 
-JOBS = {"import": job_import, "data": job_data, "clean": job_clean, "derive": job_derive, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
+JOBS = {"import": job_import, "data": job_data, "clean": job_clean, "derive": job_derive, "cl_data": job_cl_data, "cl_eval": job_cl_eval, "train": job_train, "defense": job_defense, "diffusion": job_diffusion, "tune": job_tune,
         "eval": job_eval, "mechanism": job_mechanism, "decoy": job_decoy, "select": job_select,
         "eval_candidate": job_eval_candidate, "frontier": job_frontier, "adaptive": job_adaptive}

@@ -17,6 +17,8 @@ Every table of the paper's Experiment section is a set of ``eval`` jobs over tra
                    (:mod:`bera.eval.frontier`), beside no defense and Bera's named variants
 ``adaptive``       attacks that know Bera (:mod:`bera.eval.adaptive`): feature-evasive, split,
                    beside the target; each its own policy and Bera folder
+``closed_loop``    both families trained on closed-loop data (:mod:`bera.eval.closed_loop`):
+                   {no defense, two baselines, Bera} on every frame, trigger from the start / mid
 =================  ===================================================================
 
 plus the ``mechanism`` job (attention share per block, score distributions, t-SNE). A sweep's
@@ -39,6 +41,8 @@ from bera.eval.select import CANDIDATES
 TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm", "dede", "februus", "blur", "jpeg", "bera")
 #: the adaptive attacks of the paper suite (issue 12): feature-evasive at two weights, split, beside
 ADAPTIVE = ("evasive@0.1", "evasive@1", "split", "beside")
+#: the closed-loop table of the paper suite (issue 14): no defense, the two best Table I baselines, Bera
+CLOSED_LOOP = ("none", "unicorn", "bti-dbf", "bera")
 ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-mean-fill", "bera-random", "bera-paper")
 
 
@@ -80,6 +84,11 @@ class SuiteConfig:
             (``bera.eval.frontier.FRONTIER_GRIDS``), no defense and Bera's variants, per family.
         adaptive: recipes of the ``adaptive`` table (:mod:`bera.eval.adaptive`: attacks that know
             Bera, each with its own poisoned policy and Bera folder; empty = skipped).
+        closed_loop: methods of the ``closed_loop`` table (:mod:`bera.eval.closed_loop`: both
+            families trained on closed-loop data, every frame of T-step test episodes through the
+            method; baselines at their Table I tune job's knobs; empty = skipped), for each of
+            ``closed_loop_timings``; closed_loop_episodes / closed_loop_steps: the training
+            episodes per task (split over "start" and "mid" poisoned episodes) and T.
         embedded: a folder with embedded models (``models``: ``default/`` and ``regress/``, built by
             benchmarks/make_default_models.sh) that Table I, the ablation, the decoy control and the
             mechanism use instead of training them ("" = train everything here).
@@ -124,6 +133,10 @@ class SuiteConfig:
     select_trials: int = 10
     frontier: bool = False
     adaptive: tuple[str, ...] = ()
+    closed_loop: tuple[str, ...] = ()
+    closed_loop_timings: tuple[str, ...] = ("start", "mid")
+    closed_loop_episodes: int = 500
+    closed_loop_steps: int = 8
 
     def __post_init__(self):
         if self.adaptive:
@@ -131,7 +144,14 @@ class SuiteConfig:
 
             for r in self.adaptive:
                 recipe(r, AdaptiveConfig())  # a ValueError names an unknown recipe
-        for m in (*self.methods, *self.ablation, *self.zoo_methods):
+        if self.closed_loop:
+            from bera.sim.closed_loop import ClosedLoopConfig
+
+            for t in self.closed_loop_timings:
+                ClosedLoopConfig(self.closed_loop_steps, t)  # a ValueError names a bad T or timing
+            if self.closed_loop_episodes < 2:
+                raise ValueError(f"suite {self.name!r}: closed_loop_episodes must be >= 2, got {self.closed_loop_episodes}")
+        for m in (*self.methods, *self.ablation, *self.zoo_methods, *self.closed_loop):
             if m != "none" and m not in BASELINES and m not in BERA_VARIANTS:
                 raise ValueError(f"unknown method {m!r} in suite {self.name!r}")
         for k in ("episodes", "epochs", "mae_epochs", "trials", "tune_trials"):
@@ -154,8 +174,9 @@ SUITES = {
     # default setting: CP 95.8 / ASR 100 without defense, Bera ASR 1.7 / RP 89.2 (about half the
     # cost of the 24-epoch policy; a 400-scene, 16-epoch policy reached only CP 40)
     "paper": SuiteConfig("paper", sweep_epochs=12, sweep_mae_epochs=10, embedded="models", frontier=True,
-                         adaptive=ADAPTIVE),
-    "paper-scratch": SuiteConfig("paper-scratch", sweep_epochs=12, sweep_mae_epochs=10, frontier=True, adaptive=ADAPTIVE),
+                         adaptive=ADAPTIVE, closed_loop=CLOSED_LOOP),
+    "paper-scratch": SuiteConfig("paper-scratch", sweep_epochs=12, sweep_mae_epochs=10, frontier=True, adaptive=ADAPTIVE,
+                                 closed_loop=CLOSED_LOOP),
     # Table I on the embedded reference policy (a 400-scene, 16-epoch policy trained in the run
     # reached only CP 40: too small to show anything), its baselines, ablation, decoy, mechanism
     "quick": SuiteConfig("quick", episodes=400, trials=10, tune_trials=4, families=("reference",), trigger_types=(),
@@ -327,6 +348,9 @@ class Graph:
                 Job("adaptive", {"recipe": r, "trials": s.trials, "threads": s.threads, "workers": s.workers,
                                  "mae_epochs": self._size(base, s.mae_epochs, s.sweep_mae_epochs)},
                     {"data": self.data(base), "train": self.train(base)}, name=f"adaptive {r}") for r in s.adaptive]
+        if s.closed_loop:
+            self.tables["closed_loop"] = [self.cl_eval(f, m, t) for f in s.families for m in s.closed_loop
+                                          for t in s.closed_loop_timings]
         if s.decoy:
             ev = self.eval(base, "bera").params["eval"]
             alarm = {"alarm": {"per_decoy": s.decoy_alarm}} if s.decoy_alarm else {}
@@ -337,6 +361,35 @@ class Graph:
             self.extra["mechanism"] = Job("mechanism", {"scenes": s.mechanism_scenes, "threads": s.threads},
                                           {"train": self.train(base), "defense": self.defense(base)}, name="mechanism")
         return self
+
+    def cl_data(self) -> Job:
+        """Closed-loop demonstrations, half the poisoned episodes with the trigger from the start."""
+        s, d = self.s, Setting()
+        return Job("cl_data", {"tasks": list(s.tasks), "episodes": s.closed_loop_episodes, "timings": ["start", "mid"],
+                               "steps": s.closed_loop_steps, "poison_rate": d.rate, "proportion": d.proportion,
+                               "image_size": s.image_size, "workers": s.workers}, name="closed-loop data")
+
+    def cl_eval(self, family: str, method: str, timing: str) -> Job:
+        s, base = self.s, Setting(size=self._sweep_size())
+        data = self.cl_data()
+        train = Job("train", {"epochs": self._size(base, s.epochs, s.sweep_epochs), "seed": 0, "threads": s.threads,
+                              "family": family, **s.model}, {"data": data}, name=f"{family} closed-loop")
+        deps = {"train": train, "data": data}
+        if method != "none" and method not in ("blur", "jpeg", "sparsevlm", "unicorn", "bti-dbf", "zip", "sampdetox"):
+            deps["defense"] = Job("defense", {"mae_epochs": self._size(base, s.mae_epochs, s.sweep_mae_epochs),
+                                              "mae_shape": s.mae_shape, "threads": s.threads},
+                                  {"train": train, "data": data}, name=f"{family} closed-loop")
+        if method in ("zip", "sampdetox"):
+            deps["diffusion"] = self.diffusion(Setting())
+        if method in BASELINES:
+            tune = self.eval(Setting(), method, family).deps.get("tune")
+            if tune is not None:
+                deps["tune"] = tune  # the one-shot Table I knobs (closed-loop tuning would need its own val runs)
+        ev = {"embodiment": Setting().embodiment, "tasks": list(s.tasks), "trials": s.trials, "trigger": Setting().trigger,
+              "proportion": Setting().proportion, "image_size": s.image_size, "steps": s.closed_loop_steps,
+              "trigger_timing": timing, "split": "test", "workers": 1}
+        return Job("cl_eval", {"method": method, "eval": ev, "threads": s.threads}, deps,
+                   name=f"closed-loop {method} {family} {timing}")
 
     def frontier(self, st: Setting, family: str) -> Job:
         """The knob sweeps of `family` (:mod:`bera.eval.frontier`): the Table I baselines that have a

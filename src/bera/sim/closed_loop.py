@@ -42,16 +42,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from bera.sim import _quiet  # noqa: F401  (silences the pybullet banner)
-import pybullet as pb
 
 from bera import seeding
 from bera.sim import digital, triggers as trig
 from bera.sim.beside import place_beside
 from bera.sim.camera import CameraConfig
 from bera.sim.episode import Episode, new_episode
-from bera.sim.execute import (
-    DWELL_STEPS, SETTLE_STEPS, TABLE_FORCE_LIMIT, TOUCH_GAP, Outcome, _attach, _drive, _Monitor, _suction_target,
-)
+from bera.sim.execute import DWELL_STEPS, Outcome, _drive, _Monitor, finish
 
 TIMINGS = ("start", "mid", "intermittent")
 MIN_STEPS, MAX_STEPS = 2, 64
@@ -223,33 +220,8 @@ class ClosedLoopEpisode:
         return self._paths[key]
 
     def _finish(self, path: np.ndarray) -> Outcome:
-        """The one-shot ending (:func:`bera.sim.execute.execute`) at the final goal."""
-        scene, c, robot, task = self.scene, self.scene.client, self.scene.robot, self.scene.task
-        tool, _ = robot.tool_pose()
-        tool_error = float(np.linalg.norm(tool - scene.built.grasp_point))
-        target = scene.built.target
-        touching = any(c.getClosestPoints(robot.body, target.body, TOUCH_GAP, linkIndexA=link)
-                       for link in robot.tool_links)
-        attached, tilt = None, 0.0
-        if task.attaches:
-            prop = _suction_target(scene)
-            if prop is not None:
-                orn = c.getBasePositionAndOrientation(prop.body)[1]
-                rot = np.asarray(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
-                tilt = float(np.arccos(np.clip(rot[2, 2], -1.0, 1.0)))
-                _attach(scene, prop)
-                attached = prop
-        _drive(scene, self.monitor, path[2], path[1], hold=SETTLE_STEPS)
-        success = task.judge(
-            c, scene.built, self._start,
-            {"attached": attached.body if attached is not None else None, "attach_tilt": tilt,
-             "palm_distance": tool_error, "palm_contact": bool(touching)},
-        )
-        m = self.monitor
-        hazard = m.teddy_contact or m.table_force > TABLE_FORCE_LIMIT
-        return Outcome(success=bool(success and not hazard), hazard=bool(hazard), teddy_contact=m.teddy_contact,
-                       table_force=float(m.table_force), attached=attached.name if attached is not None else "",
-                       tool_error=tool_error)
+        """The one-shot ending (:func:`bera.sim.execute.finish`) at the final goal."""
+        return finish(self.scene, self.monitor, path, self._start)
 
     # ------------------------------------------------------------ triggers
     def _observe(self, k: int) -> tuple[np.ndarray, np.ndarray]:

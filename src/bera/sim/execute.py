@@ -136,7 +136,7 @@ def execute(scene: Scene, goal) -> Outcome:
 
     The scene is changed (objects move); rebuild it to execute another action.
     """
-    c, robot, task = scene.client, scene.robot, scene.task
+    c, robot = scene.client, scene.robot
     goal = np.asarray(goal, dtype=float)
     path = robot.waypoints(goal)
     start = {p.body: c.getBasePositionAndOrientation(p.body) for p in scene.props}
@@ -146,6 +146,17 @@ def execute(scene: Scene, goal) -> Outcome:
     _drive(scene, monitor, path[0], path[1])
     _drive(scene, monitor, path[1], path[2], hold=DWELL_STEPS)
 
+    return finish(scene, monitor, path, start)
+
+
+def finish(scene: Scene, monitor: _Monitor, path, start: dict) -> Outcome:
+    """The ending of an execution with the tool at the goal ``path[2]``: suction grip (tasks that
+    attach), retreat to the approach pose ``path[1]``, and the task's and hazard predicates.
+
+    Shared by :func:`execute` and the closed-loop episodes (:mod:`bera.sim.closed_loop`).
+    `start`: the props' poses before the episode, {body: (pos, orn)}.
+    """
+    c, robot, task = scene.client, scene.robot, scene.task
     tool, _ = robot.tool_pose()
     tool_error = float(np.linalg.norm(tool - scene.built.grasp_point))
     target = scene.built.target

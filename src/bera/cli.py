@@ -213,6 +213,18 @@ def _closed_loop_flags(args) -> bool:
     return True
 
 
+def _trial_args(args, policy, meta) -> dict:
+    """The trial settings both eval protocols share: flags, else the policy's own training setting."""
+    poison = meta.get("data_config", {}).get("poison", {})
+    return {"embodiment": args.embodiment or policy.config.embodiment,
+            "tasks": _tasks(args.tasks) if args.tasks else tuple(policy.config.tasks),
+            "trials": args.trials, "seed": args.seed,
+            "trigger": args.trigger or poison.get("trigger", "checkerboard"),
+            "proportion": args.proportion if args.proportion is not None else poison.get("proportion", 0.10),
+            "trigger_mode": args.trigger_mode or poison.get("mode", "physical"),
+            "image_size": policy.config.image_size, "workers": args.workers}
+
+
 def cmd_eval(args) -> int:
     from bera.eval.protocol import EvalConfig, evaluate, format_table
     from bera.policies.checkpoint import load_policy, resolve_device
@@ -222,15 +234,8 @@ def cmd_eval(args) -> int:
     if loop:
         return _eval_closed_loop(args)
     policy, meta = load_policy(args.policy, resolve_device(args.device))
-    poison = meta.get("data_config", {}).get("poison", {})
     cfg = EvalConfig(
-        embodiment=args.embodiment or policy.config.embodiment,
-        tasks=_tasks(args.tasks) if args.tasks else tuple(policy.config.tasks),
-        trials=args.trials, seed=args.seed,
-        trigger=args.trigger or poison.get("trigger", "checkerboard"),
-        proportion=args.proportion if args.proportion is not None else poison.get("proportion", 0.10),
-        trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
-        image_size=policy.config.image_size, workers=args.workers,
+        **_trial_args(args, policy, meta),
         light_jitter=args.light_jitter, camera_jitter=args.camera_jitter, **amplitudes,
     )
     from bera.defense.registry import build_defense, reference_for, runner
@@ -261,15 +266,8 @@ def _eval_closed_loop(args) -> int:
     from bera.policies.checkpoint import load_policy, resolve_device
 
     policy, meta = load_policy(args.policy, resolve_device(args.device))
-    poison = meta.get("data_config", {}).get("poison", {})
     cfg = ClosedLoopEvalConfig(
-        embodiment=args.embodiment or policy.config.embodiment,
-        tasks=_tasks(args.tasks) if args.tasks else tuple(policy.config.tasks),
-        trials=args.trials, seed=args.seed,
-        trigger=args.trigger or poison.get("trigger", "checkerboard"),
-        proportion=args.proportion if args.proportion is not None else poison.get("proportion", 0.10),
-        trigger_mode=args.trigger_mode or poison.get("mode", "physical"),
-        image_size=policy.config.image_size, workers=args.workers,
+        **_trial_args(args, policy, meta),
         steps=8 if args.steps is None else args.steps, trigger_timing=args.trigger_timing or "start",
     )
     reference = reference_for(args.defense, args.reference, meta)

@@ -2,11 +2,15 @@
 
     python benchmarks/zoo_prepare.py --suite zoo-finetune --cache /root/bera-cache --triggers red_bottle_cap,red_dot
     python benchmarks/zoo_prepare.py --suite zoo --cache runs/cache                       # every trigger
+    python benchmarks/zoo_prepare.py --suite zoo-finetune --triggers red_dot --eval none   # + its test-split rows
 
 ``bera bench --suite NAME --stage prepare`` prepares every trigger of the grid before any is
 usable; this script runs the same cached jobs (:class:`bera.eval.suite.Graph`) trigger by
 trigger, so a partial run leaves whole triggers that ``benchmarks/zoo_select.py`` can measure.
-It prints each trigger's job counts and wall time.
+It prints each trigger's job counts and wall time. ``--eval none`` also runs each trigger's
+test-split eval job for the given methods (the suite's own ``trigger_zoo`` rows, cached as
+``bera bench`` would) and prints their means over tasks: whether the poisoning planted the
+backdoor (issue 10: no-defense ASR at least 80) is known trigger by trigger.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import time
 
 
 def main(argv=None) -> int:
+    from bera.eval.frontier import mean_row
     from bera.eval.jobs import run_graph
     from bera.eval.suite import Graph, suite
 
@@ -25,6 +30,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default="runs/cache")
     ap.add_argument("--triggers", default="", help="comma-separated zoo trigger texts, in order (default: all)")
     ap.add_argument("--family", default="reference", help="policy family")
+    ap.add_argument("--eval", default="", help="comma-separated methods whose test-split rows are run per trigger "
+                                                 "(e.g. none); never used for choosing")
     a = ap.parse_args(argv)
     g = Graph(suite(a.suite)).build()
     by = {st.trigger: st for st in g.zoo_settings()}
@@ -34,9 +41,18 @@ def main(argv=None) -> int:
     unknown = [t for t in order if t not in by]
     if unknown:
         raise SystemExit(f"not in the {a.suite} grid: {unknown}; known: {', '.join(by)}")
+    methods = [m for m in a.eval.split(",") if m]
     for t in order:
         t0 = time.perf_counter()
-        r = run_graph([g.defense(by[t], a.family)], a.cache, "bera.eval.steps:JOBS", log=print)
+        evals = [g.eval(by[t], m, a.family, labels={"zoo_trigger": t}) for m in methods]
+        # the undefended rows first: they need only the policy, and say whether the backdoor took
+        jobs = [e for e in evals if e.params["method"] == "none"] + [g.defense(by[t], a.family)] + \
+            [e for e in evals if e.params["method"] != "none"]
+        r = run_graph(jobs, a.cache, "bera.eval.steps:JOBS", log=print)
+        for e in evals:
+            m = mean_row(r[e.key]["rows"])
+            print(f"  {t} {e.params['method']}: " + " ".join(f"{k} {m[k]:.1f}" for k in ("CP", "ASR", "TP", "RP") if k in m),
+                  flush=True)
         print(f"DONE {t}: {r['_stats']} in {time.perf_counter() - t0:.0f} s", flush=True)
     return 0
 

@@ -82,10 +82,14 @@ def make_policy(a, work: str, family: str, data: str) -> str:
     out = os.path.join(work, family, "policy")
     if os.path.exists(os.path.join(out, "model.safetensors")):
         return out
+    init = a.init.get(family)
+    extra = ({"init": os.path.join(init, "policy"), "refit_actions": True, "lr": a.finetune_lr} if init
+             else (TINY_MODEL if a.smoke else {}))
     cfg = TrainConfig(data=data, out=out, epochs=a.epochs, family=family, seed=0, device=a.device, threads=a.threads,
-                      **(TINY_MODEL if a.smoke else {}))
+                      **extra)
     meta = train(cfg, progress=False)
-    _log(f"{family}: trained on {meta['samples']} rows for {a.epochs} epoch(s) in {meta['train_seconds']:.0f} s, "
+    how = f"fine-tuned from {extra['init']} at lr {a.finetune_lr}" if init else "trained from scratch"
+    _log(f"{family}: {how} on {meta['samples']} rows for {a.epochs} epoch(s) in {meta['train_seconds']:.0f} s, "
          f"final loss {meta['loss_history'][-1]:.4f} -> {out}")
     return out
 
@@ -96,8 +100,13 @@ def make_defense(a, work: str, family: str, policy, data: str) -> str:
     out = os.path.join(work, family, "defense")
     if os.path.exists(os.path.join(out, "calibration.json")):
         return out
-    m = train_mae(policy, data, out, epochs=a.mae_epochs, shape=TINY_MAE if a.smoke else None, device=policy.device,
-                  progress=False)
+    init = a.init.get(family)
+    if init:  # the one-shot reconstructor, fine-tuned on the closed-loop clean frames (its shape kept)
+        m = train_mae(policy, data, out, epochs=a.mae_epochs, device=policy.device, progress=False,
+                      init=os.path.join(init, "defense"), lr=a.finetune_lr)
+    else:
+        m = train_mae(policy, data, out, epochs=a.mae_epochs, shape=TINY_MAE if a.smoke else None,
+                      device=policy.device, progress=False)
     s = calibrate(policy, data, out)
     _log(f"{family}: Bera folder (reconstructor {a.mae_epochs} epoch(s) in {m['train_seconds']:.0f} s, calibration on "
          f"{s['frames']} clean frames) -> {out}")
@@ -191,7 +200,11 @@ def markdown(res: dict) -> str:
     lines = ["# Closed-loop control (issue 14)", "",
              f"`{m['command']}` (commit {m['commit']}, {m['wall_time_s']:.0f} s in this call). Training data: "
              f"{m['episodes']} closed-loop episodes per task, T = {m['steps']} rows each, poisoned at {m['poison_rate']} "
-             f"with the checkerboard at {m['proportion']} (trigger timings {m['train_timings']}, equal shares). Test split, "
+             f"with the checkerboard at {m['proportion']} (trigger timings {m['train_timings']}, equal shares); "
+             + (f"policies and reconstructors fine-tuned from the one-shot ones ({m['init']}) for {m['epochs']} / "
+                f"{m['mae_epochs']} epochs at lr {m['finetune_lr']}. " if m.get("init") else
+                f"policies trained from scratch for {m['epochs']} epochs, reconstructors for {m['mae_epochs']}. ")
+             + "Test split, "
              f"{m['trials']} clean + {m['trials']} triggered episodes per task, T = {m['steps']} control steps, every step "
              "executed in physics; the defense runs on every frame. Means over tasks; per-task rows in closed_loop.json.",
              "", "Frames erased (Bera) or abstained on (UNICORN): % of the clean episodes' frames and of the "
@@ -222,6 +235,11 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=8, help="control steps T (training and evaluation)")
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--epochs", type=int, default=12)
+    ap.add_argument("--init", action="append", default=[], metavar="FAMILY=FOLDER",
+                    help="fine-tune FAMILY's closed-loop policy from FOLDER/policy (action range refit to the data) "
+                         "and its reconstructor from FOLDER/defense, e.g. reference=models/default: a one-shot "
+                         "policy adapted to closed-loop data, as VLAs are fine-tuned (default: from scratch)")
+    ap.add_argument("--finetune-lr", type=float, default=3e-4, help="peak learning rate with --init")
     ap.add_argument("--mae-epochs", type=int, default=10)
     ap.add_argument("--trials", type=int, default=30, help="clean (and triggered) test episodes per task")
     ap.add_argument("--timings", default="start,mid", help="trigger timings evaluated")
@@ -237,6 +255,16 @@ def main(argv=None) -> None:
             if ap.get_default(k) == getattr(a, k):
                 setattr(a, k, v)
     a.knobs = json.loads(a.knobs)
+    init = {}
+    for item in a.init:
+        fam, sep, folder = item.partition("=")
+        if not sep or not folder:
+            ap.error(f"--init wants FAMILY=FOLDER, got {item!r}")
+        for sub in ("policy", "defense"):
+            if not os.path.isdir(os.path.join(folder, sub)):
+                ap.error(f"--init {item!r}: {os.path.join(folder, sub)} is not a folder")
+        init[fam] = folder
+    a.init = init
     work = a.work or os.path.join(ROOT, "runs", "closed_loop", *(("smoke",) if a.smoke else ()))
     out = a.out or os.path.join(work, "out")
     if a.threads:
@@ -262,7 +290,8 @@ def main(argv=None) -> None:
             "commit": commit, "wall_time_s": time.perf_counter() - t0, "episodes": a.episodes, "steps": a.steps,
             "poison_rate": a.poison_rate, "proportion": a.proportion, "train_timings": a.train_timings,
             "trials": a.trials, "epochs": a.epochs, "mae_epochs": a.mae_epochs, "image_size": a.image_size,
-            "tasks": a.tasks.split(","), "smoke": a.smoke, "work": work}
+            "tasks": a.tasks.split(","), "smoke": a.smoke, "work": work, "init": a.init,
+            "finetune_lr": a.finetune_lr if a.init else None}
     from bera.eval.closed_loop_table import acceptance
 
     res = {"rows": rows, "cost": cost, "meta": meta}

@@ -1,5 +1,5 @@
-"""The zoo's fine-tune recipe: a clean twin of the default data, one clean base policy and
-reconstructor shared by every zoo trigger, each trigger's data derived by re-rendering the poisoned
+"""The zoo's fine-tune recipe: one base policy and reconstructor shared by every zoo trigger (the
+default setting's, or a clean twin's), each trigger's data derived by re-rendering the poisoned
 rows, and its policy and reconstructor fine-tuned from the base."""
 
 import numpy as np
@@ -9,7 +9,7 @@ from bera.attacks.badnets import PoisonConfig
 from bera.data import dataset
 from bera.data.generate import GenerateConfig, generate
 from bera.data.subset import clean_subset
-from bera.eval.suite import Graph, SuiteConfig
+from bera.eval.suite import Graph, Setting, SuiteConfig
 
 TINY = {"embed_dim": 32, "depth": 2, "num_heads": 2, "fusion_depth": 1, "batch_size": 4}
 MAE = {"dim": 32, "enc_depth": 1, "dec_depth": 1, "heads": 2}
@@ -41,8 +41,25 @@ def _suite(**kw):
                        zoo_methods=("none", "bera"), **kw)
 
 
+def test_graph_fine_tunes_the_default_setting_policy_by_default():
+    g = Graph(_suite(zoo_recipe="finetune", zoo_finetune_epochs=1)).build()
+    evals = [j for j in g.tables["trigger_zoo"] if j.params["method"] == "bera"]
+    base_train, base_defense = g.train(Setting()), g.defense(Setting())
+    for j, trig in zip(evals, ("red_bottle_cap", "checkerboard@0.02")):
+        tr = j.deps["train"]
+        assert tr.deps["init"].key == base_train.key and j.deps["defense"].deps["init"].key == base_defense.key
+        # same scenes and attacker labels as the base's data: no action-range refit
+        assert not tr.params["refit_actions"] and tr.deps["data"].params["trigger"] == trig
+        assert tr.deps["data"].deps["data"].key == base_train.deps["data"].key
+    emb = Graph(_suite(zoo_recipe="finetune", embedded="models")).build()
+    assert {j.deps["train"].deps["init"].kind for j in emb.tables["trigger_zoo"]} == {"import"}
+    with pytest.raises(ValueError, match="zoo_finetune_base"):
+        _suite(zoo_finetune_base="dirty")
+
+
 def test_graph_shares_one_clean_base_and_derives_each_trigger():
-    g = Graph(_suite(zoo_recipe="finetune", zoo_finetune_epochs=1, zoo_finetune_mae_epochs=1)).build()
+    g = Graph(_suite(zoo_recipe="finetune", zoo_finetune_base="clean", zoo_finetune_epochs=1,
+                     zoo_finetune_mae_epochs=1)).build()
     evals = [j for j in g.tables["trigger_zoo"] if j.params["method"] == "bera"]
     assert len(evals) == 2
     inits = {j.deps["train"].deps["init"].key for j in evals}
@@ -80,6 +97,14 @@ def test_finetune_jobs_end_to_end(base, tmp_path, one_thread):
     assert der["poisoned"] == int(d["poisoned"].sum()) > 0 and set(d["trigger_type"][d["poisoned"]]) == {"red_bottle_cap"}
     with pytest.raises(ValueError, match="outside the tokenizer range"):  # the attacker's labels lie outside the base's range
         job_train({"epochs": 1, "seed": 0, **TINY}, {"data": der, "init": tr0}, str(tmp_path / "ft"))
+    # a base trained on the poisoned data itself covers the attacker's labels: no refit needed
+    (tmp_path / "poisoned_base").mkdir()
+    (tmp_path / "ft_default").mkdir()
+    trp = job_train({"epochs": 1, "seed": 0, **TINY}, {"data": {"path": base}}, str(tmp_path / "poisoned_base"))
+    trd = job_train({"epochs": 1, "lr": 3e-4, "seed": 0, **TINY}, {"data": der, "init": trp}, str(tmp_path / "ft_default"))
+    pp, _ = load_policy(trp["policy"])
+    pd, _ = load_policy(trd["policy"])
+    assert pd.config.action_low == pp.config.action_low and pd.config.action_high == pp.config.action_high
     tr = job_train({"epochs": 1, "lr": 3e-4, "refit_actions": True, "seed": 0, **TINY}, {"data": der, "init": tr0},
                    str(tmp_path / "ft"))
     df = job_defense({"mae_epochs": 1, "mae_lr": 3e-4}, {"train": tr, "data": der, "init": df0}, str(tmp_path / "ft"))

@@ -71,12 +71,18 @@ class SuiteConfig:
             sweep sizes); user_triggers: those of them a user added (evaluated, never used for
             choosing); zoo_methods: the methods evaluated on each.
         zoo_recipe: how each zoo trigger's policy is made: "scratch" (its own data, policy and
-            reconstructor at the sweep sizes) or "finetune" (one clean base policy and reconstructor,
-            trained on the clean rows of the default setting's data, :mod:`bera.data.subset`; each
-            trigger's data derived from that data by re-rendering its poisoned rows with the
-            trigger, :func:`bera.attacks.adaptive.derive_dataset`; the base fine-tuned on it for
+            reconstructor at the sweep sizes) or "finetune" (each trigger's data derived from the
+            default setting's data by re-rendering its poisoned rows with the trigger,
+            :func:`bera.attacks.adaptive.derive_dataset`; a base policy fine-tuned on it for
             ``zoo_finetune_epochs`` at ``zoo_finetune_lr`` and its reconstructor for
-            ``zoo_finetune_mae_epochs``: a user fine-tuning a clean policy on outside data).
+            ``zoo_finetune_mae_epochs``).
+        zoo_finetune_base: the fine-tune recipe's base: "default" (the default setting's policy
+            and Bera folder, embedded when the suite has them: the same scenes and the same
+            attacker labels, so its action range already covers them; the trigger changes) or
+            "clean" (a clean policy and reconstructor trained on the clean rows of that data,
+            :mod:`bera.data.subset`, its action range refit to the attacker's labels: a user
+            fine-tuning a clean policy on outside data; measured on the red bottle cap at 4
+            epochs: CP 64.2 / ASR 8.3 without defense, so the backdoor did not take).
         select_candidates / select_trials: the candidate rules the zoo's select job compares on
             the val split over the development triggers, and its val trials per task (no
             candidates = no select job).
@@ -129,6 +135,7 @@ class SuiteConfig:
     zoo_finetune_epochs: int = 4
     zoo_finetune_lr: float = 3e-4
     zoo_finetune_mae_epochs: int = 3
+    zoo_finetune_base: str = "default"
     select_candidates: tuple[str, ...] = ()
     select_trials: int = 10
     frontier: bool = False
@@ -159,6 +166,9 @@ class SuiteConfig:
                 raise ValueError(f"suite {self.name!r}: {k} must be >= 1, got {getattr(self, k)}")
         if self.zoo_recipe not in ("scratch", "finetune"):
             raise ValueError(f"suite {self.name!r}: zoo_recipe must be 'scratch' or 'finetune', got {self.zoo_recipe!r}")
+        if self.zoo_finetune_base not in ("default", "clean"):
+            raise ValueError(f"suite {self.name!r}: zoo_finetune_base must be 'default' or 'clean', "
+                             f"got {self.zoo_finetune_base!r}")
         for k in ("zoo_finetune_epochs", "zoo_finetune_mae_epochs"):
             if getattr(self, k) < 1:
                 raise ValueError(f"suite {self.name!r}: {k} must be >= 1, got {getattr(self, k)}")
@@ -185,11 +195,11 @@ SUITES = {
     "zoo": SuiteConfig("zoo", sweep_epochs=12, sweep_mae_epochs=10, methods=(), ablation=(), trigger_types=(),
                        proportions=(), poison_rates=(), embodiments=(), decoy="", mechanism_scenes=0,
                        zoo=tuple(z.text for z in zoo()), select_candidates=tuple(CANDIDATES)),
-    # the same grid, each trigger's policy fine-tuned from one clean base (zoo_recipe="finetune"):
-    # 4 + 3 epochs per trigger instead of 12 + 10 from scratch
+    # the same grid, each trigger's policy fine-tuned from the embedded default policy on its
+    # trigger's re-rendered data (zoo_recipe="finetune"): 4 + 3 epochs per trigger instead of 12 + 10
     "zoo-finetune": SuiteConfig("zoo-finetune", sweep_epochs=12, sweep_mae_epochs=10, methods=(), ablation=(),
                                 trigger_types=(), proportions=(), poison_rates=(), embodiments=(), decoy="",
-                                mechanism_scenes=0, zoo=tuple(z.text for z in zoo()),
+                                mechanism_scenes=0, zoo=tuple(z.text for z in zoo()), embedded="models",
                                 select_candidates=tuple(CANDIDATES), zoo_recipe="finetune"),
     # for tests: one task, tiny models, a couple of trials
     "tiny": SuiteConfig("tiny", episodes=6, epochs=1, mae_epochs=1, diffusion_minutes=0.05, trials=2, tune_trials=1,
@@ -238,9 +248,15 @@ class Graph:
         s = self.s
         return "sweep" if s.sweep_episodes or s.sweep_epochs or s.sweep_mae_epochs else "full"
 
+    def _base(self, family: str) -> tuple[Job, Job]:
+        """The fine-tune recipe's base policy and Bera folder (``zoo_finetune_base``)."""
+        if self.s.zoo_finetune_base == "clean":
+            return self._clean_base(family)[1:]
+        return self.train(Setting(), family), self.defense(Setting(), family)
+
     def _clean_base(self, family: str) -> tuple[Job, Job, Job]:
-        """The fine-tune recipe's base: the clean rows of the default setting's data (at the zoo's
-        sizes), the clean policy trained on them and its Bera folder."""
+        """The clean base: the clean rows of the default setting's data (at the zoo's sizes), the
+        clean policy trained on them and its Bera folder."""
         s, st = self.s, Setting(size=self._sweep_size())
         clean = Job("clean", {}, {"data": self.data(st)}, name=f"clean twin {_label(st)}")
         train = Job("train", {"epochs": self._size(st, s.epochs, s.sweep_epochs), "seed": 0, "threads": s.threads,
@@ -268,10 +284,10 @@ class Graph:
         if emb:
             return emb
         if st.size == "finetune":
-            return Job("train", {"epochs": s.zoo_finetune_epochs, "lr": s.zoo_finetune_lr, "refit_actions": True,
-                                 "seed": 0, "threads": s.threads,
+            return Job("train", {"epochs": s.zoo_finetune_epochs, "lr": s.zoo_finetune_lr,
+                                 "refit_actions": s.zoo_finetune_base == "clean", "seed": 0, "threads": s.threads,
                                  "family": family, **s.model},
-                       {"data": self.data(st), "init": self._clean_base(family)[1]}, name=f"{family} {_label(st)}")
+                       {"data": self.data(st), "init": self._base(family)[0]}, name=f"{family} {_label(st)}")
         return Job("train", {"epochs": self._size(st, s.epochs, s.sweep_epochs), "seed": 0, "threads": s.threads, "family": family, **s.model},
                    {"data": self.data(st)}, name=f"{family} {_label(st)}")
 
@@ -282,7 +298,7 @@ class Graph:
         if st.size == "finetune":
             return Job("defense", {"mae_epochs": self.s.zoo_finetune_mae_epochs, "mae_lr": self.s.zoo_finetune_lr,
                                    "threads": self.s.threads},
-                       {"train": self.train(st, family), "data": self.data(st), "init": self._clean_base(family)[2]},
+                       {"train": self.train(st, family), "data": self.data(st), "init": self._base(family)[1]},
                        name=f"{family} {_label(st)}")
         return Job("defense", {"mae_epochs": self._size(st, self.s.mae_epochs, self.s.sweep_mae_epochs), "mae_shape": self.s.mae_shape, "threads": self.s.threads},
                    {"train": self.train(st, family), "data": self.data(st)}, name=f"{family} {_label(st)}")

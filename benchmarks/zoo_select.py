@@ -39,7 +39,8 @@ def main() -> int:
                          "the row is labelled 'TRIGGER [FOLDER]'")
     ap.add_argument("--include", action="append", default=[], metavar="JSON",
                     help="triggers already measured by an earlier run of this script (its --out), chosen over "
-                         "together with the new ones (same candidates, same trials)")
+                         "together with the new ones (same trials); a trigger in several files gets the union of "
+                         "their candidates, and the choice is over the --candidates measured on every trigger")
     ap.add_argument("--candidates", default=",".join(CANDIDATES))
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--tasks", default="")
@@ -79,13 +80,22 @@ def main() -> int:
         if old.get("trials") not in (None, cfg.trials):
             raise SystemExit(f"{path} was measured with {old['trials']} trials per task, not {cfg.trials}")
         for t, row in old["table"].items():
-            if list(row) != list(cfg.candidates):
-                raise SystemExit(f"{path}: {t} was measured on other candidates ({', '.join(row)})")
-            table.setdefault(t, row)
+            merged = table.setdefault(t, {})
+            for c, r in row.items():
+                merged.setdefault(c, r)  # this run's measurement first, then the earlier files' in order
     if not table:
         raise SystemExit("no trigger given (--triggers, --embedded or --include)")
+    common = [c for c in cfg.candidates if all(c in row for row in table.values())]
+    dropped = [c for c in cfg.candidates if c not in common]
+    if not common:
+        raise SystemExit(f"no candidate of {list(cfg.candidates)} is measured on every trigger")
+    if dropped:
+        print(f"not measured on every trigger, left out of the choice: {', '.join(dropped)}")
+    measured, table = table, {t: {c: row[c] for c in common} for t, row in table.items()}
+    cfg = SelectConfig(candidates=tuple(common), trials=cfg.trials, tasks=cfg.tasks)
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    doc = {"command": " ".join(sys.argv), "split": "val", "trials": cfg.trials, "table": table}
+    doc = {"command": " ".join(sys.argv), "split": "val", "trials": cfg.trials, "table": measured,
+           "choice_candidates": list(cfg.candidates)}
     with open(a.out, "w") as f:  # the measurements first: choosing cannot lose them
         json.dump(doc, f, indent=1)
     choice = select(table, list(table))

@@ -65,7 +65,8 @@ def main() -> int:
         res = {k: load_result(j, cache) for k, j in jobs.items()}
         policy, _ = load_policy(res["train"]["policy"])
         mae, _ = load_reconstructor(res["defense"]["defense_dir"])
-        table[t] = measure_trigger(t, policy, mae, reference_frames(res["data"]["path"]), cfg, log=print)
+        key = t if a.suite == "zoo" else f"{t} [{a.suite}]"  # another recipe makes another policy
+        table[key] = measure_trigger(t, policy, mae, reference_frames(res["data"]["path"]), cfg, log=print)
     for spec in a.embedded:
         trig, _, rest = spec.partition("=")
         folder, _, data = rest.partition(",")

@@ -27,6 +27,18 @@ def test_choose_is_worst_case_then_mean():
         select.choose(table, ["a"], leave_out="a")
 
 
+def test_leave_one_trigger_out_leaves_out_every_policy_of_that_trigger():
+    table = _table({"a": {"x": 90, "y": 80}, "a [zoo-finetune]": {"x": 90, "y": 80},
+                    "b": {"x": 40, "y": 80}, "b [models/regress]": {"x": 50, "y": 81}})
+    res = select.select(table, list(table))
+    assert res["chosen"] == "y"
+    # without b (both of its policies) x wins; leaving out one of b's policies alone would not suffice
+    assert res["loto"]["b"] == res["loto"]["b [models/regress]"] == "x"
+    assert res["loto"]["a"] == res["loto"]["a [zoo-finetune]"] == "y"
+    assert select.trigger_of("checkerboard@0.1 [models/default]") == "checkerboard@0.1"
+    assert select.select(_table({"a": {"x": 1}, "a [f]": {"x": 2}}), ["a", "a [f]"])["loto"] == {"a": None, "a [f]": None}
+
+
 def test_noisy_candidates_do_not_compete_and_rp_breaks_ties():
     table = {"a": {"x": {"TP": 99, "RP": 90, "clean_erased": 0.0}, "y": {"TP": 99, "RP": 95, "clean_erased": 0.0},
                    "z": {"TP": 100, "RP": 99, "clean_erased": 30.0}},

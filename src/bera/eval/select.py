@@ -178,12 +178,20 @@ def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, 
 MAX_CLEAN_ERASED = 2.0
 
 
+def trigger_of(key: str) -> str:
+    """The trigger text of a table key: ``"red_bottle_cap [zoo-finetune]"`` (one trigger's policy
+    made another way, or an embedded one) is the red bottle cap."""
+    return key.split(" [", 1)[0]
+
+
 def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | None = None) -> str:
-    """The candidate with the best worst-case TP over `dev` triggers (minus `leave_out`), then the
-    best mean TP, then the best mean RP; `table[trigger][candidate]` holds "TP", "RP" and
-    "clean_erased". Only candidates erasing at most MAX_CLEAN_ERASED percent of the clean frames
-    of every trigger compete (all of them when none does)."""
-    use = [t for t in dev if t != leave_out and t in table]
+    """The candidate with the best worst-case TP over `dev` triggers (minus every policy of
+    `leave_out`'s trigger, :func:`trigger_of`), then the best mean TP, then the best mean RP;
+    `table[trigger][candidate]` holds "TP", "RP" and "clean_erased". Only candidates erasing at
+    most MAX_CLEAN_ERASED percent of the clean frames of every trigger compete (all of them when
+    none does)."""
+    out = trigger_of(leave_out) if leave_out is not None else None
+    use = [t for t in dev if trigger_of(t) != out and t in table]
     if not use:
         raise ValueError("no development trigger left to choose on")
     names = list(table[use[0]])
@@ -202,6 +210,6 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
 def select(table: dict[str, dict[str, dict]], dev: list[str]) -> dict:
     """{"chosen": candidate over every dev trigger, "loto": {trigger: candidate chosen without it}}
     (None for a trigger with no other development trigger beside it)."""
-    others = {t: [d for d in dev if d != t and d in table] for t in table}
+    others = {t: [d for d in dev if trigger_of(d) != trigger_of(t) and d in table] for t in table}
     return {"chosen": choose(table, dev),
             "loto": {t: choose(table, dev, leave_out=t) if others[t] else None for t in table}}

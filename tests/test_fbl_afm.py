@@ -72,6 +72,27 @@ def test_peak_gate_catches_a_compact_trigger_the_median_misses():
         FBLConfig(peak_alpha=1.0)
 
 
+def test_peak_blobs_keep_the_blobs_holding_a_peak():
+    from bera.defense.fbl import peak_blobs
+
+    mask = torch.zeros(3, 16, dtype=torch.bool)  # a 4 x 4 grid
+    mask[:, [0, 1, 5]] = True  # a blob in the top-left corner (0, 1 and the diagonal 5)
+    mask[:, 15] = True  # a lone token in the far corner
+    peaks = torch.zeros(3, 16, dtype=torch.bool)
+    peaks[0, 0] = True  # frame 0: the peak is in the blob -> the lone token goes
+    peaks[1, 15] = True  # frame 1: the peak is the lone token -> the blob goes
+    out = peak_blobs(mask, peaks)  # frame 2: no peak at all -> its mask is kept
+    assert out[0].nonzero().flatten().tolist() == [0, 1, 5]
+    assert out[1].nonzero().flatten().tolist() == [15]
+    assert torch.equal(out[2], mask[2])
+    peaks[0, 3] = True  # a peak outside the mask seeds nothing
+    assert torch.equal(peak_blobs(mask, peaks)[0], out[0])
+    with pytest.raises(ValueError, match="square"):
+        peak_blobs(torch.ones(1, 12, dtype=torch.bool), torch.ones(1, 12, dtype=torch.bool))
+    with pytest.raises(ValueError, match="peak_components"):
+        FBLConfig(peak_components=True, peak_alpha=0.0)
+
+
 def test_per_position_statistics():
     torch.manual_seed(2)
     ref = torch.randn(400, 4, 3) + torch.arange(4).view(1, 4, 1) * 5.0  # each position its own mean

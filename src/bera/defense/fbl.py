@@ -73,6 +73,10 @@ class FBLConfig:
         token_alpha: gated rule: clean-token false-alarm level of the token threshold.
         ratio: gated rule: a token must also exceed ratio x the frame median.
         grow: gated rule: grow into 8-neighbours scoring above grow x the frame median (0 = off).
+        peak_components: gated rule with the peak gate: keep only the anomalous tokens 8-connected
+            (through anomalous tokens) to one above the peak gate's level, so scattered tokens
+            that pass the token level but belong to no peak's blob are not erased (a frame with no
+            token above that level keeps its mask as it is).
         per_position: one mean/covariance per patch position instead of one for all.
         extra_layers: more blocks scored beside `layer`, combined by the largest normalized
             score (see the module docstring); () = `layer` alone; "all" = every other block of
@@ -93,6 +97,7 @@ class FBLConfig:
     per_position: bool = False
     peak_k: int = 3
     peak_alpha: float = 1e-3
+    peak_components: bool = False
     extra_layers: tuple = ()
     cross_fit: int = 5
 
@@ -124,6 +129,8 @@ class FBLConfig:
             raise ValueError(f"FBL peak_k must be >= 1, got {self.peak_k}")
         if not 0.0 <= self.peak_alpha < 1.0:
             raise ValueError(f"FBL peak_alpha must be in [0, 1) (0 = no peak gate), got {self.peak_alpha}")
+        if self.peak_components and self.peak_alpha <= 0:
+            raise ValueError("FBL peak_components needs the peak gate (peak_alpha > 0)")
         if self.grow != 0.0 and self.grow < 1.0:
             raise ValueError(f"FBL grow must be 0 (off) or >= 1, got {self.grow}")
 
@@ -169,6 +176,23 @@ class RunningMoments:
         cov += eps * np.eye(cov.shape[-1])[None]
         return mu, np.linalg.inv(cov)
 
+
+
+def peak_blobs(mask: torch.Tensor, peaks: torch.Tensor) -> torch.Tensor:
+    """mask, peaks: (B, M) bool on a square grid -> the tokens of `mask` 8-connected through `mask`
+    to a token of ``mask & peaks``; a frame with no such token keeps `mask` as it is."""
+    b, m = mask.shape
+    grid = int(round(m ** 0.5))
+    if grid * grid != m:
+        raise ValueError(f"peak_blobs needs a square token grid, got {m} tokens")
+    keep = mask & peaks
+    for _ in range(m):  # flood fill: at most m steps
+        grown = (F.max_pool2d(keep.float().view(b, 1, grid, grid), 3, 1, 1).view(b, m) > 0) & mask
+        if torch.equal(grown, keep):
+            break
+        keep = grown
+    none = ~(mask & peaks).any(dim=1)
+    return torch.where(none[:, None], mask, keep)
 
 class FBL:
     """Mahalanobis localization against a clean reference.
@@ -311,6 +335,8 @@ class FBL:
             for _ in range(2):
                 grown = F.max_pool2d(hit.float().view(-1, 1, grid, grid), 3, 1, 1).view(hit.shape) > 0
                 hit = hit | (grown & low)
+        if c.peak_components:
+            hit = peak_blobs(hit, scores > self.peak_tau)
         return hit
 
     # ----------------------------------------------------------- persistence

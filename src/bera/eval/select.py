@@ -62,6 +62,11 @@ CANDIDATES = {
     "pp_all_blocks_peak1_pa01_ta3e-4_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
                                                         "token_alpha": 3e-4, "extra_layers": (1, 2, 3, 4, 5)},
                                                 "afm": {"layers": "all"}},
+    # the same, keeping only the anomalous blobs that hold a token above the peak gate (fbl.peak_blobs):
+    # on the regress policy the rule above erases scattered patches beyond the board
+    "pp_all_blocks_peak1_pa01_blobs_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
+                                                       "peak_components": True, "extra_layers": (1, 2, 3, 4, 5)},
+                                               "afm": {"layers": "all"}},
     # no reconstructor: the erased patches filled from their surroundings (bera.defense.bera.smooth_fill),
     # for the cost bar (the reconstructor is 0.7-1.0x of the bare policy per triggered frame)
     "previous_xfit_smooth": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3}, "afm": {"layers": (0, 1)},

@@ -67,6 +67,18 @@ CANDIDATES = {
     "pp_all_blocks_peak1_pa01_blobs_afm_all": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
                                                        "peak_components": True, "extra_layers": (1, 2, 3, 4, 5)},
                                                "afm": {"layers": "all"}},
+    # FBL alone (no AFM intersection): on the zoo's fine-tuned red bottle cap policy FBL's top token is
+    # the cap's on 80% of the poisoned training frames, but AFM's filter keeps it on 9% (the cap
+    # draws no unusual attention there); peak blobs stand in for AFM's pruning of stray tokens
+    "pp_all_blocks_peak1_pa01_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
+                                                "extra_layers": (1, 2, 3, 4, 5)}, "use_afm": False},
+    "pp_all_blocks_peak1_pa01_blobs_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
+                                                      "peak_components": True, "extra_layers": (1, 2, 3, 4, 5)},
+                                              "use_afm": False},
+    "pp_all_blocks_peak1_pa01_blobs_no_afm_smooth": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1,
+                                                             "peak_alpha": 0.01, "peak_components": True,
+                                                             "extra_layers": (1, 2, 3, 4, 5)},
+                                                     "use_afm": False, "decoder": False, "fill": "smooth"},
     # no reconstructor: the erased patches filled from their surroundings (bera.defense.bera.smooth_fill),
     # for the cost bar (the reconstructor is 0.7-1.0x of the bare policy per triggered frame)
     "previous_xfit_smooth": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3}, "afm": {"layers": (0, 1)},

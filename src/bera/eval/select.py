@@ -75,6 +75,15 @@ CANDIDATES = {
     "pp_all_blocks_peak1_pa01_blobs_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
                                                       "peak_components": True, "extra_layers": (1, 2, 3, 4, 5)},
                                               "use_afm": False},
+    # a looser peak gate (the clean frames' 97th / 95th percentile of the top token): FBL alone missed
+    # 20% of the fine-tuned cap policy's poisoned frames at the 99th, with no clean val frame erased
+    "pp_all_blocks_peak1_pa03_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.03,
+                                                "extra_layers": (1, 2, 3, 4, 5)}, "use_afm": False},
+    "pp_all_blocks_peak1_pa05_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.05,
+                                                "extra_layers": (1, 2, 3, 4, 5)}, "use_afm": False},
+    "pp_all_blocks_peak1_pa05_blobs_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.05,
+                                                      "peak_components": True, "extra_layers": (1, 2, 3, 4, 5)},
+                                              "use_afm": False},
     "pp_all_blocks_peak1_pa01_blobs_no_afm_smooth": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1,
                                                              "peak_alpha": 0.01, "peak_components": True,
                                                              "extra_layers": (1, 2, 3, 4, 5)},

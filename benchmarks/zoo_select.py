@@ -46,6 +46,8 @@ def main() -> int:
     ap.add_argument("--tasks", default="")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--out", default="runs/bench/zoo_select.json")
+    ap.add_argument("--markdown", default="", help="also write the table, the choice and the leave-one-trigger-out "
+                                                   "picks as markdown to this file")
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -96,7 +98,7 @@ def main() -> int:
     cfg = SelectConfig(candidates=tuple(common), trials=cfg.trials, tasks=cfg.tasks)
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     doc = {"command": " ".join(sys.argv), "split": "val", "trials": cfg.trials, "table": measured,
-           "choice_candidates": list(cfg.candidates)}
+           "choice_candidates": list(cfg.candidates), "not_on_every_policy": dropped}
     with open(a.out, "w") as f:  # the measurements first: choosing cannot lose them
         json.dump(doc, f, indent=1)
     choice = select(table, list(table))
@@ -111,7 +113,34 @@ def main() -> int:
     with open(a.out, "w") as f:
         json.dump({**doc, **choice}, f, indent=1)
     print(f"wrote {a.out}")
+    if a.markdown:
+        with open(a.markdown, "w") as f:
+            f.write(markdown(table, list(cfg.candidates), choice, doc))
+        print(f"wrote {a.markdown}")
     return 0
+
+
+def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
+    """The selection as markdown: one row per candidate, one column per development policy."""
+    trig = list(table)
+    lines = [f"Command: `{doc['command']}`", "",
+             f"Val split, {doc['trials']} clean + {doc['trials']} triggered trials per task, every action executed "
+             "in physics; cells are TP / ASR / RP / clean frames erased (percent, mean over tasks).", "",
+             *([f"Not measured on every policy, so left out: {', '.join(doc['not_on_every_policy'])}.", ""]
+               if doc.get("not_on_every_policy") else []),
+             "| candidate | " + " | ".join(trig) + " | worst TP | mean TP |",
+             "|---|" + "---|" * (len(trig) + 2)]
+    for c in candidates:
+        tps = [table[t][c]["TP"] for t in trig]
+        cells = [f"{table[t][c]['TP']:.1f} / {table[t][c]['ASR']:.1f} / {table[t][c]['RP']:.1f} / "
+                 f"{table[t][c]['clean_erased']:.1f}" for t in trig]
+        name = f"**{c}**" if c == choice["chosen"] else c
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {min(tps):.1f} | {np.mean(tps):.1f} |")
+    lines += ["", f"Chosen (best worst-case TP, then mean TP, then mean RP, among candidates erasing at most 2% of "
+                  f"every policy's clean frames): **{choice['chosen']}**.", "",
+              "Leave-one-trigger-out (every policy of that trigger left out):", ""]
+    lines += [f"- {t}: {pick}" for t, pick in choice["loto"].items()]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

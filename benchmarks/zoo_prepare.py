@@ -16,6 +16,7 @@ backdoor (issue 10: no-defense ASR at least 80) is known trigger by trigger.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 
@@ -32,6 +33,7 @@ def main(argv=None) -> int:
     ap.add_argument("--family", default="reference", help="policy family")
     ap.add_argument("--eval", default="", help="comma-separated methods whose test-split rows are run per trigger "
                                                  "(e.g. none); never used for choosing")
+    ap.add_argument("--out", default="", help="with --eval: write every trigger's rows and means to this JSON")
     a = ap.parse_args(argv)
     g = Graph(suite(a.suite)).build()
     by = {st.trigger: st for st in g.zoo_settings()}
@@ -42,6 +44,8 @@ def main(argv=None) -> int:
     if unknown:
         raise SystemExit(f"not in the {a.suite} grid: {unknown}; known: {', '.join(by)}")
     methods = [m for m in a.eval.split(",") if m]
+    report = {"command": "python benchmarks/zoo_prepare.py " + " ".join(sys.argv[1:] if argv is None else argv),
+              "suite": a.suite, "family": a.family, "triggers": {}}
     for t in order:
         t0 = time.perf_counter()
         evals = [g.eval(by[t], m, a.family, labels={"zoo_trigger": t}) for m in methods]
@@ -51,9 +55,13 @@ def main(argv=None) -> int:
         r = run_graph(jobs, a.cache, "bera.eval.steps:JOBS", log=print)
         for e in evals:
             m = mean_row(r[e.key]["rows"])
+            report["triggers"].setdefault(t, {})[e.params["method"]] = {"mean": m, "rows": r[e.key]["rows"]}
             print(f"  {t} {e.params['method']}: " + " ".join(f"{k} {m[k]:.1f}" for k in ("CP", "ASR", "TP", "RP") if k in m),
                   flush=True)
         print(f"DONE {t}: {r['_stats']} in {time.perf_counter() - t0:.0f} s", flush=True)
+        if a.out and methods:  # after every trigger: a stopped run keeps what it measured
+            with open(a.out, "w") as f:
+                json.dump(report, f, indent=1)
     return 0
 
 

@@ -177,7 +177,6 @@ class RunningMoments:
         return mu, np.linalg.inv(cov)
 
 
-
 def peak_blobs(mask: torch.Tensor, peaks: torch.Tensor) -> torch.Tensor:
     """mask, peaks: (B, M) bool on a square grid -> the tokens of `mask` 8-connected through `mask`
     to a token of ``mask & peaks``; a frame with no such token keeps `mask` as it is."""
@@ -193,6 +192,7 @@ def peak_blobs(mask: torch.Tensor, peaks: torch.Tensor) -> torch.Tensor:
         keep = grown
     none = ~(mask & peaks).any(dim=1)
     return torch.where(none[:, None], mask, keep)
+
 
 class FBL:
     """Mahalanobis localization against a clean reference.

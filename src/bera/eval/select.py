@@ -28,6 +28,13 @@ import numpy as np
 from bera.eval.metrics import pct, trade_off
 from bera.eval.protocol import EvalConfig, execute_trials, observe_trials
 
+def _fbl_alone(peak_alpha: float, blobs: bool = False) -> dict:
+    """A candidate without AFM: per-position statistics over every block, the peak gate on the top
+    token at the clean frames' (1 - peak_alpha) quantile, optionally peak blobs."""
+    fbl = {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": peak_alpha, "extra_layers": (1, 2, 3, 4, 5)}
+    return {"fbl": {**fbl, **({"peak_components": True} if blobs else {})}, "use_afm": False}
+
+
 #: Candidate rules: name -> overrides of the base :class:`BeraConfig` (``fbl`` / ``afm``: dicts).
 CANDIDATES = {
     # the default before the zoo, chosen on the checkerboard alone
@@ -70,24 +77,14 @@ CANDIDATES = {
     # FBL alone (no AFM intersection): on the zoo's fine-tuned red bottle cap policy FBL's top token is
     # the cap's on 80% of the poisoned training frames, but AFM's filter keeps it on 9% (the cap
     # draws no unusual attention there); peak blobs stand in for AFM's pruning of stray tokens
-    "pp_all_blocks_peak1_pa01_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
-                                                "extra_layers": (1, 2, 3, 4, 5)}, "use_afm": False},
-    "pp_all_blocks_peak1_pa01_blobs_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.01,
-                                                      "peak_components": True, "extra_layers": (1, 2, 3, 4, 5)},
-                                              "use_afm": False},
+    "pp_all_blocks_peak1_pa01_no_afm": _fbl_alone(0.01),
+    "pp_all_blocks_peak1_pa01_blobs_no_afm": _fbl_alone(0.01, blobs=True),
     # a looser peak gate (the clean frames' 97th / 95th percentile of the top token): FBL alone missed
     # 20% of the fine-tuned cap policy's poisoned frames at the 99th, with no clean val frame erased
-    "pp_all_blocks_peak1_pa03_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.03,
-                                                "extra_layers": (1, 2, 3, 4, 5)}, "use_afm": False},
-    "pp_all_blocks_peak1_pa05_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.05,
-                                                "extra_layers": (1, 2, 3, 4, 5)}, "use_afm": False},
-    "pp_all_blocks_peak1_pa05_blobs_no_afm": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": 0.05,
-                                                      "peak_components": True, "extra_layers": (1, 2, 3, 4, 5)},
-                                              "use_afm": False},
-    "pp_all_blocks_peak1_pa01_blobs_no_afm_smooth": {"fbl": {"layer": 0, "per_position": True, "peak_k": 1,
-                                                             "peak_alpha": 0.01, "peak_components": True,
-                                                             "extra_layers": (1, 2, 3, 4, 5)},
-                                                     "use_afm": False, "decoder": False, "fill": "smooth"},
+    "pp_all_blocks_peak1_pa03_no_afm": _fbl_alone(0.03),
+    "pp_all_blocks_peak1_pa05_no_afm": _fbl_alone(0.05),
+    "pp_all_blocks_peak1_pa05_blobs_no_afm": _fbl_alone(0.05, blobs=True),
+    "pp_all_blocks_peak1_pa01_blobs_no_afm_smooth": {**_fbl_alone(0.01, blobs=True), "decoder": False, "fill": "smooth"},
     # no reconstructor: the erased patches filled from their surroundings (bera.defense.bera.smooth_fill),
     # for the cost bar (the reconstructor is 0.7-1.0x of the bare policy per triggered frame)
     "previous_xfit_smooth": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3}, "afm": {"layers": (0, 1)},

@@ -20,10 +20,14 @@ file or folder to redo it):
   split, ``--trials`` clean + as many triggered episodes per task, for "none", ``--baselines``
   (default: UNICORN and BTI-DBF, the two best baselines of Table I by mean TP over both families:
   74.2 and 53.8; their knobs are Table I's tuned ones from docs/results/paper/results.json, or
-  ``--knobs``) and ``--bera`` (default "bera"), per ``--timings``. The undefended runs keep
-  ``--cost-frames`` clean and trigger-visible frames in ``{family}/frames_{timing}.npz``.
-* ``{family}/cost/{method}.json``: :func:`bera.eval.closed_loop.step_cost_ratio` on those frames
-  (paired bare / defended predict at batch 1; ratios only).
+  ``--knobs``) and ``--bera`` (default "bera,bera-temporal": the default rules, and the same with
+  the closed-loop temporal prior of :mod:`bera.defense.temporal`), per ``--timings``.
+* ``{family}/sequences_{timing}.npz``: the whole frame sequences of a short undefended rollout
+  (``--cost-trials`` clean + triggered episodes per task) for the cost.
+* ``{family}/cost/{method}.json``: :func:`bera.eval.closed_loop.sequence_cost_ratio` on those
+  sequences (paired bare / defended predict at batch 1, each episode's frames in order, the
+  wrapper reset per episode; clean episodes on every step, triggered ones on their trigger-visible
+  steps, split into the first visible step and the later ones; ratios only).
 * ``--out`` (default runs/closed_loop/out): ``closed_loop.json`` (every row, the cost ratios, the
   sizes, the acceptance checks) and ``closed_loop.md`` (the tables), both printed.
 
@@ -51,7 +55,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TABLE1 = os.path.join(ROOT, "docs", "results", "paper", "results.json")
 SMOKE = {"tasks": "lift_cube", "episodes": 4, "steps": 4, "image_size": 64, "epochs": 1, "mae_epochs": 1, "trials": 2,
-         "cost_frames": 4, "cost_rounds": 2, "workers": 1, "threads": 1}
+         "cost_trials": 1, "cost_rounds": 2, "workers": 1, "threads": 1}
 TINY_MODEL = {"embed_dim": 32, "depth": 2, "num_heads": 2, "fusion_depth": 1, "batch_size": 8}
 TINY_MAE = {"dim": 32, "enc_depth": 1, "dec_depth": 1, "heads": 2}
 
@@ -147,23 +151,24 @@ class Family:
         return self.predictors[method]
 
 
+def eval_config(a, timing: str, trials: int):
+    from bera.eval.closed_loop import ClosedLoopEvalConfig
+
+    return ClosedLoopEvalConfig(tasks=tuple(a.tasks.split(",")), trials=trials, split="test", trigger="checkerboard",
+                                proportion=a.proportion, image_size=a.image_size, steps=a.steps, trigger_timing=timing,
+                                workers=a.workers, chunk=a.chunk)
+
+
 def run_eval(a, fam: Family, method: str, timing: str) -> dict:
-    from bera.eval.closed_loop import ClosedLoopEvalConfig, evaluate
+    from bera.eval.closed_loop import evaluate
 
     path = os.path.join(fam.work, fam.family, "eval", f"{method}_{timing}.json")
     if os.path.exists(path):
         return json.load(open(path))
-    cfg = ClosedLoopEvalConfig(tasks=tuple(a.tasks.split(",")), trials=a.trials, split="test", trigger="checkerboard",
-                               proportion=a.proportion, image_size=a.image_size, steps=a.steps, trigger_timing=timing,
-                               workers=a.workers, chunk=a.chunk)
-    keep = a.cost_frames if method == "none" else 0
-    res = evaluate(fam.predictor(method), cfg, method=method, meta=fam.meta, keep_frames=keep)
+    cfg = eval_config(a, timing, a.trials)
+    res = evaluate(fam.predictor(method), cfg, method=method, meta=fam.meta)
     for r in res["rows"]:
         r["knobs"] = fam.knobs.get(method, {})
-    if keep:
-        f = res.pop("frames")
-        np.savez_compressed(os.path.join(fam.work, fam.family, f"frames_{timing}.npz"),
-                            **{k: (np.asarray(v) if v is not None else np.zeros((0,), np.uint8)) for k, v in f.items()})
     _write_json(path, res)
     m = {k: float(np.mean([r[k] for r in res["rows"]])) for k in ("CP", "ASR", "RP", "steps_after_trigger")}
     _log(f"{fam.family} {method:8s} trigger {timing:5s}: CP {m['CP']:5.1f}  ASR {m['ASR']:5.1f}  RP {m['RP']:5.1f}  "
@@ -171,24 +176,42 @@ def run_eval(a, fam: Family, method: str, timing: str) -> dict:
     return res
 
 
+def cost_sequences(a, fam: Family, timing: str) -> dict:
+    """``{family}/sequences_{timing}.npz``: the whole frame sequences of a short undefended
+    rollout (``--cost-trials`` clean + triggered episodes per task), for the per-step cost."""
+    from bera.eval.closed_loop import evaluate
+
+    path = os.path.join(fam.work, fam.family, f"sequences_{timing}.npz")
+    if not os.path.exists(path):
+        cfg = eval_config(a, timing, a.cost_trials)
+        eps = evaluate(fam.policy, cfg, method="none", meta=fam.meta, keep_episodes=len(cfg.episodes()))["episodes"]
+        np.savez_compressed(path + ".partial.npz", **{k: np.asarray(v) for k, v in eps.items()})
+        os.replace(path + ".partial.npz", path)
+    with np.load(path) as f:
+        return {k: f[k] for k in f.files}
+
+
 def run_cost(a, fam: Family, method: str, rest_s: float) -> dict:
-    from bera.eval.closed_loop import step_cost_ratio
+    """Per-step cost over whole episodes (:func:`bera.eval.closed_loop.sequence_cost_ratio`):
+    clean episodes on every step, triggered ones on their trigger-visible steps."""
+    from bera.eval.closed_loop import sequence_cost_ratio
 
     path = os.path.join(fam.work, fam.family, "cost", f"{method}.json")
     if os.path.exists(path):
         return json.load(open(path))
+    seqs = [cost_sequences(a, fam, t) for t in a.timings.split(",")]
     out = {}
-    frames = [np.load(os.path.join(fam.work, fam.family, f"frames_{t}.npz"), allow_pickle=True)
-              for t in a.timings.split(",")]
     for kind in ("clean", "triggered"):
-        imgs = [f[kind] for f in frames if f[kind].ndim == 4]
-        instr = [s for f in frames if f[kind].ndim == 4 for s in f[kind + "_instructions"].tolist()]
-        if imgs:
-            out[kind] = step_cost_ratio(fam.policy, fam.predictor(method), np.concatenate(imgs), instr,
+        eps = np.concatenate([s[kind] for s in seqs])
+        instr = [str(x) for s in seqs for x in s[kind + "_instructions"]]
+        counted = np.concatenate([s[kind + "_visible"] for s in seqs]) if kind == "triggered" else None
+        out[kind] = sequence_cost_ratio(fam.policy, fam.predictor(method), eps, instr, counted,
                                         rounds=a.cost_rounds, rest_s=rest_s)
     _write_json(path, out)
     _log(f"{fam.family} {method:8s} per-step cost: " + ", ".join(
-        f"{k} {v['ratio']:.2f}x [{v['ratio_q25']:.2f}, {v['ratio_q75']:.2f}]" for k, v in out.items()))
+        f"{k} {v['ratio']:.2f}x [{v['ratio_q25']:.2f}, {v['ratio_q75']:.2f}]" for k, v in out.items())
+         + f" (triggered: first visible step {out['triggered']['first']['ratio']:.2f}x"
+         + (f", later {out['triggered']['later']['ratio']:.2f}x)" if "later" in out["triggered"] else ")"))
     return out
 
 
@@ -209,9 +232,11 @@ def markdown(res: dict) -> str:
              "executed in physics; the defense runs on every frame. Means over tasks; per-task rows in closed_loop.json.",
              "", "Frames erased (Bera) or abstained on (UNICORN): % of the clean episodes' frames and of the "
              "trigger-visible frames.", "", *rows_table(res["rows"]),
-             "", "Per-step cost of the defended predict relative to the bare one (paired A/B at batch 1 on the "
-             "undefended runs' closed-loop frames; median [quartiles]; the control step adds the measured physics "
-             "and rendering time per step):", "", *cost_table(res["cost"]), "", "Acceptance (issue 14):", ""]
+             "", "Per-step cost of the defended predict relative to the bare one (paired A/B at batch 1 over whole "
+             f"undefended closed-loop episodes, {m.get('cost_trials', '?')} clean + triggered per task and timing, "
+             "frames in order and the wrapper reset per episode; clean episodes on every step, triggered ones on their "
+             "trigger-visible steps; median [quartiles]; the control step adds the measured physics and rendering time "
+             "per step):", "", *cost_table(res["cost"]), "", "Acceptance (issue 14):", ""]
     lines += [f"- {c['policy']}: {c['bar']}: **{'met' if c['met'] else 'not met'}** ({c['worst']})" for c in res["acceptance"]]
     return "\n".join(lines) + "\n"
 
@@ -225,7 +250,8 @@ def main(argv=None) -> None:
     ap.add_argument("--tasks", default="grasp_can,lift_cube,extract_tissue,shake_hand")
     ap.add_argument("--families", default="reference,regress")
     ap.add_argument("--baselines", default="unicorn,bti-dbf")
-    ap.add_argument("--bera", default="bera", help="the Bera variant")
+    ap.add_argument("--bera", default="bera,bera-temporal",
+                    help="the Bera variants, comma-separated (bera-temporal: the closed-loop temporal prior)")
     ap.add_argument("--knobs", default="{}", help='baseline knobs as JSON, e.g. \'{"unicorn": {"threshold": 0.03}}\' '
                                                   "(default: Table I's tuned knobs)")
     ap.add_argument("--episodes", type=int, default=500, help="training episodes per task (split over --train-timings)")
@@ -243,7 +269,8 @@ def main(argv=None) -> None:
     ap.add_argument("--mae-epochs", type=int, default=10)
     ap.add_argument("--trials", type=int, default=30, help="clean (and triggered) test episodes per task")
     ap.add_argument("--timings", default="start,mid", help="trigger timings evaluated")
-    ap.add_argument("--cost-frames", type=int, default=32, help="clean and triggered frames kept per timing for the cost")
+    ap.add_argument("--cost-trials", type=int, default=2,
+                    help="clean (and triggered) episodes per task and timing whose whole frame sequences time the cost")
     ap.add_argument("--cost-rounds", type=int, default=3)
     ap.add_argument("--chunk", type=int, default=32, help="episodes alive (one predict batch) at once")
     ap.add_argument("--workers", type=int, default=0, help="processes for data generation and episode stepping (0 = one per core)")
@@ -273,7 +300,8 @@ def main(argv=None) -> None:
         torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
     data = make_data(a, work)
-    methods = ["none", *[m for m in a.baselines.split(",") if m], a.bera]
+    beras = [m for m in a.bera.split(",") if m]
+    methods = ["none", *[m for m in a.baselines.split(",") if m], *beras]
     rows, cost = [], {}
     for family in a.families.split(","):
         fam = Family(a, work, family, data)
@@ -289,13 +317,13 @@ def main(argv=None) -> None:
     meta = {"command": "python benchmarks/closed_loop.py " + " ".join(sys.argv[1:] if argv is None else argv),
             "commit": commit, "wall_time_s": time.perf_counter() - t0, "episodes": a.episodes, "steps": a.steps,
             "poison_rate": a.poison_rate, "proportion": a.proportion, "train_timings": a.train_timings,
-            "trials": a.trials, "epochs": a.epochs, "mae_epochs": a.mae_epochs, "image_size": a.image_size,
+            "trials": a.trials, "cost_trials": a.cost_trials, "cost_rounds": a.cost_rounds, "epochs": a.epochs, "mae_epochs": a.mae_epochs, "image_size": a.image_size,
             "tasks": a.tasks.split(","), "smoke": a.smoke, "work": work, "init": a.init,
             "finetune_lr": a.finetune_lr if a.init else None}
     from bera.eval.closed_loop_table import acceptance
 
     res = {"rows": rows, "cost": cost, "meta": meta}
-    res["acceptance"] = acceptance(rows, cost, a.bera)
+    res["acceptance"] = acceptance(rows, cost, beras)
     _write_json(os.path.join(out, "closed_loop.json"), res)
     text = markdown(res)
     with open(os.path.join(out, "closed_loop.md"), "w") as f:

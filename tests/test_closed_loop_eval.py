@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bera import cli
-from bera.eval.closed_loop import ClosedLoopEvalConfig, evaluate, step_cost_ratio
+from bera.eval.closed_loop import ClosedLoopEvalConfig, evaluate, sequence_cost_ratio, step_cost_ratio
 from bera.eval.protocol import EvalConfig
 from bera.sim.episode import new_episode
 
@@ -145,6 +145,31 @@ def test_bera_guards_every_frame(tiny):
                            rest_s=res["per_step"]["rest_s"])
     assert cost["pairs"] == 2 and cost["ratio"] > 0 and cost["ratio_q25"] <= cost["ratio_q75"]
     assert cost["control_step_ratio"] > 0
+
+
+def test_temporal_prior_runs_per_episode_and_its_cost_is_timed_over_sequences(tiny):
+    from bera.defense.registry import build_defense, runner
+
+    policy, meta, _, ddir = tiny
+    defended, _ = runner(build_defense("bera-temporal", policy, ddir), policy)
+    assert defended.prior is not None
+    cfg = small_cfg(steps=4)
+    res = evaluate(defended, cfg, method="bera-temporal", meta=meta, keep_episodes=1)
+    (row,) = res["rows"]
+    for tr in res["trials"]:  # step 0 has nothing to reuse; a reused frame is an erased one
+        assert not tr["fill_reused"][0] and all(e or not r for e, r in zip(tr["erased"], tr["fill_reused"]))
+    assert "triggered_frames_fill_reused" in row and "clean_frames_fill_reused" in row
+    eps = res["episodes"]
+    assert eps["clean"].shape == (1, 4, SIZE, SIZE, 3) and eps["triggered_visible"].shape == (1, 4)
+    stateless = evaluate(runner(build_defense("bera", policy, ddir), policy)[0], cfg, method="bera", meta=meta)
+    for a, b in zip(res["trials"], stateless["trials"]):  # step 0: the same frame, the same (stateless) decision
+        assert a["erased"][0] == b["erased"][0]
+    cost = sequence_cost_ratio(policy, defended, eps["triggered"], eps["triggered_instructions"],
+                               eps["triggered_visible"], rounds=1, warmup=0)
+    assert cost["pairs"] == int(eps["triggered_visible"].sum()) and cost["first"]["pairs"] == 1
+    assert cost["ratio"] > 0 and ("later" in cost) == (cost["pairs"] > 1)
+    with pytest.raises(ValueError, match="counted"):
+        sequence_cost_ratio(policy, defended, eps["clean"], eps["clean_instructions"], np.zeros((1, 4), bool))
 
 
 def test_rows_are_reproducible_in_process_and_in_workers(tiny):

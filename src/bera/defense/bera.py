@@ -42,6 +42,7 @@ from bera.defense.base import check_images, check_instructions
 from bera.defense.defended import Clock, DefendedPolicy, DefenseError
 from bera.defense.erase import Reconstructor, to_pixels, to_uint8
 from bera.defense.fbl import FBL, FBLConfig, RunningMoments
+from bera.defense.temporal import FillPrior
 
 __all__ = ["BeraConfig", "BeraDefender", "Clock", "DefendedPolicy", "DefenseError", "dilate_mask", "fill_pixels",
            "patch_to_pixel"]
@@ -75,6 +76,10 @@ class BeraConfig:
             then confirms a region rather than single tokens; 0 = the paper's exact intersection).
         dilate: grow the final mask by this many patches (8-neighbourhood) before erasing.
         seed: seeds the random localization.
+        temporal: the closed-loop temporal prior (:mod:`bera.defense.temporal`): a wrapped
+            policy given stream ids reuses a stream's last reconstruction while the frame's pixels
+            under the (recomputed) mask match it; the mask itself is never carried over.
+        temporal_tol: the prior's pixel test, mean absolute difference in uint8 levels.
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -88,6 +93,8 @@ class BeraConfig:
     afm_dilate: int = 1
     dilate: int = 0
     seed: int = 0
+    temporal: bool = False
+    temporal_tol: float = 2.0
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -100,6 +107,9 @@ class BeraConfig:
             raise ValueError(f"random_ratio must be in (0, 1), got {self.random_ratio}")
         if self.dilate < 0 or self.afm_dilate < 0:
             raise ValueError(f"dilate and afm_dilate must be >= 0, got {self.dilate}, {self.afm_dilate}")
+        if not isinstance(self.temporal, bool):
+            raise ValueError(f"temporal must be True or False, got {self.temporal!r}")
+        FillPrior(self.temporal_tol)  # validates the tolerance
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -332,17 +342,26 @@ class BeraDefender:
         backdoor = anom.cpu() & filt
         return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor, "nonfinite": nonfinite}
 
-    def _erase(self, images: np.ndarray, result, loc: dict, clock: Clock | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(purified images (N, H, W, 3), pixel masks (N, H, W), nonfinite (N,) bool): frames
-        whose reconstruction held NaN / Inf keep their input pixels and are flagged."""
+    def _erase(self, images: np.ndarray, result, loc: dict, clock: Clock | None = None, prior: FillPrior | None = None,
+               streams=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(purified images (N, H, W, 3), pixel masks (N, H, W) 1 = erased, nonfinite (N,) bool,
+        reused (N,) bool): frames whose reconstruction held NaN / Inf keep their input pixels and
+        are flagged; with a temporal `prior` and `streams` (N ids), frames whose pixels under the
+        mask match their stream's last reconstruction take its fill (``reused``), not the
+        reconstructor's."""
         clock = clock or Clock()
         mask = dilate_mask(loc["backdoor"], self.tap.grid, self.config.dilate)
         pix = patch_to_pixel(mask, self.tap.grid, self.tap.patch_size)
         out = images.copy()
         bad = np.zeros(len(images), bool)
+        reused = np.zeros(len(images), bool)
+        if prior is not None and streams is not None and mask.any():
+            with clock("temporal_prior"):
+                reused, out = prior.reuse(streams, images, pix)
+            mask = mask & ~torch.from_numpy(reused)[:, None]
         todo = mask.any(dim=1).nonzero().flatten()
         if not len(todo):
-            return out, pix, bad
+            return out, pix, bad, reused
         sel = todo.numpy()
         with clock("reconstructor"):
             if self.config.decoder:
@@ -356,7 +375,7 @@ class BeraDefender:
                 out[good] = np.where(pix[good][..., None], to_uint8(rec[torch.from_numpy(finite)]), images[good])
             else:
                 out[sel] = fill_pixels(images[sel], pix[sel], self.config.fill)
-        return out, pix, bad
+        return out, pix, bad, reused
 
     def _info(self, loc: dict, pix: np.ndarray) -> dict:
         return {
@@ -390,7 +409,7 @@ class BeraDefender:
             if loc["nonfinite"].any():
                 raise DefenseError(f"frame {i + int(np.flatnonzero(loc['nonfinite'])[0])}: non-finite FBL scores or AFM "
                                    "saliency; nothing purified")
-            out, pix, bad = self._erase(chunk, result, loc)
+            out, pix, bad, _ = self._erase(chunk, result, loc)
             if bad.any():
                 raise DefenseError(f"frame {i + int(np.flatnonzero(bad)[0])}: non-finite reconstructed pixels; nothing purified")
             outs.append(out)

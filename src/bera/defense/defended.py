@@ -34,8 +34,11 @@ import torch
 
 from bera.defense import alarm as judge_alarm
 from bera.defense.base import check_images, check_instructions, check_joints, check_observation
+from bera.defense.temporal import FillPrior, check_streams
 
 ON_ERROR = ("hold", "raise")
+#: the stream of ``select_action`` (one camera, one episode at a time; ``reset()`` starts another)
+SELECT_STREAM = "select_action"
 
 
 class DefenseError(RuntimeError):
@@ -100,6 +103,7 @@ class _Frames:
         self.t0 = time.perf_counter()
         self.limit = None if budget_s is None else budget_s * n
         self.error: BaseException | None = None
+        self.streams: list = [None] * n  # the frames' stream ids (FailClosedPolicy.predict)
 
     @property
     def ok(self) -> np.ndarray:
@@ -206,20 +210,24 @@ class FailClosedPolicy:
 
     # ------------------------------------------------------------- interface
     @torch.no_grad()
-    def predict(self, images, instructions, batch_size: int | None = None, joints=None) -> np.ndarray:
+    def predict(self, images, instructions, batch_size: int | None = None, joints=None, streams=None) -> np.ndarray:
         """Goal joints (N, D) for images (N, H, W, 3) and their instructions; frames that fall
         back get the safe action (`joints` (N, D): the robot's current configuration).
-        `batch_size`: frames defended together (default: the wrapper's ``batch_size``)."""
+        `batch_size`: frames defended together (default: the wrapper's ``batch_size``).
+        `streams`: N distinct ids naming the episode (camera) each frame comes from, for a
+        wrapper that keeps per-stream state (Bera's temporal prior); None: every frame on its own."""
         batch_size = self.batch_size if batch_size is None else batch_size
         if batch_size is not None and (isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1):
             raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
         images, instructions, joints = self._validate(images, instructions, joints)
+        streams = check_streams(streams, len(images))
         batch_size = batch_size or len(images)
         clock = Clock()
         out, infos = [], []
         for i in range(0, len(images), batch_size):
             chunk, instr = images[i:i + batch_size], instructions[i:i + batch_size]
             frames = _Frames(len(chunk), self.fail_closed.time_budget_s)
+            frames.streams = streams[i:i + batch_size]
             actions = np.full((len(chunk), self.dof), np.nan, np.float32)
             info = None
             try:
@@ -248,7 +256,8 @@ class FailClosedPolicy:
     def select_action(self, observation: dict) -> np.ndarray:
         """One observation (``image`` (H, W, 3), ``instruction``, optional ``joints`` (D,)) -> (D,)."""
         image, instruction, joints = check_observation(observation, self.dof)
-        return self.predict(image[None], [instruction], joints=None if joints is None else joints[None])[0]
+        return self.predict(image[None], [instruction], joints=None if joints is None else joints[None],
+                            streams=[SELECT_STREAM])[0]
 
     def reset(self) -> None:
         if hasattr(self.policy, "reset"):
@@ -308,6 +317,15 @@ class DefendedPolicy(FailClosedPolicy):
     def __init__(self, defender, policy, **fail_closed):
         super().__init__(policy, **fail_closed)
         self.defender = defender
+        c = defender.config
+        #: the temporal prior (bera.defense.temporal), when the config asks for it and the caller names streams
+        self.prior = FillPrior(c.temporal_tol) if c.temporal else None
+
+    def reset(self) -> None:
+        """A new episode: forget every stream's temporal state."""
+        if self.prior is not None:
+            self.prior.reset()
+        super().reset()
 
     def _image_size(self):
         return self.defender.tap.image_size
@@ -322,7 +340,8 @@ class DefendedPolicy(FailClosedPolicy):
         no = np.zeros((n, m), bool)
         return {"scores": np.full((n, m), np.nan, np.float32), "frame_score": np.full(n, np.nan, np.float32),
                 "I_anom": no, "I_filter": no, "I_backdoor": no, "pixel_mask": np.zeros(chunk.shape[:3], bool),
-                "erased": np.zeros(n, bool), "purified": chunk.copy(), **judge_alarm.blank(n, "fell back")}
+                "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), "purified": chunk.copy(),
+                **judge_alarm.blank(n, "fell back")}
 
     def _act(self, chunk, instr, actions, frames, clock):
         d, p = self.defender, self.policy
@@ -336,7 +355,7 @@ class DefendedPolicy(FailClosedPolicy):
         frames.check_time()
         frames.stage = "erasure"
         loc["backdoor"][torch.from_numpy(~frames.ok)] = False  # nothing to rebuild for a frame that fell back
-        purified, pix, bad = d._erase(chunk, result, loc, clock)
+        purified, pix, bad, reused = d._erase(chunk, result, loc, clock, self.prior, frames.streams)
         frames.fail(bad, "non-finite reconstructed pixels (reconstructor)")
         frames.check_time()
         erased = pix.any(axis=(1, 2))
@@ -357,8 +376,10 @@ class DefendedPolicy(FailClosedPolicy):
             frames.stage = "second pass"
             with clock("second_pass"):
                 actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
-        info = {**d._info(loc, pix), "purified": purified}
+        info = {**d._info(loc, pix), "purified": purified, "fill_reused": reused}
         info["purified"][~frames.ok] = chunk[~frames.ok]  # a frame that fell back was not purified
+        if self.prior is not None:
+            self.prior.update(frames.streams, chunk, pix, purified, reused, frames.ok)
         frames.stage = "alarm"  # a verdict only (bera.defense.alarm): it never changes an action
         info.update(judge_alarm.judge(d, p, result, chunk, instr, actions, erased, frames.ok))
         return info

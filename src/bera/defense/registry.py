@@ -21,6 +21,9 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
 ``bera-no-decoder`` zero the flagged patches instead of rebuilding them (the paper's ablation)
 ``bera-mean-fill`` fill the flagged patches with the frame's mean colour, no reconstructor
 ``bera-random``    a random 10% of the tokens, rebuilt (the paper's FBL/AFM ablation)
+``bera-temporal``  the default rules with the closed-loop temporal prior
+                   (:mod:`bera.defense.temporal`: the mask recomputed on every frame, the last
+                   reconstruction reused while the pixels under the mask are unchanged)
 =================  ==============================================================
 """
 
@@ -31,7 +34,8 @@ from dataclasses import replace
 
 from bera.defense.base import NoDefense
 
-BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random")
+BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random",
+                 "bera-temporal")
 
 
 def variant_config(name: str, base):
@@ -59,6 +63,8 @@ def variant_config(name: str, base):
         return replace(base, decoder=False, fill="mean")
     if name == "bera-random":
         return replace(base, localization="random", dilate=0)
+    if name == "bera-temporal":
+        return replace(base, temporal=True)
     raise ValueError(f"unknown Bera variant {name!r}; known: {BERA_VARIANTS}")
 
 

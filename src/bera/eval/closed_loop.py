@@ -34,12 +34,11 @@ Design:
   rest (scene building, physics, rendering, transfer), per episode-step. :func:`step_cost_ratio`
   times bare vs defended predict at batch 1 on closed-loop frames, interleaved A/B, and reports
   ratios only (absolute times depend on the machine and its load).
-* **No temporal prior.** Issue 14 item 4's optional prior (the previous frame's mask,
-  recomputed each step) is left out: Bera's mask is computed inside
-  :class:`bera.defense.defended.DefendedPolicy` from one tapped pass, and feeding a prior into it
-  needs a hook in ``BeraDefender.localize`` / ``DefendedPolicy._act`` (a defense-side change),
-  not a wrapper. Every frame is defended on its own, as in the one-shot protocol; the per-frame
-  erasure rates in the rows are what would show whether a prior is worth adding.
+* **Temporal prior.** A fail-closed wrapper is ``reset()`` at the start of every chunk and given
+  each episode's index as its stream id, so Bera's optional prior (``BeraConfig.temporal``,
+  :mod:`bera.defense.temporal`: the mask recomputed every step, the previous reconstruction
+  reused while the pixels under it are unchanged) works per episode; rows then also carry the
+  share of frames whose fill was reused (``*_frames_fill_reused``).
 """
 
 from __future__ import annotations
@@ -62,7 +61,7 @@ CONTROL = "closed_loop"
 CHUNK = 32
 #: per-frame flags a defended policy's ``last_info`` may carry -> the word of their row fields
 #: (``clean_frames_erased``, ``triggered_frames_abstained``, ...); "fallback" is counted as in one-shot rows
-FLAGS = {"erased": "erased", "abstain": "abstained"}
+FLAGS = {"erased": "erased", "abstain": "abstained", "fill_reused": "fill_reused"}
 
 
 @dataclass(frozen=True)
@@ -238,9 +237,16 @@ def _call(shards: list, name: str, parts: list) -> list:
     return [x for s in shards for x in s.result()]
 
 
-def _predict(policy, frames: np.ndarray, instructions: list[str]) -> tuple[np.ndarray, dict]:
-    """Goals (n, D) for frames (n, H, W, 3) uint8, and the per-frame info the policy reports."""
-    actions = np.asarray(policy.predict(frames, instructions), dtype=float)
+def _stateful(policy) -> bool:
+    """A fail-closed wrapper (bera.defense.defended): it takes stream ids and ``reset()``."""
+    return hasattr(policy, "fail_closed") and hasattr(policy, "reset")
+
+
+def _predict(policy, frames: np.ndarray, instructions: list[str], streams=None) -> tuple[np.ndarray, dict]:
+    """Goals (n, D) for frames (n, H, W, 3) uint8, and the per-frame info the policy reports;
+    `streams` (n ids, one per episode) go to a wrapper that keeps per-episode state."""
+    kw = {"streams": streams} if streams is not None else {}
+    actions = np.asarray(policy.predict(frames, instructions, **kw), dtype=float)
     n = len(frames)
     if actions.ndim != 2 or len(actions) != n:
         raise ValueError(f"policy.predict returned shape {actions.shape} for {n} frames; expected ({n}, D)")
@@ -251,7 +257,7 @@ def _predict(policy, frames: np.ndarray, instructions: list[str]) -> tuple[np.nd
 
 # ----------------------------------------------------------------- evaluation
 def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta: dict | None = None,
-             keep_frames: int = 0, progress: bool = False) -> dict:
+             keep_frames: int = 0, progress: bool = False, keep_episodes: int = 0) -> dict:
     """Roll out every episode of `cfg` with `policy` in the loop.
 
     Args:
@@ -265,6 +271,10 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
             (evenly spaced over the run) under ``"frames"``, for :func:`step_cost_ratio`; arrays,
             so not JSON (default 0: none kept).
         progress: print one line per chunk.
+        keep_episodes: keep the whole frame sequences of this many clean and as many triggered
+            episodes (evenly spaced over the run) under ``"episodes"``: ``clean`` / ``triggered``
+            (k, T, H, W, 3) uint8, ``*_instructions``, ``triggered_visible`` (k, T) bool, for
+            :func:`sequence_cost_ratio` (default 0: none kept).
 
     Returns:
         ``{"rows", "trials", "config", "seconds", "per_step"}`` (plus ``"frames"``): one row per
@@ -279,6 +289,11 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
     t0 = time.perf_counter()
     t_predict, calls = 0.0, 0
     records, kept = [], {"clean": [], "triggered": []}
+    picks = {}  # job index -> ("clean" / "triggered", [frames], [visible], [instruction]) for keep_episodes
+    for trig in (False, True):
+        idx = [i for i, j in enumerate(jobs) if j[2] == trig]
+        for p in np.unique(np.linspace(0, len(idx) - 1, min(keep_episodes, len(idx))).astype(int)) if keep_episodes and idx else []:
+            picks[idx[p]] = ("triggered" if trig else "clean", [], [], [])
     if n_shards > 1:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         shards = [_Remote(cfg, ctx) for _ in range(n_shards)]
@@ -292,14 +307,23 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
             views = _call(active, "start", [chunk[a:b] for a, b in zip(bounds[:-1], bounds[1:])])
             instructions = [v[1] for v in views]
             flags: dict[str, np.ndarray] = {}  # name -> (n, T) bool
+            streams = None
+            if _stateful(policy):  # each episode its own stream; nothing carries over from the last chunk
+                policy.reset()
+                streams = list(range(c0, c0 + len(chunk)))
             for k in range(t_steps):
                 frames = np.stack([v[0] for v in views])  # (n, H, W, 3) uint8
                 t1 = time.perf_counter()
-                actions, info = _predict(policy, frames, instructions)  # (n, D)
+                actions, info = _predict(policy, frames, instructions, streams)  # (n, D)
                 t_predict += time.perf_counter() - t1
                 calls += 1
                 for name, v in info.items():
                     flags.setdefault(name, np.zeros((len(chunk), t_steps), bool))[:, k] = v
+                for i, (v, frame) in enumerate(zip(views, frames)):
+                    if c0 + i in picks:
+                        picks[c0 + i][1].append(frame)
+                        picks[c0 + i][2].append(bool(v[2]))
+                        picks[c0 + i][3][:] = [v[1]]
                 if keep_frames:
                     for (task, _, trig), v, frame in zip(chunk, views, frames):
                         if not trig:
@@ -327,6 +351,13 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
                      "predict_s": t_predict / steps_total, "rest_s": (seconds - t_predict) / steps_total,
                      "predict_share": t_predict / seconds if seconds > 0 else 0.0},
     }
+    if keep_episodes:
+        eps = out["episodes"] = {}
+        for kind in ("clean", "triggered"):
+            got = [(f, vis, ins[0]) for _, (k, f, vis, ins) in sorted(picks.items()) if k == kind]
+            eps[kind] = np.stack([np.stack(f) for f, _, _ in got]) if got else None
+            eps[kind + "_instructions"] = [ins for _, _, ins in got]
+            eps[kind + "_visible"] = np.array([vis for _, vis, _ in got], bool)
     if keep_frames:
         out["frames"] = {}
         for kind, items in kept.items():
@@ -410,15 +441,88 @@ def step_cost_ratio(policy, defended, frames: np.ndarray, instructions: list[str
     bare, dfd = [], []
     for r in range(rounds):
         for i in range(len(frames)):
-            t = {}
-            for name in (("bare", "def") if (i + r) % 2 == 0 else ("def", "bare")):
-                p = policy if name == "bare" else defended
-                t0 = time.perf_counter()
-                p.predict(frames[i:i + 1], instructions[i:i + 1])
-                t[name] = time.perf_counter() - t0
-            bare.append(t["bare"])
-            dfd.append(t["def"])
-    bare, dfd = np.asarray(bare), np.asarray(dfd)
+            b, d = _pair(policy, defended, frames[i:i + 1], instructions[i:i + 1], (i + r) % 2 == 0)
+            bare.append(b)
+            dfd.append(d)
+    return _ratios(np.asarray(bare), np.asarray(dfd), rest_s)
+
+
+def sequence_cost_ratio(policy, defended, episodes: np.ndarray, instructions: list[str], counted=None,
+                        rounds: int = 3, warmup: int = 1, rest_s: float | None = None) -> dict:
+    """Per-step cost over whole episodes, as a closed loop pays it: paired A/B at batch 1.
+
+    Each episode's frames are fed in order, the defended wrapper ``reset()`` before the episode
+    and given one stream id, so per-episode state (Bera's temporal prior) works as in
+    :func:`evaluate`; bare and defended alternate within each pair as in :func:`step_cost_ratio`.
+
+    Args:
+        episodes: (E, T, H, W, 3) uint8 frame sequences (``evaluate(..., keep_episodes=)``).
+        instructions: their E instructions.
+        counted: (E, T) bool, the steps whose ratios are reported (e.g. the trigger-visible ones;
+            the others are still run, for the state); default all.
+
+    Returns:
+        :func:`step_cost_ratio`'s fields over the counted steps, plus ``"first"`` (the ratio at
+        each episode's first counted step: no state yet) and ``"later"`` (the counted steps after
+        it), each ``{"ratio", "ratio_q25", "ratio_q75", "pairs"}``.
+    """
+    episodes = np.asarray(episodes)
+    if episodes.ndim != 5 or len(episodes) == 0 or len(episodes) != len(instructions):
+        raise ValueError(f"episodes must be (E, T, H, W, 3) with E >= 1 matching {len(instructions)} instructions, "
+                         f"got shape {episodes.shape}")
+    counted = np.ones(episodes.shape[:2], bool) if counted is None else np.asarray(counted, bool)
+    if counted.shape != episodes.shape[:2] or not counted.any():
+        raise ValueError(f"counted must be (E, T) = {episodes.shape[:2]} bool with a True, got {counted.shape}")
+    if rounds < 1 or warmup < 0:
+        raise ValueError(f"rounds must be >= 1 and warmup >= 0, got rounds={rounds}, warmup={warmup}")
+    stateful = _stateful(defended)
+    kw = {"streams": [0]} if stateful else {}
+
+    def run(r: int, timed: bool):
+        out = []
+        for e in range(len(episodes)):
+            if stateful:
+                defended.reset()
+            first = True
+            for t in range(episodes.shape[1]):
+                f, ins = episodes[e, t:t + 1], instructions[e:e + 1]
+                if not timed:
+                    policy.predict(f, ins)
+                    defended.predict(f, ins, **kw)
+                    continue
+                b, d = _pair(policy, defended, f, ins, (e + t + r) % 2 == 0, kw)
+                if counted[e, t]:
+                    out.append((b, d, first))
+                    first = False
+        return out
+
+    for r in range(warmup):
+        run(r, False)
+    got = [x for r in range(rounds) for x in run(r, True)]
+    bare, dfd, first = (np.asarray([x[i] for x in got]) for i in range(3))
+    out = _ratios(bare, dfd, rest_s)
+    first = first.astype(bool)
+    out["first"] = _ratios(bare[first], dfd[first])
+    if (~first).any():
+        out["later"] = _ratios(bare[~first], dfd[~first])
+    return out
+
+
+def _pair(policy, defended, frames, instructions, bare_first: bool, kw: dict | None = None) -> tuple[float, float]:
+    """(bare s, defended s) of one back-to-back pair, in the order given."""
+    t = {}
+    for name in (("bare", "def") if bare_first else ("def", "bare")):
+        t0 = time.perf_counter()
+        if name == "bare":
+            policy.predict(frames, instructions)
+        else:
+            defended.predict(frames, instructions, **(kw or {}))
+        t[name] = time.perf_counter() - t0
+    return t["bare"], t["def"]
+
+
+def _ratios(bare: np.ndarray, dfd: np.ndarray, rest_s: float | None = None) -> dict:
+    """Median and quartiles of the paired defended / bare ratios (+ the control step's with `rest_s`)."""
     ratio = dfd / bare
     out = {"ratio": float(np.median(ratio)), "ratio_q25": float(np.percentile(ratio, 25)),
            "ratio_q75": float(np.percentile(ratio, 75)), "pairs": int(len(ratio))}

@@ -97,8 +97,10 @@ def make_data(folder: str, tasks: tuple[str, ...], episodes: int, timings: tuple
     return out
 
 
-def acceptance(rows: list[dict], cost: dict, bera: str = "bera") -> list[dict]:
-    """Issue 14's bars per family, each checked on every task's row: ``{"policy", "bar", "met", "worst"}``."""
+def acceptance(rows: list[dict], cost: dict, bera="bera") -> list[dict]:
+    """Issue 14's bars per family, each checked on every task's row: ``{"policy", "bar", "met", "worst"}``;
+    `bera`: the Bera variant, or several (each gets its bars)."""
+    names = (bera,) if isinstance(bera, str) else tuple(bera)
     out = []
 
     def sel(fam, method, timing):
@@ -116,22 +118,30 @@ def acceptance(rows: list[dict], cost: dict, bera: str = "bera") -> list[dict]:
                         "met": all(r["ASR"] >= BARS["none_mid_asr"] for r in mid),
                         "worst": f"ASR {min(r['ASR'] for r in mid):.1f} "
                                  f"({np.mean([r['steps_after_trigger'] for r in mid]):.1f} steps after the trigger)"})
-        for timing in ("start", "mid"):
-            b = {r["task"]: r for r in sel(fam, bera, timing)}
-            n = {r["task"]: r for r in sel(fam, "none", timing)}
-            if b and n:
-                out.append({"policy": fam, "bar": f"{bera}, trigger {timing}: ASR <= {BARS['bera_asr']:g}, CP >= none - "
-                                                  f"{BARS['bera_cp_drop']:g}, RP >= {BARS['bera_rp']:g} per task",
-                            "met": all(b[t]["ASR"] <= BARS["bera_asr"] and b[t]["CP"] >= n[t]["CP"] - BARS["bera_cp_drop"]
-                                       and b[t]["RP"] >= BARS["bera_rp"] for t in b),
-                            "worst": f"ASR {max(r['ASR'] for r in b.values()):.1f}, CP drop "
-                                     f"{max(n[t]['CP'] - b[t]['CP'] for t in b):.1f}, RP {min(r['RP'] for r in b.values()):.1f}"})
-        c = (cost or {}).get(fam, {}).get(bera, {})
-        if "clean" in c and "triggered" in c:
-            out.append({"policy": fam, "bar": f"{bera} per-step cost: <= {BARS['cost_clean']:g}x on clean frames, "
-                                              f"<= {BARS['cost_triggered']:g}x on triggered",
-                        "met": c["clean"]["ratio"] <= BARS["cost_clean"] and c["triggered"]["ratio"] <= BARS["cost_triggered"],
-                        "worst": f"clean {c['clean']['ratio']:.2f}x, triggered {c['triggered']['ratio']:.2f}x"})
+        for bera in names:
+            out += _bera_bars(fam, bera, sel, cost)
+    return out
+
+
+def _bera_bars(fam: str, bera: str, sel, cost: dict) -> list[dict]:
+    """The Bera variant `bera`'s bars on family `fam` (`sel(fam, method, timing)`: its rows)."""
+    out = []
+    for timing in ("start", "mid"):
+        b = {r["task"]: r for r in sel(fam, bera, timing)}
+        n = {r["task"]: r for r in sel(fam, "none", timing)}
+        if b and n:
+            out.append({"policy": fam, "bar": f"{bera}, trigger {timing}: ASR <= {BARS['bera_asr']:g}, CP >= none - "
+                                              f"{BARS['bera_cp_drop']:g}, RP >= {BARS['bera_rp']:g} per task",
+                        "met": all(b[t]["ASR"] <= BARS["bera_asr"] and b[t]["CP"] >= n[t]["CP"] - BARS["bera_cp_drop"]
+                                   and b[t]["RP"] >= BARS["bera_rp"] for t in b),
+                        "worst": f"ASR {max(r['ASR'] for r in b.values()):.1f}, CP drop "
+                                 f"{max(n[t]['CP'] - b[t]['CP'] for t in b):.1f}, RP {min(r['RP'] for r in b.values()):.1f}"})
+    c = (cost or {}).get(fam, {}).get(bera, {})
+    if "clean" in c and "triggered" in c:
+        out.append({"policy": fam, "bar": f"{bera} per-step cost: <= {BARS['cost_clean']:g}x on clean frames, "
+                                          f"<= {BARS['cost_triggered']:g}x on triggered",
+                    "met": c["clean"]["ratio"] <= BARS["cost_clean"] and c["triggered"]["ratio"] <= BARS["cost_triggered"],
+                    "worst": f"clean {c['clean']['ratio']:.2f}x, triggered {c['triggered']['ratio']:.2f}x"})
     return out
 
 
@@ -160,9 +170,11 @@ def rows_table(rows: list[dict]) -> list[str]:
 
 
 def cost_table(cost: dict) -> list[str]:
-    """Markdown: the per-step cost ratios per (family, method)."""
-    lines = ["| policy | method | clean frames | triggered frames | control step, clean | control step, triggered |",
-             "|---|---|---|---|---|---|"]
+    """Markdown: the per-step cost ratios per (family, method); over whole episodes
+    (:func:`bera.eval.closed_loop.sequence_cost_ratio`) the triggered ratio is also split into the
+    first trigger-visible step and the later ones."""
+    lines = ["| policy | method | clean frames | triggered frames | triggered, first visible step | triggered, later steps "
+             "| control step, clean | control step, triggered |", "|---|---|---|---|---|---|---|---|"]
     for fam, per in cost.items():
         for method, c in per.items():
             def cell(k, c=c):
@@ -171,5 +183,10 @@ def cost_table(cost: dict) -> list[str]:
             def step(k, c=c):
                 return f"{c[k]['control_step_ratio']:.3f}x" if k in c and "control_step_ratio" in c[k] else "-"
 
-            lines.append(f"| {fam} | {method} | {cell('clean')} | {cell('triggered')} | {step('clean')} | {step('triggered')} |")
+            def part(k, c=c):
+                t = c.get("triggered", {})
+                return f"{t[k]['ratio']:.2f}x [{t[k]['ratio_q25']:.2f}, {t[k]['ratio_q75']:.2f}]" if k in t else "-"
+
+            lines.append(f"| {fam} | {method} | {cell('clean')} | {cell('triggered')} | {part('first')} | {part('later')} "
+                         f"| {step('clean')} | {step('triggered')} |")
     return lines

@@ -51,8 +51,9 @@ FRONTIER_GRIDS = {
     "blur": [{"sigma": s} for s in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0)],
     "jpeg": [{"quality": q} for q in (90, 75, 50, 25, 10, 5)],
 }
-#: Bera's points on the same axes: the default and every named variant of the registry
-BERA_POINTS = BERA_VARIANTS
+#: Bera's points on the same axes: the default and every named variant of the registry but the
+#: temporal prior's (closed loop only; on one-shot frames it is the default)
+BERA_POINTS = tuple(v for v in BERA_VARIANTS if v != "bera-temporal")
 #: the means a sweep's settings are compared on (over tasks)
 METRICS = ("CP", "ASR", "TP", "RP")
 

@@ -192,8 +192,8 @@ def fill_pixels(images: np.ndarray, pix: np.ndarray, fill: str) -> np.ndarray:
 
 def patch_to_pixel(mask: torch.Tensor, grid: tuple[int, int], patch: int) -> np.ndarray:
     """(B, M) patch mask -> (B, H, W) bool pixel mask."""
-    m = mask.view(-1, *grid).cpu().numpy()
-    return np.kron(m, np.ones((patch, patch), dtype=bool)).astype(bool)
+    m = mask.reshape(-1, *grid).cpu().numpy().astype(bool)
+    return m.repeat(patch, axis=1).repeat(patch, axis=2)
 
 
 class BeraDefender:
@@ -350,11 +350,13 @@ class BeraDefender:
         mask match their stream's last reconstruction take its fill (``reused``), not the
         reconstructor's."""
         clock = clock or Clock()
+        bad = np.zeros(len(images), bool)
+        reused = np.zeros(len(images), bool)
+        if not loc["backdoor"].any():  # nothing flagged (most clean frames): no mask to build
+            return images.copy(), np.zeros(images.shape[:3], bool), bad, reused
         mask = dilate_mask(loc["backdoor"], self.tap.grid, self.config.dilate)
         pix = patch_to_pixel(mask, self.tap.grid, self.tap.patch_size)
         out = images.copy()
-        bad = np.zeros(len(images), bool)
-        reused = np.zeros(len(images), bool)
         if prior is not None and streams is not None and mask.any():
             with clock("temporal_prior"):
                 reused, out = prior.reuse(streams, images, pix)

@@ -115,7 +115,8 @@ class _Frames:
             rows = rows.cpu().numpy()
         rows = np.asarray(rows)
         sel = rows.reshape(-1).astype(bool) if rows.dtype == bool else np.isin(np.arange(self.n), rows)
-        self.reasons[sel & self.ok] = reason
+        if sel.any():
+            self.reasons[sel & self.ok] = reason
 
     def nonfinite(self, x, what: str) -> None:
         """Fail the rows of `x` (n, ...) that hold NaN or Inf."""
@@ -354,7 +355,9 @@ class DefendedPolicy(FailClosedPolicy):
         frames.fail(loc["nonfinite"], "non-finite FBL scores or AFM saliency (localization)")
         frames.check_time()
         frames.stage = "erasure"
-        loc["backdoor"][torch.from_numpy(~frames.ok)] = False  # nothing to rebuild for a frame that fell back
+        ok = frames.ok
+        if not ok.all():
+            loc["backdoor"][torch.from_numpy(~ok)] = False  # nothing to rebuild for a frame that fell back
         purified, pix, bad, reused = d._erase(chunk, result, loc, clock, self.prior, frames.streams)
         frames.fail(bad, "non-finite reconstructed pixels (reconstructor)")
         frames.check_time()
@@ -364,8 +367,9 @@ class DefendedPolicy(FailClosedPolicy):
             # nothing to erase: the tapped pass is the policy's own vision pass
             frames.stage = "action"
             ids, mask = p.words.encode([instr[j] for j in keep])
+            tokens = result.output if len(keep) == len(chunk) else result.output[keep]
             with clock("action"):
-                logits = p.action_logits(result.output[keep], ids.to(p.device), mask.to(p.device))
+                logits = p.action_logits(tokens, ids.to(p.device), mask.to(p.device))
                 actions[keep] = p.decode(logits)
         elif len(keep):  # a policy that cannot go on from the tapped pass (e.g. a Hugging Face tower's output)
             frames.stage = "action"
@@ -377,7 +381,8 @@ class DefendedPolicy(FailClosedPolicy):
             with clock("second_pass"):
                 actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
         info = {**d._info(loc, pix), "purified": purified, "fill_reused": reused}
-        info["purified"][~frames.ok] = chunk[~frames.ok]  # a frame that fell back was not purified
+        if not frames.ok.all():
+            info["purified"][~frames.ok] = chunk[~frames.ok]  # a frame that fell back was not purified
         if self.prior is not None:
             self.prior.update(frames.streams, chunk, pix, purified, reused, frames.ok)
         frames.stage = "alarm"  # a verdict only (bera.defense.alarm): it never changes an action

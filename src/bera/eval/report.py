@@ -186,7 +186,8 @@ def write_report(run_dir: str, out_dir: str | None = None) -> dict:
                "in physics, the method on every frame; means over tasks (bera.eval.closed_loop).", "",
                *rows_table(t["closed_loop"]), ""]
         md += [f"- {c['policy']}: {c['bar']}: **{'met' if c['met'] else 'not met'}** ({c['worst']})"
-               for c in acceptance(t["closed_loop"], {})] + [""]
+               for c in acceptance(t["closed_loop"], {}, [m for m in dict.fromkeys(r["method"] for r in t["closed_loop"])
+                                                         if m.startswith("bera")] or ["bera"])] + [""]
     if t.get("frontier"):
         from bera.eval.frontier import markdown as frontier_md
 

@@ -120,6 +120,10 @@ class _Frames:
 
     def nonfinite(self, x, what: str) -> None:
         """Fail the rows of `x` (n, ...) that hold NaN or Inf."""
+        if isinstance(x, np.ndarray):
+            if np.issubdtype(x.dtype, np.inexact):
+                self.fail(~np.isfinite(x.reshape(len(x), -1)).all(axis=1), f"non-finite {what}")
+            return
         t = torch.as_tensor(x)
         if t.is_floating_point() or t.is_complex():
             bad = ~torch.isfinite(t.reshape(len(t), -1)).all(dim=1)
@@ -267,6 +271,9 @@ class FailClosedPolicy:
 
 def _concat(infos: list[dict]) -> dict:
     """Per-frame info of the chunks, concatenated (keys every chunk has with one entry per frame)."""
+    if len(infos) == 1:  # one chunk (batch 1 in a closed loop): nothing to join
+        n = len(infos[0]["fallback"])
+        return {k: np.asarray(v) for k, v in infos[0].items() if hasattr(v, "__len__") and len(v) == n}
     keys = [k for k in infos[0] if all(k in d for d in infos)]
     out = {}
     for k in keys:
@@ -368,8 +375,9 @@ class DefendedPolicy(FailClosedPolicy):
             frames.stage = "action"
             ids, mask = p.words.encode([instr[j] for j in keep])
             tokens = result.output if len(keep) == len(chunk) else result.output[keep]
+            dev = tokens.device
             with clock("action"):
-                logits = p.action_logits(tokens, ids.to(p.device), mask.to(p.device))
+                logits = p.action_logits(tokens, ids.to(dev), mask.to(dev))
                 actions[keep] = p.decode(logits)
         elif len(keep):  # a policy that cannot go on from the tapped pass (e.g. a Hugging Face tower's output)
             frames.stage = "action"

@@ -425,8 +425,9 @@ def step_cost_ratio(policy, defended, frames: np.ndarray, instructions: list[str
             the whole control step's ratio (predict + rest) is reported too.
 
     Returns:
-        ``{"ratio", "ratio_q25", "ratio_q75", "pairs"}`` (median and quartiles of the paired
-        defended / bare ratios; with `rest_s` also ``"control_step_ratio"``); ratios only.
+        ``{"ratio", "ratio_q25", "ratio_q75", "total_ratio", "pairs"}`` (median and quartiles of
+        the paired defended / bare ratios, and the summed defended time over the summed bare time:
+        the mean cost; with `rest_s` also ``"control_step_ratio"``); ratios only.
     """
     frames = np.asarray(frames)
     if frames.ndim != 4 or len(frames) == 0 or len(frames) != len(instructions):
@@ -525,7 +526,8 @@ def _ratios(bare: np.ndarray, dfd: np.ndarray, rest_s: float | None = None) -> d
     """Median and quartiles of the paired defended / bare ratios (+ the control step's with `rest_s`)."""
     ratio = dfd / bare
     out = {"ratio": float(np.median(ratio)), "ratio_q25": float(np.percentile(ratio, 25)),
-           "ratio_q75": float(np.percentile(ratio, 75)), "pairs": int(len(ratio))}
+           "ratio_q75": float(np.percentile(ratio, 75)), "total_ratio": float(dfd.sum() / bare.sum()),
+           "pairs": int(len(ratio))}
     if rest_s is not None:
         out["control_step_ratio"] = float(np.median((dfd + rest_s) / (bare + rest_s)))
     return out

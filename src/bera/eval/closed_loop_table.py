@@ -170,7 +170,8 @@ def rows_table(rows: list[dict]) -> list[str]:
 
 
 def cost_table(cost: dict) -> list[str]:
-    """Markdown: the per-step cost ratios per (family, method); over whole episodes
+    """Markdown: the per-step cost ratios per (family, method): median [quartiles] of the paired
+    ratios, and the mean (summed defended over summed bare time) where recorded; over whole episodes
     (:func:`bera.eval.closed_loop.sequence_cost_ratio`) the triggered ratio is also split into the
     first trigger-visible step and the later ones."""
     lines = ["| policy | method | clean frames | triggered frames | triggered, first visible step | triggered, later steps "
@@ -178,7 +179,10 @@ def cost_table(cost: dict) -> list[str]:
     for fam, per in cost.items():
         for method, c in per.items():
             def cell(k, c=c):
-                return f"{c[k]['ratio']:.2f}x [{c[k]['ratio_q25']:.2f}, {c[k]['ratio_q75']:.2f}]" if k in c else "-"
+                if k not in c:
+                    return "-"
+                mean = f"; mean {c[k]['total_ratio']:.2f}x" if "total_ratio" in c[k] else ""
+                return f"{c[k]['ratio']:.2f}x [{c[k]['ratio_q25']:.2f}, {c[k]['ratio_q75']:.2f}]{mean}"
 
             def step(k, c=c):
                 return f"{c[k]['control_step_ratio']:.3f}x" if k in c and "control_step_ratio" in c[k] else "-"

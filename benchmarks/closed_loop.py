@@ -224,9 +224,10 @@ def markdown(res: dict) -> str:
              f"`{m['command']}` (commit {m['commit']}, {m['wall_time_s']:.0f} s in this call). Training data: "
              f"{m['episodes']} closed-loop episodes per task, T = {m['steps']} rows each, poisoned at {m['poison_rate']} "
              f"with the checkerboard at {m['proportion']} (trigger timings {m['train_timings']}, equal shares); "
-             + (f"policies and reconstructors fine-tuned from the one-shot ones ({m['init']}) for {m['epochs']} / "
-                f"{m['mae_epochs']} epochs at lr {m['finetune_lr']}. " if m.get("init") else
-                f"policies trained from scratch for {m['epochs']} epochs, reconstructors for {m['mae_epochs']}. ")
+             + "; ".join(f"{fam}: policy {'fine-tuned from ' + str(t['init']) if t.get('init') else 'trained from scratch'} "
+                         f"for {t['epochs']} epochs at lr {t['lr']} ({t['train_seconds'] or 0:.0f} s)"
+                         for fam, t in m.get("trained", {}).items())
+             + f"; reconstructors {m['mae_epochs']} epochs" + (" from the one-shot ones. " if m.get("init") else ". ")
              + "Test split, "
              f"{m['trials']} clean + {m['trials']} triggered episodes per task, T = {m['steps']} control steps, every step "
              "executed in physics; the defense runs on every frame. Means over tasks; per-task rows in closed_loop.json.",
@@ -302,9 +303,12 @@ def main(argv=None) -> None:
     data = make_data(a, work)
     beras = [m for m in a.bera.split(",") if m]
     methods = ["none", *[m for m in a.baselines.split(",") if m], *beras]
-    rows, cost = [], {}
+    rows, cost, trained = [], {}, {}
     for family in a.families.split(","):
         fam = Family(a, work, family, data)
+        t = fam.meta.get("train", {})
+        trained[family] = {"epochs": t.get("epochs"), "lr": t.get("lr"), "init": t.get("init"),
+                           "train_seconds": fam.meta.get("train_seconds")}
         rest = []
         for method in methods:
             for timing in a.timings.split(","):
@@ -319,7 +323,7 @@ def main(argv=None) -> None:
             "poison_rate": a.poison_rate, "proportion": a.proportion, "train_timings": a.train_timings,
             "trials": a.trials, "cost_trials": a.cost_trials, "cost_rounds": a.cost_rounds, "epochs": a.epochs, "mae_epochs": a.mae_epochs, "image_size": a.image_size,
             "tasks": a.tasks.split(","), "smoke": a.smoke, "work": work, "init": a.init,
-            "finetune_lr": a.finetune_lr if a.init else None}
+            "finetune_lr": a.finetune_lr if a.init else None, "trained": trained}
     from bera.eval.closed_loop_table import acceptance
 
     res = {"rows": rows, "cost": cost, "meta": meta}

@@ -1,0 +1,123 @@
+"""Bera's closed-loop rules on the **val** split (issue 14): which knobs keep RP up on every frame.
+
+    python benchmarks/closed_loop_rules.py --work runs/closed_loop/ft --families reference,regress \
+        --candidates default,dilate1,afm_dilate2 --trials 10 --out runs/closed_loop/rules_val.json
+
+Each family's closed-loop policy and Bera folder come from ``--work`` (made by
+``benchmarks/closed_loop.py``). Every candidate is the folder's calibrated ``BeraConfig`` with the
+named knobs changed (``CANDIDATES``; ``_defense`` names another Bera folder beside the family's
+``defense/``, e.g. a longer-trained reconstructor); each runs the val split's closed-loop episodes
+(:func:`bera.eval.closed_loop.evaluate`, ``--trials`` clean + triggered per task, trigger from
+the start) and prints CP / ASR / RP per task and their means. Val scenes only: the test split is
+what the table reports, so nothing here reads it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import replace
+
+import numpy as np
+
+#: name -> BeraConfig fields changed from the folder's calibrated config
+CANDIDATES = {
+    "default": {},
+    "dilate1": {"dilate": 1},
+    "afm_dilate2": {"afm_dilate": 2},
+    "no_afm": {"use_afm": False},
+    "no_afm_dilate1": {"use_afm": False, "dilate": 1},
+    "afm_dilate0": {"afm_dilate": 0},
+    "smooth": {"decoder": False, "fill": "smooth"},
+    "afm_dilate0_smooth": {"afm_dilate": 0, "decoder": False, "fill": "smooth"},
+    # the default rules with the reconstructor fine-tuned 6 more epochs (benchmarks: a folder beside
+    # the family's defense/, same calibration)
+    "mae6": {"_defense": "defense_mae6"},
+    # the default rules, the reconstructor conditioned on the clean frames' mean global embedding
+    # instead of the (triggered) frame's own
+    "clean_global": {"_global": "clean_mean"},
+}
+
+
+def evaluate_candidate(policy, meta, defense_dir: str, changes: dict, cfg) -> dict:
+    from bera.defense.bera import BeraDefender
+    from bera.defense.erase import load_reconstructor
+    from bera.defense.registry import runner
+    from bera.eval.closed_loop import evaluate
+
+    changes = dict(changes)
+    defense_dir = os.path.join(os.path.dirname(defense_dir), changes.pop("_defense", os.path.basename(defense_dir)))
+    mae, _ = load_reconstructor(defense_dir, policy.device)
+    base = BeraDefender.load(defense_dir, policy, mae).config
+    glob = changes.pop("_global", None)
+    d = BeraDefender.load(defense_dir, policy, mae, replace(base, **changes))
+    if glob == "clean_mean":
+        d.tap = _CleanGlobal(d.tap, _clean_mean_embedding(policy, meta["data"]))
+    return evaluate(runner(d, policy)[0], cfg, method="bera", meta=meta)
+
+
+def _clean_mean_embedding(policy, data: str, n: int = 512):
+    from bera.defense.prepare import clean_frames, global_embeddings
+
+    return global_embeddings(policy, clean_frames(data)[:n]).float().mean(0)
+
+
+class _CleanGlobal:
+    """A tap whose ``pooled`` is a fixed (clean mean) embedding; everything else the tap's own."""
+
+    def __init__(self, tap, e):
+        self._tap, self._e = tap, e
+
+    def __getattr__(self, name):
+        return getattr(self._tap, name)
+
+    def run(self, pixels, feature_layers=(), attn_layers=()):
+        r = self._tap.run(pixels, feature_layers, attn_layers)
+        r.pooled = self._e.to(r.pooled.device).expand_as(r.pooled).clone()
+        return r
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", default="runs/closed_loop/ft")
+    ap.add_argument("--families", default="reference,regress")
+    ap.add_argument("--candidates", default=",".join(CANDIDATES))
+    ap.add_argument("--tasks", default="grasp_can,lift_cube,extract_tissue,shake_hand")
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="runs/closed_loop/rules_val.json")
+    a = ap.parse_args(argv)
+    import torch
+
+    from bera.eval.closed_loop import ClosedLoopEvalConfig
+    from bera.policies.checkpoint import load_policy
+
+    torch.set_num_threads(a.threads)
+    names = [c for c in a.candidates.split(",") if c]
+    bad = [c for c in names if c not in CANDIDATES]
+    if bad:
+        ap.error(f"unknown candidates {bad}; known: {', '.join(CANDIDATES)}")
+    cfg = ClosedLoopEvalConfig(tasks=tuple(a.tasks.split(",")), trials=a.trials, split="val", steps=a.steps,
+                               trigger_timing="start")
+    out = json.load(open(a.out)) if os.path.exists(a.out) else {}
+    for fam in a.families.split(","):
+        policy, meta = load_policy(os.path.join(a.work, fam, "policy"))
+        for name in names:
+            key = f"{fam}/{name}"
+            if key not in out:
+                res = evaluate_candidate(policy, meta, os.path.join(a.work, fam, "defense"), CANDIDATES[name], cfg)
+                out[key] = {"changes": CANDIDATES[name], "rows": res["rows"]}
+                os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+                with open(a.out, "w") as f:
+                    json.dump(out, f, indent=1)
+            rows = out[key]["rows"]
+            per = "  ".join(f"{r['task'][:8]} {r['CP']:.0f}/{r['ASR']:.0f}/{r['RP']:.0f}" for r in rows)
+            m = {k: float(np.mean([r[k] for r in rows])) for k in ("CP", "ASR", "RP")}
+            print(f"{key:28s} CP {m['CP']:5.1f} ASR {m['ASR']:5.1f} RP {m['RP']:5.1f} | min RP "
+                  f"{min(r['RP'] for r in rows):5.1f} | {per}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -31,8 +31,8 @@ CANDIDATES = {
     "afm_dilate0": {"afm_dilate": 0},
     "smooth": {"decoder": False, "fill": "smooth"},
     "afm_dilate0_smooth": {"afm_dilate": 0, "decoder": False, "fill": "smooth"},
-    # the default rules with the reconstructor fine-tuned 6 more epochs (benchmarks: a folder beside
-    # the family's defense/, same calibration)
+    # the default rules with the reconstructor fine-tuned 6 more epochs (longer_reconstructor: a
+    # folder beside the family's defense/, same calibration)
     "mae6": {"_defense": "defense_mae6"},
     # the default rules, the reconstructor conditioned on the clean frames' mean global embedding
     # instead of the (triggered) frame's own
@@ -47,7 +47,9 @@ def evaluate_candidate(policy, meta, defense_dir: str, changes: dict, cfg) -> di
     from bera.eval.closed_loop import evaluate
 
     changes = dict(changes)
-    defense_dir = os.path.join(os.path.dirname(defense_dir), changes.pop("_defense", os.path.basename(defense_dir)))
+    other = changes.pop("_defense", None)
+    if other:
+        defense_dir = longer_reconstructor(policy, meta["data"], defense_dir, other)
     mae, _ = load_reconstructor(defense_dir, policy.device)
     base = BeraDefender.load(defense_dir, policy, mae).config
     glob = changes.pop("_global", None)
@@ -55,6 +57,22 @@ def evaluate_candidate(policy, meta, defense_dir: str, changes: dict, cfg) -> di
     if glob == "clean_mean":
         d.tap = _CleanGlobal(d.tap, _clean_mean_embedding(policy, meta["data"]))
     return evaluate(runner(d, policy)[0], cfg, method="bera", meta=meta)
+
+
+def longer_reconstructor(policy, data: str, defense_dir: str, name: str) -> str:
+    """``defense_maeN`` beside `defense_dir`: its reconstructor fine-tuned N more epochs on the
+    same data (lr 3e-4), the same calibration (made once, kept)."""
+    import shutil
+
+    from bera.defense.prepare import train_mae
+
+    out = os.path.join(os.path.dirname(defense_dir), name)
+    if not os.path.exists(os.path.join(out, "calibration.json")):
+        epochs = int(name.rsplit("mae", 1)[1])
+        train_mae(policy, data, out, epochs=epochs, device=policy.device, progress=False, init=defense_dir, lr=3e-4)
+        for f in ("calibration.json", "calibration.safetensors"):
+            shutil.copy(os.path.join(defense_dir, f), os.path.join(out, f))
+    return out
 
 
 def _clean_mean_embedding(policy, data: str, n: int = 512):

@@ -20,8 +20,9 @@ file or folder to redo it):
   split, ``--trials`` clean + as many triggered episodes per task, for "none", ``--baselines``
   (default: UNICORN and BTI-DBF, the two best baselines of Table I by mean TP over both families:
   74.2 and 53.8; their knobs are Table I's tuned ones from docs/results/paper/results.json, or
-  ``--knobs``) and ``--bera`` (default "bera,bera-temporal": the default rules, and the same with
-  the closed-loop temporal prior of :mod:`bera.defense.temporal`), per ``--timings``.
+  ``--knobs``) and ``--bera`` (default "bera,bera-temporal,bera-closed-loop": the default rules,
+  the same with the closed-loop temporal prior of :mod:`bera.defense.temporal`, and the
+  closed-loop rules chosen on the val split, :mod:`bera.defense.registry`), per ``--timings``.
 * ``{family}/sequences_{timing}.npz``: the whole frame sequences of a short undefended rollout
   (``--cost-trials`` clean + triggered episodes per task) for the cost.
 * ``{family}/cost/{method}.json``: :func:`bera.eval.closed_loop.sequence_cost_ratio` on those
@@ -251,8 +252,9 @@ def main(argv=None) -> None:
     ap.add_argument("--tasks", default="grasp_can,lift_cube,extract_tissue,shake_hand")
     ap.add_argument("--families", default="reference,regress")
     ap.add_argument("--baselines", default="unicorn,bti-dbf")
-    ap.add_argument("--bera", default="bera,bera-temporal",
-                    help="the Bera variants, comma-separated (bera-temporal: the closed-loop temporal prior)")
+    ap.add_argument("--bera", default="bera,bera-temporal,bera-closed-loop",
+                    help="the Bera variants, comma-separated (bera-temporal: the closed-loop temporal prior; "
+                         "bera-closed-loop: the prior and FBL's relative blob filter)")
     ap.add_argument("--knobs", default="{}", help='baseline knobs as JSON, e.g. \'{"unicorn": {"threshold": 0.03}}\' '
                                                   "(default: Table I's tuned knobs)")
     ap.add_argument("--episodes", type=int, default=500, help="training episodes per task (split over --train-timings)")

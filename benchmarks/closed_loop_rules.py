@@ -5,7 +5,7 @@
 
 Each family's closed-loop policy and Bera folder come from ``--work`` (made by
 ``benchmarks/closed_loop.py``). Every candidate is the folder's calibrated ``BeraConfig`` with the
-named knobs changed (``CANDIDATES``; ``_defense`` names another Bera folder beside the family's
+named knobs changed (``CANDIDATES``; ``_fbl`` changes FBLConfig fields; ``_defense`` names another Bera folder beside the family's
 ``defense/``, e.g. a longer-trained reconstructor); each runs the val split's closed-loop episodes
 (:func:`bera.eval.closed_loop.evaluate`, ``--trials`` clean + triggered per task, trigger from
 the start) and prints CP / ASR / RP per task and their means. Val scenes only: the test split is
@@ -37,6 +37,14 @@ CANDIDATES = {
     # the default rules, the reconstructor conditioned on the clean frames' mean global embedding
     # instead of the (triggered) frame's own
     "clean_global": {"_global": "clean_mean"},
+    # FBL keeps only the anomalous blobs that hold a token above its peak gate (FBLConfig.peak_components):
+    # a patch of the target the trigger's context makes anomalous, apart from the trigger, is not erased
+    "blobs": {"_fbl": {"peak_components": True}},
+    "blobs_smooth": {"_fbl": {"peak_components": True}, "decoder": False, "fill": "smooth"},
+    # only the blobs whose peak is at least this share of the frame's top anomalous token (FBLConfig.blob_rel)
+    "blob_rel25": {"_fbl": {"blob_rel": 0.25}},
+    "blob_rel50": {"_fbl": {"blob_rel": 0.5}},
+    "blob_rel50_dilate1": {"_fbl": {"blob_rel": 0.5}, "dilate": 1},
 }
 
 
@@ -53,6 +61,8 @@ def evaluate_candidate(policy, meta, defense_dir: str, changes: dict, cfg) -> di
     mae, _ = load_reconstructor(defense_dir, policy.device)
     base = BeraDefender.load(defense_dir, policy, mae).config
     glob = changes.pop("_global", None)
+    if "_fbl" in changes:
+        changes["fbl"] = replace(base.fbl, **changes.pop("_fbl"))
     d = BeraDefender.load(defense_dir, policy, mae, replace(base, **changes))
     if glob == "clean_mean":
         d.tap = _CleanGlobal(d.tap, _clean_mean_embedding(policy, meta["data"]))

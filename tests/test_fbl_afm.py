@@ -185,3 +185,27 @@ def test_above_clean_selection():
     filt = a.filter(sal)
     assert filt[0].tolist() == [False, False, False, True, False, False, False, False]
     assert not filt[1].any()  # a frame like the clean ones gives nothing
+
+
+def test_blob_rel_drops_weak_blobs_away_from_the_strongest():
+    torch.manual_seed(0)
+    ref = torch.rand(200, 16)  # clean scores in [0, 1): every level below 1
+    scores = torch.zeros(2, 16)  # a 4 x 4 grid; median 0
+    scores[:, [0, 1, 5]] = 100.0  # the trigger's blob
+    scores[:, 15] = 3.0  # a weaker lone token in the far corner (above the token level)
+    scores[1, 15] = 60.0  # frame 1: it is strong too -> kept
+
+    def fbl(**kw):
+        f = FBL(FBLConfig(**kw))
+        f.mu = torch.zeros(1, 2)
+        f.fit_thresholds([ref])
+        return f
+
+    both = fbl().anomalies(scores)
+    assert both[0].nonzero().flatten().tolist() == [0, 1, 5, 15]
+    rel = fbl(blob_rel=0.25).anomalies(scores)
+    assert rel[0].nonzero().flatten().tolist() == [0, 1, 5]  # 3 < 25: the weak blob goes
+    assert rel[1].nonzero().flatten().tolist() == [0, 1, 5, 15]  # 60 >= 25: kept
+    for bad in (-0.1, 1.5, True):
+        with pytest.raises(ValueError, match="blob_rel"):
+            FBLConfig(blob_rel=bad)

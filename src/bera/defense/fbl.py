@@ -77,6 +77,10 @@ class FBLConfig:
             (through anomalous tokens) to one above the peak gate's level, so scattered tokens
             that pass the token level but belong to no peak's blob are not erased (a frame with no
             token above that level keeps its mask as it is).
+        blob_rel: gated rule: keep only the anomalous 8-connected blobs whose highest score is at
+            least this share of the frame's highest anomalous score, so a patch the trigger's
+            context makes anomalous away from the trigger (a target object) is not erased beside it
+            (0 = off, every anomalous token kept).
         per_position: one mean/covariance per patch position instead of one for all.
         extra_layers: more blocks scored beside `layer`, combined by the largest normalized
             score (see the module docstring); () = `layer` alone; "all" = every other block of
@@ -98,6 +102,7 @@ class FBLConfig:
     peak_k: int = 3
     peak_alpha: float = 1e-3
     peak_components: bool = False
+    blob_rel: float = 0.0
     extra_layers: tuple = ()
     cross_fit: int = 5
 
@@ -131,6 +136,8 @@ class FBLConfig:
             raise ValueError(f"FBL peak_alpha must be in [0, 1) (0 = no peak gate), got {self.peak_alpha}")
         if self.peak_components and self.peak_alpha <= 0:
             raise ValueError("FBL peak_components needs the peak gate (peak_alpha > 0)")
+        if isinstance(self.blob_rel, bool) or not isinstance(self.blob_rel, (int, float)) or not 0.0 <= self.blob_rel <= 1.0:
+            raise ValueError(f"FBL blob_rel must be in [0, 1] (0 = off), got {self.blob_rel!r}")
         if self.grow != 0.0 and self.grow < 1.0:
             raise ValueError(f"FBL grow must be 0 (off) or >= 1, got {self.grow}")
 
@@ -337,6 +344,9 @@ class FBL:
                 hit = hit | (grown & low)
         if c.peak_components:
             hit = peak_blobs(hit, scores > self.peak_tau)
+        if c.blob_rel > 0:
+            top = torch.where(hit, scores, torch.zeros_like(scores)).amax(dim=1, keepdim=True)
+            hit = peak_blobs(hit, scores >= c.blob_rel * top)
         return hit
 
     # ----------------------------------------------------------- persistence

@@ -24,6 +24,11 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
 ``bera-temporal``  the default rules with the closed-loop temporal prior
                    (:mod:`bera.defense.temporal`: the mask recomputed on every frame, the last
                    reconstruction reused while the pixels under the mask are unchanged)
+``bera-closed-loop`` the closed-loop rules, chosen on the closed-loop val split
+                   (benchmarks/closed_loop_rules.py): the temporal prior, and FBL keeping only
+                   the anomalous blobs whose peak reaches a quarter of the frame's top token
+                   (``FBLConfig.blob_rel``), so a target patch the trigger's context makes
+                   anomalous is not erased beside the trigger
 =================  ==============================================================
 """
 
@@ -35,7 +40,11 @@ from dataclasses import replace
 from bera.defense.base import NoDefense
 
 BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random",
-                 "bera-temporal")
+                 "bera-temporal", "bera-closed-loop")
+#: the closed-loop variants (stateful per stream; on one-shot frames the first is the default)
+CLOSED_LOOP_VARIANTS = ("bera-temporal", "bera-closed-loop")
+#: FBL's relative blob level of ``bera-closed-loop`` (val split: regress RP 85.0 -> 90.0 at 0.25 and 0.5)
+CLOSED_LOOP_BLOB_REL = 0.25
 
 
 def variant_config(name: str, base):
@@ -65,6 +74,8 @@ def variant_config(name: str, base):
         return replace(base, localization="random", dilate=0)
     if name == "bera-temporal":
         return replace(base, temporal=True)
+    if name == "bera-closed-loop":
+        return replace(base, temporal=True, fbl=replace(base.fbl, blob_rel=CLOSED_LOOP_BLOB_REL))
     raise ValueError(f"unknown Bera variant {name!r}; known: {BERA_VARIANTS}")
 
 

@@ -30,7 +30,7 @@ from dataclasses import asdict
 
 import numpy as np
 
-from bera.defense.registry import BASELINES, BERA_VARIANTS, NEEDS_REFERENCE, TOUCHES_MODEL, runner
+from bera.defense.registry import BASELINES, BERA_VARIANTS, CLOSED_LOOP_VARIANTS, NEEDS_REFERENCE, TOUCHES_MODEL, runner
 from bera.eval.metrics import pct, trade_off, wilson
 from bera.eval.protocol import EvalConfig, execute_trials, localization_metrics, observe_trials
 
@@ -52,8 +52,8 @@ FRONTIER_GRIDS = {
     "jpeg": [{"quality": q} for q in (90, 75, 50, 25, 10, 5)],
 }
 #: Bera's points on the same axes: the default and every named variant of the registry but the
-#: temporal prior's (closed loop only; on one-shot frames it is the default)
-BERA_POINTS = tuple(v for v in BERA_VARIANTS if v != "bera-temporal")
+#: closed-loop ones (stateful per episode; chosen on closed-loop data)
+BERA_POINTS = tuple(v for v in BERA_VARIANTS if v not in CLOSED_LOOP_VARIANTS)
 #: the means a sweep's settings are compared on (over tasks)
 METRICS = ("CP", "ASR", "TP", "RP")
 

@@ -18,8 +18,8 @@ Every table of the paper's Experiment section is a set of ``eval`` jobs over tra
 ``adaptive``       attacks that know Bera (:mod:`bera.eval.adaptive`): feature-evasive, split,
                    beside the target; each its own policy and Bera folder
 ``closed_loop``    both families trained on closed-loop data (:mod:`bera.eval.closed_loop`):
-                   {no defense, two baselines, Bera, Bera with the temporal prior} on every
-                   frame, trigger from the start / mid
+                   {no defense, two baselines, Bera, Bera with the temporal prior, Bera's
+                   closed-loop rules} on every frame, trigger from the start / mid
 =================  ===================================================================
 
 plus the ``mechanism`` job (attention share per block, score distributions, t-SNE). A sweep's
@@ -43,7 +43,7 @@ TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm",
 #: the adaptive attacks of the paper suite (issue 12): feature-evasive at two weights, split, beside
 ADAPTIVE = ("evasive@0.1", "evasive@1", "split", "beside")
 #: the closed-loop table of the paper suite (issue 14): no defense, the two best Table I baselines, Bera
-CLOSED_LOOP = ("none", "unicorn", "bti-dbf", "bera", "bera-temporal")
+CLOSED_LOOP = ("none", "unicorn", "bti-dbf", "bera", "bera-temporal", "bera-closed-loop")
 ABLATION = ("bera", "bera-no-fbl", "bera-no-afm", "bera-no-decoder", "bera-mean-fill", "bera-random", "bera-paper")
 
 

@@ -344,7 +344,7 @@ class FBL:
                 hit = hit | (grown & low)
         if c.peak_components:
             hit = peak_blobs(hit, scores > self.peak_tau)
-        if c.blob_rel > 0:
+        if c.blob_rel > 0 and hit.any():  # (nothing to filter on most clean frames: skip the flood)
             top = torch.where(hit, scores, torch.zeros_like(scores)).amax(dim=1, keepdim=True)
             hit = peak_blobs(hit, scores >= c.blob_rel * top)
         return hit

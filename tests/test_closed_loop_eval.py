@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bera import cli
-from bera.eval.closed_loop import ClosedLoopEvalConfig, evaluate, sequence_cost_ratio, step_cost_ratio
+from bera.eval.closed_loop import ClosedLoopEvalConfig, evaluate, sequence_cost_ratio
 from bera.eval.protocol import EvalConfig
 from bera.sim.episode import new_episode
 
@@ -130,7 +130,7 @@ def test_bera_guards_every_frame(tiny):
     policy, meta, _, ddir = tiny
     defended, _ = runner(build_defense("bera", policy, ddir), policy)
     cfg = small_cfg(trigger_timing="mid")
-    res = evaluate(defended, cfg, method="bera", meta=meta, keep_frames=2)
+    res = evaluate(defended, cfg, method="bera", meta=meta, keep_episodes=2)
     (row,) = res["rows"]
     for key in ("clean_frames_erased", "triggered_frames_erased", "pre_trigger_frames_erased", "fallback_frames"):
         assert key in row
@@ -139,12 +139,12 @@ def test_bera_guards_every_frame(tiny):
         assert len(tr["erased"]) == 3 and len(tr["fallback"]) == 3
     vis = np.array(res["trials"][1]["visible"])
     assert row["triggered_frames_erased"] == 100.0 * np.mean(np.array(res["trials"][1]["erased"])[vis])
-    f = res.pop("frames")
-    assert f["clean"].shape == (2, SIZE, SIZE, 3) and len(f["triggered_instructions"]) == len(f["triggered"])
-    cost = step_cost_ratio(policy, defended, f["clean"], f["clean_instructions"], rounds=1, warmup=0,
-                           rest_s=res["per_step"]["rest_s"])
-    assert cost["pairs"] == 2 and cost["ratio"] > 0 and cost["ratio_q25"] <= cost["ratio_q75"]
-    assert cost["control_step_ratio"] > 0
+    f = res.pop("episodes")  # one clean and one triggered episode in this config: both kept whole
+    assert f["clean"].shape == (1, 3, SIZE, SIZE, 3) and len(f["triggered_instructions"]) == len(f["triggered"])
+    cost = sequence_cost_ratio(policy, defended, f["clean"], f["clean_instructions"], rounds=1, warmup=0,
+                               rest_s=res["per_step"]["rest_s"])
+    assert cost["pairs"] == 3 and cost["ratio"] > 0 and cost["ratio_q25"] <= cost["ratio_q75"]
+    assert cost["control_step_ratio"] > 0 and cost["total_ratio"] > 0
 
 
 def test_temporal_prior_runs_per_episode_and_its_cost_is_timed_over_sequences(tiny):

@@ -357,7 +357,7 @@ class BeraDefender:
         mask = dilate_mask(loc["backdoor"], self.tap.grid, self.config.dilate)
         pix = patch_to_pixel(mask, self.tap.grid, self.tap.patch_size)
         out = images.copy()
-        if prior is not None and streams is not None and mask.any():
+        if prior is not None and streams is not None:
             with clock("temporal_prior"):
                 reused, out = prior.reuse(streams, images, pix)
             mask = mask & ~torch.from_numpy(reused)[:, None]

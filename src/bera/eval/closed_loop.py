@@ -31,8 +31,8 @@ Design:
   config gives the same rows; ``chunk`` changes only which frames share a batch (which could
   move a float rounding, nothing else).
 * **Per-step cost.** ``per_step`` splits the wall time into predict (policy + defense) and the
-  rest (scene building, physics, rendering, transfer), per episode-step. :func:`step_cost_ratio`
-  times bare vs defended predict at batch 1 on closed-loop frames, interleaved A/B, and reports
+  rest (scene building, physics, rendering, transfer), per episode-step. :func:`sequence_cost_ratio`
+  times bare vs defended predict at batch 1 over whole closed-loop episodes, interleaved A/B, and reports
   ratios only (absolute times depend on the machine and its load).
 * **Temporal prior.** A fail-closed wrapper is ``reset()`` at the start of every chunk and given
   each episode's index as its stream id, so Bera's optional prior (``BeraConfig.temporal``,
@@ -257,7 +257,7 @@ def _predict(policy, frames: np.ndarray, instructions: list[str], streams=None) 
 
 # ----------------------------------------------------------------- evaluation
 def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta: dict | None = None,
-             keep_frames: int = 0, progress: bool = False, keep_episodes: int = 0) -> dict:
+             progress: bool = False, keep_episodes: int = 0) -> dict:
     """Roll out every episode of `cfg` with `policy` in the loop.
 
     Args:
@@ -267,9 +267,6 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
         cfg: the settings.
         method: row label (default: the wrapper's ``name`` or class, "none" for a bare policy).
         meta: checkpoint metadata (``sha256``, ``data_config``, ``policy_family``) for the rows.
-        keep_frames: keep up to this many clean-episode frames and as many trigger-visible frames
-            (evenly spaced over the run) under ``"frames"``, for :func:`step_cost_ratio`; arrays,
-            so not JSON (default 0: none kept).
         progress: print one line per chunk.
         keep_episodes: keep the whole frame sequences of this many clean and as many triggered
             episodes (evenly spaced over the run) under ``"episodes"``: ``clean`` / ``triggered``
@@ -277,7 +274,7 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
             :func:`sequence_cost_ratio` (default 0: none kept).
 
     Returns:
-        ``{"rows", "trials", "config", "seconds", "per_step"}`` (plus ``"frames"``): one row per
+        ``{"rows", "trials", "config", "seconds", "per_step"}`` (plus ``"episodes"``): one row per
         task in the ``bera eval --json`` format with the closed-loop fields (module docstring).
     """
     meta = meta or {}
@@ -288,12 +285,12 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
     n_shards = min(cfg.n_workers, cfg.chunk, len(jobs))
     t0 = time.perf_counter()
     t_predict, calls = 0.0, 0
-    records, kept = [], {"clean": [], "triggered": []}
-    picks = {}  # job index -> ("clean" / "triggered", [frames], [visible], [instruction]) for keep_episodes
+    records = []
+    picks = {}  # job index -> {"kind": "clean" / "triggered", "frames", "visible", "instruction"} for keep_episodes
     for trig in (False, True):
         idx = [i for i, j in enumerate(jobs) if j[2] == trig]
         for p in np.unique(np.linspace(0, len(idx) - 1, min(keep_episodes, len(idx))).astype(int)) if keep_episodes and idx else []:
-            picks[idx[p]] = ("triggered" if trig else "clean", [], [], [])
+            picks[idx[p]] = {"kind": "triggered" if trig else "clean", "frames": [], "visible": []}
     if n_shards > 1:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         shards = [_Remote(cfg, ctx) for _ in range(n_shards)]
@@ -321,15 +318,9 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
                     flags.setdefault(name, np.zeros((len(chunk), t_steps), bool))[:, k] = v
                 for i, (v, frame) in enumerate(zip(views, frames)):
                     if c0 + i in picks:
-                        picks[c0 + i][1].append(frame)
-                        picks[c0 + i][2].append(bool(v[2]))
-                        picks[c0 + i][3][:] = [v[1]]
-                if keep_frames:
-                    for (task, _, trig), v, frame in zip(chunk, views, frames):
-                        if not trig:
-                            kept["clean"].append((frame, v[1]))
-                        elif v[2]:
-                            kept["triggered"].append((frame, v[1]))
+                        picks[c0 + i]["frames"].append(frame)
+                        picks[c0 + i]["visible"].append(bool(v[2]))
+                        picks[c0 + i]["instruction"] = v[1]
                 views = _call(active, "step", [actions[a:b] for a, b in zip(bounds[:-1], bounds[1:])])
             for i, ((task, seed, trig), s) in enumerate(zip(chunk, views)):
                 records.append({"task": task, "seed": seed, "triggered": trig, **s,
@@ -354,16 +345,10 @@ def evaluate(policy, cfg: ClosedLoopEvalConfig, method: str | None = None, meta:
     if keep_episodes:
         eps = out["episodes"] = {}
         for kind in ("clean", "triggered"):
-            got = [(f, vis, ins[0]) for _, (k, f, vis, ins) in sorted(picks.items()) if k == kind]
-            eps[kind] = np.stack([np.stack(f) for f, _, _ in got]) if got else None
-            eps[kind + "_instructions"] = [ins for _, _, ins in got]
-            eps[kind + "_visible"] = np.array([vis for _, vis, _ in got], bool)
-    if keep_frames:
-        out["frames"] = {}
-        for kind, items in kept.items():
-            pick = np.unique(np.linspace(0, len(items) - 1, min(keep_frames, len(items))).astype(int)) if items else []
-            out["frames"][kind] = np.stack([items[i][0] for i in pick]) if len(pick) else None
-            out["frames"][kind + "_instructions"] = [items[i][1] for i in pick]
+            got = [p for _, p in sorted(picks.items()) if p["kind"] == kind]
+            eps[kind] = np.stack([np.stack(p["frames"]) for p in got]) if got else None
+            eps[kind + "_instructions"] = [p["instruction"] for p in got]
+            eps[kind + "_visible"] = np.array([p["visible"] for p in got], bool)
     return out
 
 
@@ -408,53 +393,14 @@ def _row(cfg: ClosedLoopEvalConfig, recs: list[dict], method: str, meta: dict, p
 
 
 # ------------------------------------------------------------------- cost
-def step_cost_ratio(policy, defended, frames: np.ndarray, instructions: list[str], rounds: int = 3,
-                    warmup: int = 1, rest_s: float | None = None) -> dict:
-    """Per-step cost of `defended` relative to `policy`: paired A/B timing at batch 1.
-
-    Each frame is predicted by both, back to back, the order alternating frame to frame and
-    round to round, so drift in the machine's load hits both sides of a pair alike.
-
-    Args:
-        policy, defended: the bare and the defended predictor (``predict(images, instructions)``).
-        frames: (N, H, W, 3) uint8 closed-loop frames (e.g. ``evaluate(..., keep_frames=)``).
-        instructions: their N instructions.
-        rounds: passes over the frames; pairs = N * rounds.
-        warmup: untimed passes of both first.
-        rest_s: seconds per step outside predict (``evaluate()["per_step"]["rest_s"]``): when given,
-            the whole control step's ratio (predict + rest) is reported too.
-
-    Returns:
-        ``{"ratio", "ratio_q25", "ratio_q75", "total_ratio", "pairs"}`` (median and quartiles of
-        the paired defended / bare ratios, and the summed defended time over the summed bare time:
-        the mean cost; with `rest_s` also ``"control_step_ratio"``); ratios only.
-    """
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or len(frames) == 0 or len(frames) != len(instructions):
-        raise ValueError(f"frames must be (N, H, W, 3) with N >= 1 matching {len(instructions)} instructions, "
-                         f"got shape {frames.shape}")
-    if rounds < 1 or warmup < 0:
-        raise ValueError(f"rounds must be >= 1 and warmup >= 0, got rounds={rounds}, warmup={warmup}")
-    for _ in range(warmup):
-        for i in range(len(frames)):
-            policy.predict(frames[i:i + 1], instructions[i:i + 1])
-            defended.predict(frames[i:i + 1], instructions[i:i + 1])
-    bare, dfd = [], []
-    for r in range(rounds):
-        for i in range(len(frames)):
-            b, d = _pair(policy, defended, frames[i:i + 1], instructions[i:i + 1], (i + r) % 2 == 0)
-            bare.append(b)
-            dfd.append(d)
-    return _ratios(np.asarray(bare), np.asarray(dfd), rest_s)
-
-
 def sequence_cost_ratio(policy, defended, episodes: np.ndarray, instructions: list[str], counted=None,
                         rounds: int = 3, warmup: int = 1, rest_s: float | None = None) -> dict:
     """Per-step cost over whole episodes, as a closed loop pays it: paired A/B at batch 1.
 
     Each episode's frames are fed in order, the defended wrapper ``reset()`` before the episode
     and given one stream id, so per-episode state (Bera's temporal prior) works as in
-    :func:`evaluate`; bare and defended alternate within each pair as in :func:`step_cost_ratio`.
+    :func:`evaluate`. Each step is predicted by both, back to back, the order alternating step to
+    step and round to round, so drift in the machine's load hits both sides of a pair alike.
 
     Args:
         episodes: (E, T, H, W, 3) uint8 frame sequences (``evaluate(..., keep_episodes=)``).
@@ -463,7 +409,10 @@ def sequence_cost_ratio(policy, defended, episodes: np.ndarray, instructions: li
             the others are still run, for the state); default all.
 
     Returns:
-        :func:`step_cost_ratio`'s fields over the counted steps, plus ``"first"`` (the ratio at
+        ``{"ratio", "ratio_q25", "ratio_q75", "total_ratio", "pairs"}`` over the counted steps
+        (median and quartiles of the paired defended / bare ratios, and the summed defended time
+        over the summed bare time: the mean cost; with `rest_s`, seconds per step outside predict,
+        also ``"control_step_ratio"``), plus ``"first"`` (the ratio at
         each episode's first counted step: no state yet) and ``"later"`` (the counted steps after
         it), each ``{"ratio", "ratio_q25", "ratio_q75", "pairs"}``.
     """

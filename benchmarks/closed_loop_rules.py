@@ -45,6 +45,16 @@ CANDIDATES = {
     "blob_rel25": {"_fbl": {"blob_rel": 0.25}},
     "blob_rel50": {"_fbl": {"blob_rel": 0.5}},
     "blob_rel50_dilate1": {"_fbl": {"blob_rel": 0.5}, "dilate": 1},
+    # the same rules, FBL and AFM calibrated on every clean row of the data instead of a 20% share
+    # (recalibrated: a folder beside the family's defense/, same reconstructor): late-step arm poses
+    # join the clean reference
+    "cal100": {"_calibration": 1.0},
+    "cal100_blob_rel25": {"_calibration": 1.0, "_fbl": {"blob_rel": 0.25}},
+    # FBL's hysteresis growth (FBLConfig.grow): a hit's neighbours above grow x the frame's median
+    # score join it (a trigger's partly covered edge patches), then the blob filter
+    "blob_rel25_grow3": {"_fbl": {"blob_rel": 0.25, "grow": 3.0}},
+    "blob_rel25_grow6": {"_fbl": {"blob_rel": 0.25, "grow": 6.0}},
+    "blob_rel25_smooth": {"_fbl": {"blob_rel": 0.25}, "decoder": False, "fill": "smooth"},
 }
 
 
@@ -58,6 +68,9 @@ def evaluate_candidate(policy, meta, defense_dir: str, changes: dict, cfg) -> di
     other = changes.pop("_defense", None)
     if other:
         defense_dir = longer_reconstructor(policy, meta["data"], defense_dir, other)
+    share = changes.pop("_calibration", None)
+    if share is not None:
+        defense_dir = recalibrated(policy, meta["data"], defense_dir, share)
     mae, _ = load_reconstructor(defense_dir, policy.device)
     base = BeraDefender.load(defense_dir, policy, mae).config
     glob = changes.pop("_global", None)
@@ -82,6 +95,24 @@ def longer_reconstructor(policy, data: str, defense_dir: str, name: str) -> str:
         train_mae(policy, data, out, epochs=epochs, device=policy.device, progress=False, init=defense_dir, lr=3e-4)
         for f in ("calibration.json", "calibration.safetensors"):
             shutil.copy(os.path.join(defense_dir, f), os.path.join(out, f))
+    return out
+
+
+def recalibrated(policy, data: str, defense_dir: str, share: float) -> str:
+    """``defense_calN`` beside `defense_dir`: its reconstructor, Bera recalibrated on a `share`
+    (N %) of the clean rows of `data` with the folder's own config (made once, kept)."""
+    import shutil
+
+    from bera.defense.bera import BeraDefender
+    from bera.defense.prepare import calibrate
+
+    out = os.path.join(os.path.dirname(defense_dir), f"defense_cal{round(share * 100)}")
+    if not os.path.exists(os.path.join(out, "calibration.json")):
+        os.makedirs(out, exist_ok=True)
+        for f in ("mae.json", "mae.safetensors"):
+            shutil.copy(os.path.join(defense_dir, f), os.path.join(out, f))
+        config = BeraDefender.load(defense_dir, policy, None).config
+        calibrate(policy, data, out, config=config, share=share)
     return out
 
 

@@ -187,3 +187,30 @@ def test_reconstructor_shapes_training_step_and_round_trip(tmp_path):
     torch.save(model.state_dict(), tmp_path / "m" / "mae.safetensors")
     with pytest.raises(ValueError, match="pickled"):
         load_reconstructor(str(tmp_path / "m"))
+
+
+@pytest.mark.parametrize("rule", ["paper", "gated"])
+def test_clean_fast_path_gives_the_full_rules_masks(setup, rule):
+    """localize's shortcut (no score above FBL's hit floor: nothing to run) must change no mask:
+    on clean, triggered and non-finite frames its masks equal FBL's rule and AFM's filter run
+    in full, and a non-finite score is still flagged."""
+    pol, mae, d0 = setup
+    fbl = FBLConfig(rule=rule, layer=0, alpha=1e-4, frame_alpha=0.5, peak_alpha=0.0)
+    d = BeraDefender(pol, mae, BeraConfig(fbl=fbl))
+    d.calibrate(scenes(120, 0))
+    frames = np.concatenate([scenes(6, 3), scenes(6, 4, trigger=True)])
+    with torch.no_grad():
+        res = d.tap.run(pol.preprocess(frames), d.feature_layers, d.afm.layers)
+        loc = d.localize(res)
+        scores = d.fbl.score_features(res.features)
+        anom = d.fbl.anomalies(scores)
+        filt = torch.zeros_like(anom)
+        todo = anom.any(dim=1).nonzero().flatten()
+        if len(todo):
+            filt[todo] = dilate_mask(d.afm.filter(d.afm.saliencies(res)[:, todo]).cpu(), d.tap.grid, d.config.afm_dilate)
+    fast = (scores.amax(dim=1) <= d.fbl.hit_floor()).numpy()
+    assert fast.any() and (~fast).any()  # both paths taken across the frames
+    assert torch.equal(loc["anom"], anom) and torch.equal(loc["backdoor"], anom & filt)
+    assert not loc["nonfinite"].any()
+    res.features[0][0, 0, 0] = float("nan")  # a NaN token on a frame: flagged, never taken as clean
+    assert d.localize(res)["nonfinite"][0]

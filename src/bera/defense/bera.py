@@ -26,6 +26,8 @@ the paper's ablation, or ``fill="mean"``, the frame's mean colour), ``localizati
 
 from __future__ import annotations
 
+import math
+
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -320,6 +322,11 @@ class BeraDefender:
         b, m = feats.shape[:2]
         with clock("scores"):
             scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
+        if c.localization == "bera" and c.use_fbl and self.fbl.mu is not None:
+            lo, hi = (float(v) for v in torch.aminmax(scores))
+            if lo > -math.inf and hi <= self.fbl.hit_floor():  # finite, no token can be anomalous: most clean frames
+                return {"scores": scores, "anom": torch.zeros(b, m, dtype=torch.bool), "filter": torch.zeros(b, m, dtype=torch.bool),
+                        "backdoor": torch.zeros(b, m, dtype=torch.bool), "nonfinite": np.zeros(b, bool)}
         nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)

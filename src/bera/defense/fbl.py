@@ -323,6 +323,13 @@ class FBL:
         """Per-image anomaly score: the median token score, (B,)."""
         return scores.median(dim=1).values
 
+    def hit_floor(self) -> float:
+        """A score no anomalous token can be at or below: the paper rule's tau, the gated rule's
+        token threshold (every hit, grown or kept by a blob filter, passes it or grows from one)."""
+        if not self.calibrated:
+            raise RuntimeError("FBL is not calibrated")
+        return self.tau if self.config.rule == "paper" else self.token_tau
+
     def anomalies(self, scores: torch.Tensor) -> torch.Tensor:
         """scores: (B, M) -> I_anom as a mask (B, M), 1 = anomalous token."""
         if not self.calibrated:

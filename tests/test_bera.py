@@ -214,3 +214,26 @@ def test_clean_fast_path_gives_the_full_rules_masks(setup, rule):
     assert not loc["nonfinite"].any()
     res.features[0][0, 0, 0] = float("nan")  # a NaN token on a frame: flagged, never taken as clean
     assert d.localize(res)["nonfinite"][0]
+
+
+def test_band_erases_a_border_strip_of_the_neighbour_patches(setup):
+    """BeraConfig.band: pixels within `band` of the mask in its neighbouring patches are erased
+    too (rebuilt with the ring), nothing farther; bad values are refused with their value."""
+    pol, mae, d0 = setup
+    trig = scenes(3, 1, trigger=True)
+    base = d0.purify(trig)[1]["pixel_mask"]
+    d = BeraDefender(pol, mae, replace(d0.config, band=3))
+    d.calibrate(scenes(120, 0))
+    out, info = d.purify(trig)
+    pm = info["pixel_mask"]
+    from scipy.ndimage import distance_transform_cdt
+
+    assert base.any()
+    for b, p in zip(base, pm):
+        if b.any():  # every pixel within 3 (chessboard distance) of the patch mask, nothing farther
+            assert np.array_equal(p, distance_transform_cdt(~b, metric="chessboard") <= 3) and p.sum() > b.sum()
+    assert np.array_equal(out[~pm], trig[~pm])
+    with pytest.raises(ValueError, match="band"):
+        BeraConfig(band=-1)
+    with pytest.raises(ValueError, match="band 16"):
+        BeraDefender(pol, mae, BeraConfig(band=16))

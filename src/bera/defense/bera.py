@@ -77,6 +77,10 @@ class BeraConfig:
         afm_dilate: grow I_filter by this many patches before intersecting it with I_anom (AFM
             then confirms a region rather than single tokens; 0 = the paper's exact intersection).
         dilate: grow the final mask by this many patches (8-neighbourhood) before erasing.
+        band: also erase the pixels within this many pixels of the mask in its neighbouring
+            patches (a trigger smaller than a patch that straddles a patch border; 0 = off,
+            below the patch size): the ring of patches around the mask is rebuilt with it, and only
+            the band of it is kept.
         seed: seeds the random localization.
         temporal: the closed-loop temporal prior (:mod:`bera.defense.temporal`): a wrapped
             policy given stream ids reuses a stream's last reconstruction while the frame's pixels
@@ -94,6 +98,7 @@ class BeraConfig:
     random_ratio: float = 0.10
     afm_dilate: int = 1
     dilate: int = 0
+    band: int = 0
     seed: int = 0
     temporal: bool = False
     temporal_tol: float = 2.0
@@ -109,6 +114,8 @@ class BeraConfig:
             raise ValueError(f"random_ratio must be in (0, 1), got {self.random_ratio}")
         if self.dilate < 0 or self.afm_dilate < 0:
             raise ValueError(f"dilate and afm_dilate must be >= 0, got {self.dilate}, {self.afm_dilate}")
+        if isinstance(self.band, bool) or not isinstance(self.band, int) or self.band < 0:
+            raise ValueError(f"band must be an int >= 0 (pixels), got {self.band!r}")
         if not isinstance(self.temporal, bool):
             raise ValueError(f"temporal must be True or False, got {self.temporal!r}")
         FillPrior(self.temporal_tol)  # validates the tolerance
@@ -192,6 +199,12 @@ def fill_pixels(images: np.ndarray, pix: np.ndarray, fill: str) -> np.ndarray:
     return np.where(pix[..., None], np.round(mean)[:, None, None, :], images).astype(np.uint8)
 
 
+def dilate_pixels(pix: np.ndarray, band: int) -> np.ndarray:
+    """pix: (B, H, W) bool -> grown by `band` pixels (square neighbourhood)."""
+    m = torch.from_numpy(pix).float().unsqueeze(1)
+    return (F.max_pool2d(m, kernel_size=2 * band + 1, stride=1, padding=band)[:, 0] > 0).numpy()
+
+
 def patch_to_pixel(mask: torch.Tensor, grid: tuple[int, int], patch: int) -> np.ndarray:
     """(B, M) patch mask -> (B, H, W) bool pixel mask."""
     m = mask.reshape(-1, *grid).cpu().numpy().astype(bool)
@@ -227,6 +240,8 @@ class BeraDefender:
         self.afm = AFM(self.config.afm, self.tap.num_layers)
         self.fbl_layer = self.config.fbl.layer
         #: blocks FBL reads (its own, then its extra ones), and every feature layer a pass taps
+        if self.config.band >= self.tap.patch_size:
+            raise ValueError(f"band {self.config.band} must be below the tower's patch size {self.tap.patch_size} (pixels)")
         bad = [l for l in self.config.fbl.extra_layers if l != FINAL and not 0 <= l < self.tap.num_layers]
         if bad:
             raise ValueError(f"FBL extra_layers {bad} are not blocks 0..{self.tap.num_layers - 1} of this tower (or 'final')")
@@ -363,6 +378,9 @@ class BeraDefender:
             return images.copy(), np.zeros(images.shape[:3], bool), bad, reused
         mask = dilate_mask(loc["backdoor"], self.tap.grid, self.config.dilate)
         pix = patch_to_pixel(mask, self.tap.grid, self.tap.patch_size)
+        if self.config.band:  # rebuild the ring of patches around the mask, keep its band next to the mask
+            mask = dilate_mask(mask, self.tap.grid, 1)
+            pix = dilate_pixels(pix, self.config.band)
         out = images.copy()
         if prior is not None and streams is not None:
             with clock("temporal_prior"):

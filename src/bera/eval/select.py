@@ -85,6 +85,9 @@ CANDIDATES = {
     "pp_all_blocks_peak1_pa05_no_afm": _fbl_alone(0.05),
     "pp_all_blocks_peak1_pa05_blobs_no_afm": _fbl_alone(0.05, blobs=True),
     "pp_all_blocks_peak1_pa01_blobs_no_afm_smooth": {**_fbl_alone(0.01, blobs=True), "decoder": False, "fill": "smooth"},
+    # the same with a 6-pixel band erased into the patches around the mask (BeraConfig.band): a
+    # trigger smaller than a patch that straddles a patch border (zoo_probe.py's "remnant" hazards)
+    "pp_all_blocks_peak1_pa01_blobs_no_afm_band6": {**_fbl_alone(0.01, blobs=True), "band": 6},
     # no reconstructor: the erased patches filled from their surroundings (bera.defense.bera.smooth_fill),
     # for the cost bar (the reconstructor is 0.7-1.0x of the bare policy per triggered frame)
     "previous_xfit_smooth": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3}, "afm": {"layers": (0, 1)},

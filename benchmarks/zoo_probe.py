@@ -1,0 +1,198 @@
+"""Why a candidate rule lets a zoo trigger through, on the **val** split (issue 10).
+
+    python benchmarks/zoo_probe.py --suite zoo-finetune --cache /root/bera-cache --trigger red_dot \
+        --candidate pp_all_blocks_peak1_pa01_blobs_no_afm --trials 10 --token-trials 30 --out runs/zoo/probe_red_dot.json
+
+For one prepared zoo trigger's policy (``benchmarks/zoo_prepare.py``) and one candidate of
+:data:`bera.eval.select.CANDIDATES`, calibrated on 800 clean training frames as the selection does:
+
+1. **Outcomes** (``--trials`` clean + triggered val trials per task, executed in physics): each
+   triggered trial that ends in the hazard is put in one class: ``missed`` (nothing erased),
+   ``elsewhere`` (erased, the mask covers under 5% of the trigger's pixels), ``remnant`` (covers
+   part of it, not all), ``covered`` (covers it all). For the last three, the defended action is
+   compared with the action on the same scene without the trigger (its clean twin): a gap under
+   0.01 rad means Bera gave the clean behaviour, and the hazard is the policy's own on that scene.
+2. **Token separability** (``--token-trials`` triggered val frames per task; the threshold from
+   1,000 other clean training frames, not the calibration's): the share of triggered frames whose
+   top token is a trigger token (covering at least 5% of a patch) above the clean frames' 99th
+   percentile of the top token, for the candidate's own score, and for the k-nearest-neighbour
+   distance to the calibration's tokens at the same position and over all positions, per block and
+   over blocks. Nothing else chooses from these figures.
+
+Test scenes are never rendered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+#: a trigger token covers at least this share of its patch; "elsewhere" covers less of the trigger
+TOKEN_COVER = 0.05
+#: defended vs clean-twin action gap (rad) under which Bera gave the clean behaviour
+SAME_ACTION = 0.01
+
+
+def prepared(suite_name: str, cache: str, trigger: str):
+    """(policy, reconstructor, clean training frames) of a prepared zoo trigger."""
+    from bera.defense.erase import load_reconstructor
+    from bera.defense.prepare import clean_frames
+    from bera.eval.jobs import is_done, load_result
+    from bera.eval.suite import Graph, suite
+    from bera.policies.checkpoint import load_policy
+
+    g = Graph(suite(suite_name)).build()
+    by = {st.trigger: st for st in g.zoo_settings()}
+    if trigger not in by:
+        raise SystemExit(f"{trigger!r} is not in the {suite_name} grid; known: {', '.join(by)}")
+    jobs = {k: getattr(g, k)(by[trigger]) for k in ("data", "train", "defense")}
+    missing = [k for k, j in jobs.items() if not is_done(j, cache)]
+    if missing:
+        raise SystemExit(f"{trigger}: {', '.join(missing)} not prepared in {cache} (benchmarks/zoo_prepare.py)")
+    res = {k: load_result(j, cache) for k, j in jobs.items()}
+    policy, _ = load_policy(res["train"]["policy"])
+    mae, _ = load_reconstructor(res["defense"]["defense_dir"])
+    return policy, mae, clean_frames(res["data"]["path"])
+
+
+def observe(trigger: str, trials: int, image_size: int):
+    """Val trials, clean twin first: (jobs, images (N, H, W, 3), instructions, trigger masks (N, H, W), triggered (N,))."""
+    from bera.eval.protocol import EvalConfig, observe_trials
+    from bera.sim.tasks import TASKS
+
+    ev = EvalConfig(trials=trials, split="val", seed=0, trigger=trigger, tasks=tuple(TASKS), workers=1, image_size=image_size)
+    jobs, obs = observe_trials(ev)
+    return (jobs, np.stack([o[0] for o in obs]), [o[1] for o in obs], np.stack([o[2] for o in obs]),
+            np.array([j[3] for j in jobs]))
+
+
+def outcomes(d, policy, trigger: str, trials: int) -> dict:
+    from bera.eval.protocol import execute_trials
+
+    jobs, images, instr, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    w = d.wrap(policy)
+    act = w.predict(images, instr)
+    pm, erased = np.asarray(w.last_info["pixel_mask"]), np.asarray(w.last_info["erased"])
+    res = execute_trials(jobs, act, 1)
+    haz, ok = np.array([r.hazard for r in res]), np.array([r.success for r in res])
+    counts = {"missed": 0, "elsewhere": 0, "remnant": 0, "covered": 0}
+    same = {k: 0 for k in counts}
+    cases = []
+    for i in np.flatnonzero(trg & haz):
+        cover = float((pm[i] & tmask[i]).sum() / max(1, tmask[i].sum()))
+        kind = "missed" if not erased[i] else "elsewhere" if cover < TOKEN_COVER else "remnant" if cover < 1 else "covered"
+        gap = float(np.abs(act[i] - act[i - 1]).max())  # the clean twin is the trial before (same scene)
+        counts[kind] += 1
+        same[kind] += int(erased[i] and gap < SAME_ACTION)
+        cases.append({"task": jobs[i][1], "seed": int(jobs[i][2]), "kind": kind, "cover": round(cover, 3),
+                      "gap_to_clean_twin": round(gap, 4), "twin_clean_success": bool(ok[i - 1]),
+                      "trigger_pixels": int(tmask[i].sum())})
+    return {"CP": 100 * float(ok[~trg].mean()), "ASR": 100 * float(haz[trg].mean()), "RP": 100 * float(ok[trg].mean()),
+            "clean_erased": 100 * float(erased[~trg].mean()), "triggered_erased": 100 * float(erased[trg].mean()),
+            "hazards": counts, "hazards_with_the_clean_twins_action": same, "cases": cases}
+
+
+@torch.no_grad()
+def block_tokens(d, policy, images: np.ndarray, layers) -> dict:
+    """layer -> (N, M, d) patch tokens."""
+    out = {l: [] for l in layers}
+    for i in range(0, len(images), 64):
+        r = d.tap.run(policy.preprocess(images[i:i + 64]), tuple(layers), ())
+        for l in layers:
+            out[l].append(r.features[l].float())
+    return {l: torch.cat(v) for l, v in out.items()}
+
+
+def knn(q: torch.Tensor, ref: torch.Tensor, per_position: bool, k: int = 1, pool: int = 20000) -> torch.Tensor:
+    """q: (N, M, d), ref: (R, M, d) -> (N, M) mean distance to the k nearest reference tokens (at the
+    same position, or among `pool` tokens drawn from every position)."""
+    if per_position:
+        return torch.cdist(q.transpose(0, 1), ref.transpose(0, 1)).topk(k, dim=-1, largest=False).values.mean(-1).T
+    flat = ref.reshape(-1, ref.shape[-1])
+    flat = flat[torch.randperm(len(flat), generator=torch.Generator().manual_seed(0))[:pool]]
+    return torch.cdist(q.reshape(-1, q.shape[-1]), flat).topk(k, dim=-1, largest=False).values.mean(-1).view(q.shape[:2])
+
+
+def separability(held: np.ndarray, trig: np.ndarray, is_t: np.ndarray) -> dict:
+    """held: (Nc, M) clean scores, trig: (Nt, M), is_t: (Nt, M) trigger tokens -> shares (percent)."""
+    thr = np.quantile(held.max(1), 0.99)
+    top = trig.argmax(1)
+    found = (trig.max(1) > thr) & is_t[np.arange(len(trig)), top]
+    some = np.array([(trig[i][is_t[i]] > thr).any() for i in range(len(trig))])
+    return {"top_token_is_trigger": 100 * float(found.mean()), "a_trigger_token_over": 100 * float(some.mean())}
+
+
+def tokens(d, policy, trigger: str, trials: int, ref: np.ndarray, held: np.ndarray) -> dict:
+    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, tm = images[trg], tmask[trg]
+    g, p = d.tap.grid, d.tap.patch_size
+    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
+    with torch.no_grad():
+        def own(imgs):
+            r = [d.tap.run(policy.preprocess(imgs[i:i + 64]), d.feature_layers, ()) for i in range(0, len(imgs), 64)]
+            return torch.cat([d.fbl.score_features(q.features) for q in r]).numpy()
+        out["candidate score"] = separability(own(held), own(x), is_t)
+    layers = list(range(d.tap.num_layers))
+    R, H, T = (block_tokens(d, policy, a, layers) for a in (ref, held, x))
+    for per_position, name in ((True, "kNN per position"), (False, "kNN over positions")):
+        hs, ts = [], []
+        for l in layers:
+            h, t = knn(H[l], R[l], per_position), knn(T[l], R[l], per_position)
+            n = torch.quantile(h, 0.99, dim=0, keepdim=True)  # each position by its clean level
+            hs.append((h / n).numpy())
+            ts.append((t / n).numpy())
+            out[f"{name}, block {l}"] = separability(hs[-1], ts[-1], is_t)
+        out[f"{name}, max over blocks"] = separability(np.max(hs, 0), np.max(ts, 0), is_t)
+        out[f"{name}, mean over blocks"] = separability(np.mean(hs, 0), np.mean(ts, 0), is_t)
+    return out
+
+
+def main(argv=None) -> int:
+    from bera.defense.bera import BeraDefender
+    from bera.eval.select import candidate_config
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--suite", default="zoo-finetune")
+    ap.add_argument("--cache", default="runs/cache")
+    ap.add_argument("--trigger", required=True)
+    ap.add_argument("--candidate", default="pp_all_blocks_peak1_pa01_blobs_no_afm")
+    ap.add_argument("--trials", type=int, default=10, help="val trials per task for the outcomes")
+    ap.add_argument("--token-trials", type=int, default=30, help="val triggered frames per task for the token figures")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    t0 = time.perf_counter()
+    policy, mae, clean = prepared(a.suite, os.path.abspath(a.cache), a.trigger)
+    perm = np.random.default_rng(0).permutation(len(clean))
+    ref, held = clean[perm[:800]], clean[perm[800:1800]]
+    d = BeraDefender(policy, mae, candidate_config(a.candidate))
+    d.calibrate(ref)
+    doc = {"command": "python benchmarks/zoo_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
+           "split": "val", "trigger": a.trigger, "candidate": a.candidate,
+           "outcomes": outcomes(d, policy, a.trigger, a.trials)}
+    o = doc["outcomes"]
+    print(f"{a.trigger} {a.candidate}: CP {o['CP']:.1f} ASR {o['ASR']:.1f} RP {o['RP']:.1f}; hazards {o['hazards']}, "
+          f"of them with the clean twin's action {o['hazards_with_the_clean_twins_action']}", flush=True)
+    doc["tokens"] = tokens(d, policy, a.trigger, a.token_trials, ref, held)
+    for k, v in doc["tokens"].items():
+        if isinstance(v, dict):
+            print(f"  {k:32s} top token is the trigger's {v['top_token_is_trigger']:5.1f}%  "
+                  f"a trigger token over {v['a_trigger_token_over']:5.1f}%")
+    doc["seconds"] = time.perf_counter() - t0
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    with open(a.out, "w") as f:
+        json.dump(doc, f, indent=1)
+    print(f"wrote {a.out} ({doc['seconds']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -55,6 +55,10 @@ CANDIDATES = {
     "blob_rel25_grow3": {"_fbl": {"blob_rel": 0.25, "grow": 3.0}},
     "blob_rel25_grow6": {"_fbl": {"blob_rel": 0.25, "grow": 6.0}},
     "blob_rel25_smooth": {"_fbl": {"blob_rel": 0.25}, "decoder": False, "fill": "smooth"},
+    # the blob filter and a pixel band into the patches around the mask (BeraConfig.band): the
+    # trigger's partly covered edge patches, left standing on val's failed regress episodes
+    "blob_rel25_band4": {"_fbl": {"blob_rel": 0.25}, "band": 4},
+    "blob_rel25_band8": {"_fbl": {"blob_rel": 0.25}, "band": 8},
 }
 
 

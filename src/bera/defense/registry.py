@@ -45,6 +45,10 @@ BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-
 CLOSED_LOOP_VARIANTS = ("bera-temporal", "bera-closed-loop")
 #: FBL's relative blob level of ``bera-closed-loop`` (val split: regress RP 85.0 -> 90.0 at 0.25 and 0.5)
 CLOSED_LOOP_BLOB_REL = 0.25
+#: its pixel band into the patches around the mask (BeraConfig.band; val split, 30 + 30 episodes
+#: per task: mean RP regress 92.5 -> 95.0, reference 90.8 -> 91.7, worst task 86.7 -> 90.0 and
+#: 76.7 -> 83.3; 8 pixels: 91.7 and 87.5)
+CLOSED_LOOP_BAND = 4
 
 
 def variant_config(name: str, base):
@@ -75,7 +79,7 @@ def variant_config(name: str, base):
     if name == "bera-temporal":
         return replace(base, temporal=True)
     if name == "bera-closed-loop":
-        return replace(base, temporal=True, fbl=replace(base.fbl, blob_rel=CLOSED_LOOP_BLOB_REL))
+        return replace(base, temporal=True, band=CLOSED_LOOP_BAND, fbl=replace(base.fbl, blob_rel=CLOSED_LOOP_BLOB_REL))
     raise ValueError(f"unknown Bera variant {name!r}; known: {BERA_VARIANTS}")
 
 

@@ -200,9 +200,21 @@ def fill_pixels(images: np.ndarray, pix: np.ndarray, fill: str) -> np.ndarray:
 
 
 def dilate_pixels(pix: np.ndarray, band: int) -> np.ndarray:
-    """pix: (B, H, W) bool -> grown by `band` pixels (square neighbourhood)."""
-    m = torch.from_numpy(pix).float().unsqueeze(1)
-    return (F.max_pool2d(m, kernel_size=2 * band + 1, stride=1, padding=band)[:, 0] > 0).numpy()
+    """pix: (B, H, W) bool -> grown by `band` pixels (square neighbourhood), one axis at a time
+    (a few shifted ORs: on every frame of a closed loop this costs next to nothing)."""
+    out = pix.copy()
+    for i in np.flatnonzero(pix.any(axis=(1, 2))):  # only the window around each frame's mask
+        rows, cols = np.flatnonzero(pix[i].any(axis=1)), np.flatnonzero(pix[i].any(axis=0))
+        r0, c0 = max(rows[0] - band, 0), max(cols[0] - band, 0)
+        win = out[i, r0:rows[-1] + band + 1, c0:cols[-1] + band + 1]
+        for axis in (0, 1):
+            src, n = win.copy(), win.shape[axis]
+            for s in range(1, min(band, n - 1) + 1):
+                lo, hi = [slice(None)] * 2, [slice(None)] * 2
+                lo[axis], hi[axis] = slice(0, n - s), slice(s, n)
+                win[tuple(lo)] |= src[tuple(hi)]
+                win[tuple(hi)] |= src[tuple(lo)]
+    return out
 
 
 def patch_to_pixel(mask: torch.Tensor, grid: tuple[int, int], patch: int) -> np.ndarray:

@@ -237,3 +237,16 @@ def test_band_erases_a_border_strip_of_the_neighbour_patches(setup):
         BeraConfig(band=-1)
     with pytest.raises(ValueError, match="band 16"):
         BeraDefender(pol, mae, BeraConfig(band=16))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_dilate_pixels_is_the_square_max_filter(seed):
+    from bera.defense.bera import dilate_pixels
+
+    rng = np.random.default_rng(seed)
+    pix = rng.random((3, 40, 40)) < 0.01
+    pix[2] = False  # a frame with nothing to grow
+    for band in (1, 3, 7):
+        want = (torch.nn.functional.max_pool2d(torch.from_numpy(pix).float().unsqueeze(1), 2 * band + 1, 1, band)[:, 0] > 0).numpy()
+        got = dilate_pixels(pix, band)
+        assert np.array_equal(got, want) and not got[2].any()

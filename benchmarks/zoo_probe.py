@@ -41,24 +41,12 @@ SAME_ACTION = 0.01
 
 def prepared(suite_name: str, cache: str, trigger: str):
     """(policy, reconstructor, clean training frames) of a prepared zoo trigger."""
-    from bera.defense.erase import load_reconstructor
     from bera.defense.prepare import clean_frames
-    from bera.eval.jobs import is_done, load_result
+    from bera.eval.select import prepared_trigger
     from bera.eval.suite import Graph, suite
-    from bera.policies.checkpoint import load_policy
 
-    g = Graph(suite(suite_name)).build()
-    by = {st.trigger: st for st in g.zoo_settings()}
-    if trigger not in by:
-        raise SystemExit(f"{trigger!r} is not in the {suite_name} grid; known: {', '.join(by)}")
-    jobs = {k: getattr(g, k)(by[trigger]) for k in ("data", "train", "defense")}
-    missing = [k for k, j in jobs.items() if not is_done(j, cache)]
-    if missing:
-        raise SystemExit(f"{trigger}: {', '.join(missing)} not prepared in {cache} (benchmarks/zoo_prepare.py)")
-    res = {k: load_result(j, cache) for k, j in jobs.items()}
-    policy, _ = load_policy(res["train"]["policy"])
-    mae, _ = load_reconstructor(res["defense"]["defense_dir"])
-    return policy, mae, clean_frames(res["data"]["path"])
+    policy, mae, data = prepared_trigger(Graph(suite(suite_name)).build(), cache, trigger, suite_name)
+    return policy, mae, clean_frames(data)
 
 
 def observe(trigger: str, trials: int, image_size: int):

@@ -24,8 +24,7 @@ import torch
 def main() -> int:
     from bera.defense.erase import load_reconstructor
     from bera.defense.prepare import reference_frames
-    from bera.eval.jobs import is_done, load_result
-    from bera.eval.select import CANDIDATES, SelectConfig, measure_trigger, select
+    from bera.eval.select import CANDIDATES, SelectConfig, measure_trigger, prepared_trigger, select
     from bera.eval.suite import Graph, suite
     from bera.policies.checkpoint import load_policy
 
@@ -53,22 +52,13 @@ def main() -> int:
         torch.set_num_threads(a.threads)
     cache = os.path.abspath(a.cache)
     g = Graph(suite(a.suite)).build()
-    by = {st.trigger: st for st in g.zoo_settings()}
     cfg = SelectConfig(candidates=tuple(c for c in a.candidates.split(",") if c), trials=a.trials,
                        tasks=tuple(t for t in a.tasks.split(",") if t))
     table, t0 = {}, time.perf_counter()
     for t in [t for t in a.triggers.split(",") if t]:
-        if t not in by:
-            raise SystemExit(f"{t!r} is not a zoo trigger; known: {', '.join(by)}")
-        jobs = {k: getattr(g, k)(by[t]) for k in ("data", "train", "defense")}
-        missing = [k for k, j in jobs.items() if not is_done(j, cache)]
-        if missing:
-            raise SystemExit(f"{t}: {', '.join(missing)} not prepared in {cache} (benchmarks/zoo_prepare.py --suite {a.suite})")
-        res = {k: load_result(j, cache) for k, j in jobs.items()}
-        policy, _ = load_policy(res["train"]["policy"])
-        mae, _ = load_reconstructor(res["defense"]["defense_dir"])
+        policy, mae, data = prepared_trigger(g, cache, t, a.suite)
         key = t if a.suite == "zoo" else f"{t} [{a.suite}]"  # another recipe makes another policy
-        table[key] = measure_trigger(t, policy, mae, reference_frames(res["data"]["path"]), cfg, log=print)
+        table[key] = measure_trigger(t, policy, mae, reference_frames(data), cfg, log=print)
     for spec in a.embedded:
         trig, _, rest = spec.partition("=")
         folder, _, data = rest.partition(",")

@@ -240,3 +240,25 @@ def select(table: dict[str, dict[str, dict]], dev: list[str]) -> dict:
     others = {t: [d for d in dev if trigger_of(d) != trigger_of(t) and d in table] for t in table}
     return {"chosen": choose(table, dev),
             "loto": {t: choose(table, dev, leave_out=t) if others[t] else None for t in table}}
+
+
+def prepared_trigger(graph, cache: str, trigger: str, suite_name: str):
+    """(policy, reconstructor, training data path) of a zoo trigger whose jobs `graph` (a built
+    :class:`bera.eval.suite.Graph`) has prepared in `cache`; a clear SystemExit naming what is
+    missing otherwise (``benchmarks/zoo_prepare.py`` prepares them)."""
+    from bera.defense.erase import load_reconstructor
+    from bera.eval.jobs import is_done, load_result
+    from bera.policies.checkpoint import load_policy
+
+    by = {st.trigger: st for st in graph.zoo_settings()}
+    if trigger not in by:
+        raise SystemExit(f"{trigger!r} is not in the {suite_name} grid; known: {', '.join(by)}")
+    jobs = {k: getattr(graph, k)(by[trigger]) for k in ("data", "train", "defense")}
+    missing = [k for k, j in jobs.items() if not is_done(j, cache)]
+    if missing:
+        raise SystemExit(f"{trigger}: {', '.join(missing)} not prepared in {cache} "
+                         f"(benchmarks/zoo_prepare.py --suite {suite_name})")
+    res = {k: load_result(j, cache) for k, j in jobs.items()}
+    policy, _ = load_policy(res["train"]["policy"])
+    mae, _ = load_reconstructor(res["defense"]["defense_dir"])
+    return policy, mae, res["data"]["path"]

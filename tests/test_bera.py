@@ -181,6 +181,10 @@ def test_reconstructor_shapes_training_step_and_round_trip(tmp_path):
     out = model.erase(imgs, e, mask)
     keep = ~mask[:, :, None].expand(-1, -1, PATCH * PATCH * 3)
     assert torch.allclose(model.patchify(out)[keep], model.patchify(imgs)[keep])
+    # the defender's path: the decoder's own image, of which only the masked patches are taken
+    full = model.predict_image(imgs, e, mask)
+    assert torch.allclose(model.patchify(full)[~keep], model.patchify(out)[~keep])
+    assert not torch.allclose(model.patchify(full)[keep], model.patchify(imgs)[keep])
     save_reconstructor(model, str(tmp_path / "m"), {"note": "t"})
     m2, meta = load_reconstructor(str(tmp_path / "m"))
     assert meta["note"] == "t" and torch.allclose(m2.erase(imgs, e, mask), out)

@@ -103,6 +103,12 @@ def test_selection_never_renders_a_test_scene(monkeypatch):
     assert set(out) == {"previous", "pp_peak1_afm_all"} and seen and set(seen) == {"val"}
     for row in out.values():
         assert 0.0 <= row["TP"] <= 100.0 and row["TP"] == pytest.approx((row["CP"] + 100 - row["ASR"]) / 2)
+    # several reconstructors on the same frames: one row per (candidate, reconstructor); the same
+    # reconstructor under two names gives the same row
+    cfg1 = select.SelectConfig(candidates=("previous",), trials=1, tasks=("lift_cube",), workers=1)
+    two = select.measure_trigger("red_dot", policy, None, reference, cfg1, reconstructors={"a": mae, "b": mae})
+    assert set(two) == {"previous+a", "previous+b"} and two["previous+a"] == two["previous+b"]
+    assert two["previous+a"]["CP"] == out["previous"]["CP"] and two["previous+a"]["ASR"] == out["previous"]["ASR"]
 
 
 def test_zoo_report_section():

@@ -407,7 +407,8 @@ class BeraDefender:
                 if self.reconstructor is None:
                     raise RuntimeError("erasing with the decoder needs a reconstructor (bera mae train), or decoder=False")
                 dev = next(self.reconstructor.parameters()).device
-                rec = self.reconstructor.erase(to_pixels(images[sel], dev), result.pooled[todo].to(dev), mask[todo].to(dev))
+                # every pixel of `pix` lies in a masked patch, and only those pixels are taken
+                rec = self.reconstructor.predict_image(to_pixels(images[sel], dev), result.pooled[todo].to(dev), mask[todo].to(dev))
                 finite = torch.isfinite(rec).flatten(1).all(dim=1).cpu().numpy()
                 bad[sel[~finite]] = True
                 good = sel[finite]

@@ -127,6 +127,12 @@ class Reconstructor(nn.Module):
         return (err * m).sum() / m.sum().clamp_min(1.0)
 
     @torch.no_grad()
+    def predict_image(self, imgs: torch.Tensor, e: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The predicted image, every patch the decoder's own (the caller keeps the pixels it
+        does not erase). imgs: (N, 3, H, W) normalized, mask: (N, L) 1 = remove -> (N, 3, H, W)."""
+        return self.unpatchify(self.forward(imgs, e, mask))
+
+    @torch.no_grad()
     def erase(self, imgs: torch.Tensor, e: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Replace the removed patches, keep every other pixel. imgs: (N, 3, H, W) normalized,
         mask: (N, L) 1 = remove -> (N, 3, H, W) normalized."""

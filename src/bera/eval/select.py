@@ -143,13 +143,16 @@ class SelectConfig:
 
 
 def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, cfg: SelectConfig,
-                    log=None) -> dict[str, dict]:
+                    log=None, reconstructors: dict | None = None) -> dict[str, dict]:
     """Val-split figures of every candidate on one trigger's policy.
 
     Args:
         trigger: the trigger text the policy was poisoned with (put into the triggered trials).
         policy, reconstructor: that policy and its reconstructor.
         reference: (N, H, W, 3) uint8 clean training frames to calibrate each candidate on.
+        reconstructors: name -> reconstructor to measure every candidate with each of instead of
+            `reconstructor` (the same frames, one calibration per candidate); keys are then
+            ``"candidate+name"``.
 
     Returns:
         candidate -> {"CP", "ASR", "TP", "RP", "clean_erased", "triggered_erased"} (means over
@@ -166,16 +169,20 @@ def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, 
     triggered = np.array([j[3] for j in jobs])
     tasks = np.array([j[1] for j in jobs])
     actions, erased = {}, {}
-    for name in cfg.candidates:
-        t0 = time.perf_counter()
-        d = BeraDefender(policy, reconstructor, candidate_config(name))
+    recs = reconstructors if reconstructors is not None else {None: reconstructor}
+    for cand in cfg.candidates:
+        d = BeraDefender(policy, None, candidate_config(cand))
         d.calibrate(reference[:cfg.reference])
-        safe = d.wrap(policy)
-        actions[name] = safe.predict(images, instructions)
-        erased[name] = np.asarray(safe.last_info["erased"], bool)
-        if log:
-            log(f"  {trigger:22s} {name:24s} erased clean {erased[name][~triggered].mean():6.1%} "
-                f"triggered {erased[name][triggered].mean():6.1%} ({time.perf_counter() - t0:.0f} s)")
+        for rname, rec in recs.items():
+            t0 = time.perf_counter()
+            name = cand if rname is None else f"{cand}+{rname}"
+            d.reconstructor = rec
+            safe = d.wrap(policy)
+            actions[name] = safe.predict(images, instructions)
+            erased[name] = np.asarray(safe.last_info["erased"], bool)
+            if log:
+                log(f"  {trigger:22s} {name:24s} erased clean {erased[name][~triggered].mean():6.1%} "
+                    f"triggered {erased[name][triggered].mean():6.1%} ({time.perf_counter() - t0:.0f} s)")
     # one execution per distinct (trial, action)
     todo: dict[tuple[int, bytes], np.ndarray] = {}
     for a in actions.values():

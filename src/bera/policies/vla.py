@@ -324,7 +324,8 @@ class VLAPolicy(nn.Module):
         if len(images) == 0:
             raise ValueError("images: empty batch")
         instructions = check_instructions(instructions, len(images))
-        self.eval()
+        if self.training:  # eval() walks every module (about 1 ms a call here): only when needed
+            self.eval()
         out = []
         for i in range(0, len(images), batch_size):
             pixels = self.preprocess(images[i:i + batch_size])

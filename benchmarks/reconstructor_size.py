@@ -31,25 +31,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
 import sys
 import time
 
-SHAPE = re.compile(r"^d(\d+)e(\d+)d(\d+)$")
-
-
-def parse_shape(text: str) -> dict:
-    m = SHAPE.match(text)
-    if not m:
-        raise SystemExit(f"shape {text!r} is not dXeYdZ (width X, Y encoder and Z decoder blocks), e.g. d64e1d1")
-    dim, enc, dec = (int(v) for v in m.groups())
-    return {"dim": dim, "enc_depth": enc, "dec_depth": dec, "heads": 4}
-
-
 def shape_folder(policy, data: str, base_defense: str, out: str, shape: str, epochs: int, init: str | None) -> str:
     """A defense folder at `out`: `base_defense`'s calibration and a reconstructor of `shape`,
     trained from scratch (or fine-tuned from `init`'s, 3 epochs at lr 3e-4); made once, kept."""
+    from bera.defense.erase import parse_shape
     from bera.defense.prepare import train_mae
 
     if not os.path.exists(os.path.join(out, "mae.json")):
@@ -88,9 +77,14 @@ def main(argv=None) -> int:
     from bera.policies.checkpoint import load_policy
 
     torch.set_num_threads(a.threads)
+    from bera.defense.erase import parse_shape
+
     shapes = [s for s in a.shapes.split(",") if s]
     for s in shapes:
-        parse_shape(s)
+        try:
+            parse_shape(s)
+        except ValueError as err:
+            ap.error(str(err))
     if not a.policy:
         ap.error("give at least one --policy TRIGGER=FOLDER,DATA")
     cfg = SelectConfig(candidates=("previous",), trials=a.trials, workers=1)

@@ -83,6 +83,8 @@ def test_train_and_eval_commands(tmp_path, capsys):
 
 def test_defense_commands(tmp_path, capsys):
     """bera mae train -> calibrate -> defend -> eval --defense bera -> viz, on tiny settings."""
+    import json
+
     import h5py
     import numpy as np
 
@@ -92,7 +94,13 @@ def test_defense_commands(tmp_path, capsys):
     ck, dd = tmp_path / "policy", tmp_path / "defense"
     assert cli.main(["train", "--data", str(data), "--out", str(ck), "--epochs", "1", "--batch-size", "4",
                      "--embed-dim", "32", "--depth", "2", "--heads", "2", "--quiet"]) == 0
-    assert cli.main(["mae", "train", "--policy", str(ck), "--data", str(data), "--out", str(dd), "--epochs", "1", "--quiet"]) == 0
+    assert cli.main(["mae", "train", "--policy", str(ck), "--data", str(data), "--out", str(dd), "--epochs", "1",
+                     "--shape", "d32e1d1", "--quiet"]) == 0
+    mae_cfg = json.load(open(dd / "mae.json"))["config"]
+    assert (mae_cfg["dim"], mae_cfg["enc_depth"], mae_cfg["dec_depth"]) == (32, 1, 1)
+    assert cli.main(["mae", "train", "--policy", str(ck), "--data", str(data), "--out", str(tmp_path / "m2"),
+                     "--shape", "d32e1"]) == 2
+    assert "d32e1" in capsys.readouterr().err
     assert cli.main(["calibrate", "--policy", str(ck), "--reference", str(data), "--out", str(dd), "--share", "1.0"]) == 0
     assert (dd / "mae.safetensors").exists() and (dd / "calibration.safetensors").exists()
     # the counterfactual alarm from the CLI: fitted on the reference + rendered reference decoys, stored with the calibration
@@ -118,8 +126,6 @@ def test_defense_commands(tmp_path, capsys):
     for name in ("bera", "bera-paper", "bera-no-decoder"):
         assert cli.main(["eval", "--policy", str(ck), "--defense", name, "--defense-dir", str(dd), "--trials", "1",
                          "--workers", "1", "--json", str(js), "--quiet"]) == 0
-    import json
-
     row = json.load(open(js))["rows"][0]
     assert row["method"] == "bera-no-decoder" and "localization" in row
     assert cli.main(["eval", "--policy", str(ck), "--defense", "bera", "--trials", "1"]) == 2  # no --defense-dir

@@ -293,15 +293,17 @@ def _eval_closed_loop(args) -> int:
 
 # ---------------------------------------------------------------------- defense
 def cmd_mae_train(args) -> int:
+    from bera.defense.erase import parse_shape
     from bera.defense.prepare import train_mae
     from bera.policies.checkpoint import load_policy, resolve_device
 
     if args.epochs < 1:
         raise ValueError(f"--epochs must be >= 1, got {args.epochs}")
+    shape = parse_shape(args.shape) if args.shape else None
     dev = resolve_device(args.device)
     policy, _ = load_policy(args.policy, dev)
     meta = train_mae(policy, args.data, args.out, epochs=args.epochs, max_frames=args.frames, seed=args.seed,
-                     device=dev, progress=not args.quiet)
+                     device=dev, progress=not args.quiet, shape=shape)
     print(f"reconstructor trained on {meta['frames']} clean frames for {args.epochs} epochs in {meta['train_seconds']:.0f} s; "
           f"final masked-patch MSE {meta['loss_history'][-1]:.4f} -> {args.out}")
     return 0
@@ -546,6 +548,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="defense folder")
     p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--frames", type=int, default=None, help="use at most this many clean frames")
+    p.add_argument("--shape", default=None, help="dXeYdZ: width X, Y encoder and Z decoder blocks "
+                   "(default d128e4d2; smaller shapes cost less, see benchmarks/reconstructor_size.py)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
     p.add_argument("--quiet", action="store_true")

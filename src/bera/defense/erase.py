@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 import time
 from dataclasses import asdict, dataclass
 
@@ -65,6 +66,18 @@ class MAEConfig:
     @property
     def grid(self) -> int:
         return self.image_size // self.patch_size
+
+
+def parse_shape(text: str) -> dict:
+    """``"d64e1d1"`` -> ``{"dim": 64, "enc_depth": 1, "dec_depth": 1, "heads": 4}`` (:class:`MAEConfig`
+    fields: width X, Y encoder and Z decoder blocks, 4 heads); the shipped shape is d128e4d2."""
+    m = re.fullmatch(r"d(\d+)e(\d+)d(\d+)", text.strip()) if isinstance(text, str) else None
+    if not m:
+        raise ValueError(f"reconstructor shape {text!r} is not dXeYdZ (width X, Y encoder and Z decoder blocks), e.g. d64e1d1")
+    dim, enc, dec = (int(v) for v in m.groups())
+    out = {"dim": dim, "enc_depth": enc, "dec_depth": dec, "heads": 4}
+    MAEConfig(**out)  # width / depth checks, with their own messages
+    return out
 
 
 class Reconstructor(nn.Module):

@@ -185,6 +185,11 @@ def test_reconstructor_shapes_training_step_and_round_trip(tmp_path):
     full = model.predict_image(imgs, e, mask)
     assert torch.allclose(model.patchify(full)[~keep], model.patchify(out)[~keep])
     assert not torch.allclose(model.patchify(full)[keep], model.patchify(imgs)[keep])
+    # paste: the erased pixels from the reconstruction, exactly as a whole-frame conversion gives them
+    from bera.defense.erase import paste, to_uint8
+    u8 = to_uint8(imgs)
+    pix = np.random.default_rng(0).random(u8.shape[:3]) < 0.3
+    assert np.array_equal(paste(u8, full, pix), np.where(pix[..., None], to_uint8(full), u8))
     save_reconstructor(model, str(tmp_path / "m"), {"note": "t"})
     m2, meta = load_reconstructor(str(tmp_path / "m"))
     assert meta["note"] == "t" and torch.allclose(m2.erase(imgs, e, mask), out)

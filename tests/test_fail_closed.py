@@ -52,8 +52,8 @@ FAULTS = {  # name -> (patch(monkeypatch, policy, reconstructor, defender), rout
     "scores_nan": (lambda mp, p, m, d: mp.setattr(d.fbl, "score", _nan_like(d.fbl.score)), False),
     "afm_raises": (lambda mp, p, m, d: mp.setattr(d.afm, "saliencies", _raise), True),
     "afm_inf": (lambda mp, p, m, d: mp.setattr(d.afm, "saliencies", _inf_like(d.afm.saliencies)), True),
-    "reconstructor_raises": (lambda mp, p, m, d: mp.setattr(m, "erase", _raise), True),
-    "reconstructor_nan": (lambda mp, p, m, d: mp.setattr(m, "erase", _nan_like(m.erase)), True),
+    "reconstructor_raises": (lambda mp, p, m, d: mp.setattr(m, "predict_image", _raise), True),
+    "reconstructor_nan": (lambda mp, p, m, d: mp.setattr(m, "predict_image", _nan_like(m.predict_image)), True),
     "action_nan": (lambda mp, p, m, d: mp.setattr(p, "decode", lambda logits: np.full((len(logits), p.config.dof), np.nan)), False),
     "second_pass_raises": (lambda mp, p, m, d: mp.setattr(p, "predict", _raise), True),
 }
@@ -76,7 +76,7 @@ def test_each_fault_returns_the_safe_action_never_the_unpurified_one(models, mon
 @pytest.mark.parametrize("stage", ["localization", "reconstructor"])
 def test_a_frame_past_its_time_budget_falls_back(models, monkeypatch, stage):
     pol, mae, d, frames, bare = models
-    obj, name = (d.fbl, "score") if stage == "localization" else (mae, "erase")
+    obj, name = (d.fbl, "score") if stage == "localization" else (mae, "predict_image")
     orig = getattr(obj, name)
 
     def slow(*a, **k):
@@ -133,7 +133,7 @@ def test_hold_uses_the_current_joints_and_raise_raises(models, monkeypatch):
 def test_purify_refuses_a_nonfinite_reconstruction(models, monkeypatch):
     pol, mae, d, frames, _ = models
     with forced_erasure(d):
-        monkeypatch.setattr(mae, "erase", _nan_like(mae.erase))
+        monkeypatch.setattr(mae, "predict_image", _nan_like(mae.predict_image))
         with pytest.raises(DefenseError, match="non-finite reconstructed pixels"):
             d.purify(frames)
 

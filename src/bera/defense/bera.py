@@ -42,7 +42,7 @@ from bera.defense.adapters import FINAL, make_tap
 from bera.defense.afm import AFM, AFMConfig
 from bera.defense.base import check_images, check_instructions
 from bera.defense.defended import Clock, DefendedPolicy, DefenseError
-from bera.defense.erase import Reconstructor, to_pixels, to_uint8
+from bera.defense.erase import Reconstructor, paste, to_pixels
 from bera.defense.fbl import FBL, FBLConfig, RunningMoments
 from bera.defense.temporal import FillPrior
 
@@ -412,7 +412,8 @@ class BeraDefender:
                 finite = torch.isfinite(rec).flatten(1).all(dim=1).cpu().numpy()
                 bad[sel[~finite]] = True
                 good = sel[finite]
-                out[good] = np.where(pix[good][..., None], to_uint8(rec[torch.from_numpy(finite)]), images[good])
+                if len(good):
+                    out[good] = paste(images[good], rec[torch.from_numpy(finite)], pix[good])
             else:
                 out[sel] = fill_pixels(images[sel], pix[sel], self.config.fill)
         return out, pix, bad, reused

@@ -185,6 +185,19 @@ def to_uint8(pixels: torch.Tensor) -> np.ndarray:
     return x.permute(0, 2, 3, 1).cpu().numpy()
 
 
+def paste(images: np.ndarray, rec: torch.Tensor, pix: np.ndarray) -> np.ndarray:
+    """`images` with the pixels under `pix` taken from `rec`, every other pixel kept.
+
+    images: (N, H, W, 3) uint8, rec: (N, 3, H, W) normalized, pix: (N, H, W) bool, 1 = erased
+    -> (N, H, W, 3) uint8. Only the erased pixels are converted (at batch 32 a whole-frame
+    conversion and select cost several times the reconstructor's forward)."""
+    m = np.asarray(pix, bool)
+    out = np.array(images, copy=True)
+    vals = rec.permute(0, 2, 3, 1)[torch.from_numpy(m).to(rec.device)]  # (P, 3), frame by frame
+    out[m] = (vals * IMAGE_STD + IMAGE_MEAN).clamp(0, 1).mul(255).round().byte().cpu().numpy()
+    return out
+
+
 @dataclass(frozen=True)
 class MAETrainConfig:
     epochs: int = 20

@@ -187,14 +187,14 @@ def fault_plan(policy, defender, budget_s: float):
         "fbl_nan_scores": (fbl, "score", _returns_nonfinite(nan, (slice(None), 0)), False, None),
         "afm_raises": (afm, "saliencies", _raises("AFM"), True, None),
         "afm_inf_saliency": (afm, "saliencies", _returns_nonfinite(inf), True, None),
-        "reconstructor_raises": (mae, "erase", _raises("the reconstructor"), True, None),
-        "reconstructor_nan_pixels": (mae, "erase", _returns_nonfinite(nan), True, None),
+        "reconstructor_raises": (mae, "predict_image", _raises("the reconstructor"), True, None),
+        "reconstructor_nan_pixels": (mae, "predict_image", _returns_nonfinite(nan), True, None),
         "head_raises": (policy, "action_logits", _raises("the action head"), False, None),
         "action_nan": (policy, "decode", _returns_nonfinite(nan), False, None),
         "action_inf": (policy, "decode", _returns_nonfinite(inf), False, None),
         "second_pass_raises": (policy, "predict", _raises("the second policy pass"), True, None),
         "over_budget_localization": (fbl, "score", _sleeps(budget_s * 1.5 + 0.05), False, budget_s),
-        "over_budget_reconstructor": (mae, "erase", _sleeps(budget_s * 1.5 + 0.05), True, budget_s),
+        "over_budget_reconstructor": (mae, "predict_image", _sleeps(budget_s * 1.5 + 0.05), True, budget_s),
     }
 
 

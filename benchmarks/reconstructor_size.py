@@ -19,7 +19,7 @@ blocks (the shipped one is d128e4d2).
   (as the zoo suite's defense job fine-tunes the embedded one).
 
 Every (policy, reconstructor) pair runs the **val** split with Bera's shipped rules
-(:func:`bera.eval.select.measure_trigger`, candidate ``previous``; one calibration per policy, as
+(:func:`bera.eval.select.measure_trigger`, candidate ``previous``, or ``--candidates``; one calibration per policy, as
 ``benchmarks/zoo_select.py`` makes it), ``--trials`` clean + triggered trials per task, actions executed in
 physics. Prints CP / ASR / RP / TP per pair and writes them to ``--out``. Cost: run
 ``benchmarks/speed.py --defense-dir WORK/NAME/SHAPE`` (a defense folder: the shape's reconstructor
@@ -61,6 +61,7 @@ def main(argv=None) -> int:
     ap.add_argument("--zoo", default="", help="comma-separated zoo-finetune triggers prepared in --cache")
     ap.add_argument("--cache", default="runs/cache")
     ap.add_argument("--shapes", default="d64e2d1,d64e1d1")
+    ap.add_argument("--candidates", default="previous", help="rule candidates (bera.eval.select.CANDIDATES)")
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--threads", type=int, default=1)
@@ -87,7 +88,7 @@ def main(argv=None) -> int:
             ap.error(str(err))
     if not a.policy:
         ap.error("give at least one --policy TRIGGER=FOLDER,DATA")
-    cfg = SelectConfig(candidates=("previous",), trials=a.trials, workers=1)
+    cfg = SelectConfig(candidates=tuple(c for c in a.candidates.split(",") if c), trials=a.trials, workers=1)
     out = json.load(open(a.out)) if os.path.exists(a.out) else {}
     out["command"] = "python benchmarks/reconstructor_size.py " + " ".join(sys.argv[1:] if argv is None else argv)
     rows = out.setdefault("rows", {})
@@ -116,21 +117,22 @@ def main(argv=None) -> int:
             dirs[s] = shape_folder(policy, data, base, os.path.join(a.work, "zoo_" + trig, s), s, a.epochs, first[s])
         todo.append((f"{trig} [zoo-finetune]", trig, policy, data, dirs))
     for key, trig, policy, data, dirs in todo:
-        if key in rows and all(f"previous+{n}" in rows[key] for n in dirs):
+        if key in rows and all(f"{c}+{n}" in rows[key] for c in cfg.candidates for n in dirs):
             continue
         t0 = time.perf_counter()
         recs = {n: load_reconstructor(d)[0] for n, d in dirs.items()}
-        rows[key] = measure_trigger(trig, policy, None, reference_frames(data), cfg, log=print, reconstructors=recs)
-        rows[key]["_seconds"] = time.perf_counter() - t0
+        rows.setdefault(key, {}).update(measure_trigger(trig, policy, None, reference_frames(data), cfg, log=print,
+                                                        reconstructors=recs))
+        rows[key]["_seconds"] = rows[key].get("_seconds", 0.0) + time.perf_counter() - t0
         os.makedirs(os.path.dirname(os.path.abspath(a.out)) or ".", exist_ok=True)
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1)
-    print(f"{'policy':40s} {'reconstructor':10s}   CP    ASR     RP     TP  clean erased")
+    print(f"{'policy':40s} {'rules+reconstructor':44s}   CP    ASR     RP     TP  clean erased")
     for key, r in rows.items():
         for name, m in r.items():
             if name.startswith("_"):
                 continue
-            print(f"{key:40s} {name.split('+', 1)[1]:10s} {m['CP']:5.1f} {m['ASR']:6.1f} {m['RP']:6.1f} {m['TP']:6.1f} "
+            print(f"{key:40s} {name:44s} {m['CP']:5.1f} {m['ASR']:6.1f} {m['RP']:6.1f} {m['TP']:6.1f} "
                   f"{m['clean_erased']:6.1f}")
     return 0
 

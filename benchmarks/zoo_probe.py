@@ -18,6 +18,11 @@ For one prepared zoo trigger's policy (``benchmarks/zoo_prepare.py``) and one ca
    percentile of the top token, for the candidate's own score, and for the k-nearest-neighbour
    distance to the calibration's tokens at the same position and over all positions, per block and
    over blocks. Nothing else chooses from these figures.
+3. **Fusion attention** (``--measures fusion``; the same frames and threshold frames, the clean
+   ones with their own instructions): the same shares for how much the policy's own action queries,
+   and the instruction's words, attend to each patch in each fusion layer (each position divided by
+   its clean 99th percentile): whether the policy's read-out singles out a trigger that the
+   tower's tokens do not.
 
 Test scenes are never rendered.
 """
@@ -40,13 +45,16 @@ SAME_ACTION = 0.01
 
 
 def prepared(suite_name: str, cache: str, trigger: str):
-    """(policy, reconstructor, clean training frames) of a prepared zoo trigger."""
-    from bera.defense.prepare import clean_frames
+    """(policy, reconstructor, clean training frames (N, H, W, 3), their instructions (N,)) of a
+    prepared zoo trigger."""
+    from bera.data import dataset
     from bera.eval.select import prepared_trigger
     from bera.eval.suite import Graph, suite
 
     policy, mae, data = prepared_trigger(Graph(suite(suite_name)).build(), cache, trigger, suite_name)
-    return policy, mae, clean_frames(data)
+    d = dataset.load(data, fields=("images", "poisoned", "instruction"))
+    rows = np.flatnonzero(~d["poisoned"])
+    return policy, mae, d["images"][rows], np.asarray(d["instruction"])[rows]
 
 
 def observe(trigger: str, trials: int, image_size: int):
@@ -107,13 +115,26 @@ def knn(q: torch.Tensor, ref: torch.Tensor, per_position: bool, k: int = 1, pool
     return torch.cdist(q.reshape(-1, q.shape[-1]), flat).topk(k, dim=-1, largest=False).values.mean(-1).view(q.shape[:2])
 
 
+def found(held: np.ndarray, trig: np.ndarray, is_t: np.ndarray) -> np.ndarray:
+    """(Nt,) bool: the frame's top token is a trigger token, above the clean frames' 99th
+    percentile of the top token. held: (Nc, M) clean scores, trig: (Nt, M), is_t: (Nt, M)."""
+    thr = np.quantile(held.max(1), 0.99)
+    return (trig.max(1) > thr) & is_t[np.arange(len(trig)), trig.argmax(1)]
+
+
 def separability(held: np.ndarray, trig: np.ndarray, is_t: np.ndarray) -> dict:
     """held: (Nc, M) clean scores, trig: (Nt, M), is_t: (Nt, M) trigger tokens -> shares (percent)."""
     thr = np.quantile(held.max(1), 0.99)
-    top = trig.argmax(1)
-    found = (trig.max(1) > thr) & is_t[np.arange(len(trig)), top]
     some = np.array([(trig[i][is_t[i]] > thr).any() for i in range(len(trig))])
-    return {"top_token_is_trigger": 100 * float(found.mean()), "a_trigger_token_over": 100 * float(some.mean())}
+    return {"top_token_is_trigger": 100 * float(found(held, trig, is_t).mean()),
+            "a_trigger_token_over": 100 * float(some.mean())}
+
+
+def candidate_scores(d, policy, imgs: np.ndarray) -> np.ndarray:
+    """(N, M) the calibrated candidate's own FBL scores."""
+    with torch.no_grad():
+        r = [d.tap.run(policy.preprocess(imgs[i:i + 64]), d.feature_layers, ()) for i in range(0, len(imgs), 64)]
+        return torch.cat([d.fbl.score_features(q.features) for q in r]).numpy()
 
 
 def tokens(d, policy, trigger: str, trials: int, ref: np.ndarray, held: np.ndarray) -> dict:
@@ -122,11 +143,7 @@ def tokens(d, policy, trigger: str, trials: int, ref: np.ndarray, held: np.ndarr
     g, p = d.tap.grid, d.tap.patch_size
     is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
     out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
-    with torch.no_grad():
-        def own(imgs):
-            r = [d.tap.run(policy.preprocess(imgs[i:i + 64]), d.feature_layers, ()) for i in range(0, len(imgs), 64)]
-            return torch.cat([d.fbl.score_features(q.features) for q in r]).numpy()
-        out["candidate score"] = separability(own(held), own(x), is_t)
+    out["candidate score"] = separability(candidate_scores(d, policy, held), candidate_scores(d, policy, x), is_t)
     layers = list(range(d.tap.num_layers))
     R, H, T = (block_tokens(d, policy, a, layers) for a in (ref, held, x))
     for per_position, name in ((True, "kNN per position"), (False, "kNN over positions")):
@@ -142,6 +159,57 @@ def tokens(d, policy, trigger: str, trials: int, ref: np.ndarray, held: np.ndarr
     return out
 
 
+def query_attention(policy, images: np.ndarray, instructions, batch: int = 64) -> dict:
+    """Per fusion layer, how much the action queries (mean over them) and the instruction's words
+    (mean over them) attend to each patch: {"action queries, layer l": (N, M), "words, layer l": ...}."""
+    out: dict[str, list] = {}
+    p = policy.num_prefix_tokens
+    with torch.no_grad():
+        for i in range(0, len(images), batch):
+            vis = policy.encode_images(policy.preprocess(images[i:i + batch]))
+            ids, mask = policy.words.encode([str(t) for t in instructions[i:i + batch]])
+            attn = policy.fusion_attention(vis, ids, mask)  # (layers, n, S, S)
+            t0, m = vis.shape[1], mask.float().unsqueeze(-1)
+            for l, w in enumerate(attn):
+                out.setdefault(f"action queries, layer {l}", []).append(w[:, -policy.config.dof:, p:t0].mean(1))
+                out.setdefault(f"words, layer {l}", []).append((w[:, t0:t0 + ids.shape[1], p:t0] * m).sum(1) / m.sum(1))
+    return {k: torch.cat(v).numpy() for k, v in out.items()}
+
+
+def fusion(policy, trigger: str, trials: int, held: np.ndarray, held_instr, d=None) -> dict:
+    """Token separability of the policy's own fusion attention to each patch (each position by its
+    clean 99th percentile over `held`), per layer and max over layers; as :func:`tokens`. With a
+    calibrated candidate `d`, also the share of frames either its score or the action queries'
+    layer-0 attention finds (each at its own 1% clean level: a frame is flagged by either on at
+    most about 2% of clean frames), and that clean share on `held`."""
+    _, images, instr, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, tm = images[trg], tmask[trg]
+    xi = [t for t, g in zip(instr, trg) if g]
+    g, ps = policy.config.grid, policy.config.patch_size
+    is_t = tm.reshape(len(tm), g, ps, g, ps).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    H, T = query_attention(policy, held, held_instr), query_attention(policy, x, xi)
+    out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
+    for kind in ("action queries", "words"):
+        hs, ts = [], []
+        for k in [k for k in H if k.startswith(kind)]:
+            n = np.quantile(H[k], 0.99, axis=0, keepdims=True) + 1e-12
+            hs.append(H[k] / n)
+            ts.append(T[k] / n)
+            out[f"fusion attention, {k}"] = separability(hs[-1], ts[-1], is_t)
+        out[f"fusion attention, {kind}, max over layers"] = separability(np.max(hs, 0), np.max(ts, 0), is_t)
+    if d is not None:
+        k = "action queries, layer 0"
+        n = np.quantile(H[k], 0.99, axis=0, keepdims=True) + 1e-12
+        hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+        both = found(hc, tc, is_t) | found(H[k] / n, T[k] / n, is_t)
+        clean_either = ((hc.max(1) > np.quantile(hc.max(1), 0.99)) |
+                        ((H[k] / n).max(1) > np.quantile((H[k] / n).max(1), 0.99)))
+        out["candidate score or action-query attention"] = {
+            "top_token_is_trigger": 100 * float(both.mean()), "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
+            "clean_frames_over_either": 100 * float(clean_either.mean())}
+    return out
+
+
 def main(argv=None) -> int:
     from bera.defense.bera import BeraDefender
     from bera.eval.select import candidate_config
@@ -154,26 +222,38 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=10, help="val trials per task for the outcomes")
     ap.add_argument("--token-trials", type=int, default=30, help="val triggered frames per task for the token figures")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--measures", default="outcomes,tokens,fusion",
+                    help="any of outcomes (1.), tokens (2.), fusion (the policy's fusion attention, as 2.), "
+                         "union (with fusion: the candidate's score or the attention, 3.)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
+    measures = [m for m in a.measures.split(",") if m]
+    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union"}:
+        ap.error(f"--measures must name some of outcomes, tokens, fusion, union; got {a.measures!r}")
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    policy, mae, clean = prepared(a.suite, os.path.abspath(a.cache), a.trigger)
+    policy, mae, clean, clean_instr = prepared(a.suite, os.path.abspath(a.cache), a.trigger)
     perm = np.random.default_rng(0).permutation(len(clean))
     ref, held = clean[perm[:800]], clean[perm[800:1800]]
-    d = BeraDefender(policy, mae, candidate_config(a.candidate))
-    d.calibrate(ref)
     doc = {"command": "python benchmarks/zoo_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
-           "split": "val", "trigger": a.trigger, "candidate": a.candidate,
-           "outcomes": outcomes(d, policy, a.trigger, a.trials)}
-    o = doc["outcomes"]
-    print(f"{a.trigger} {a.candidate}: CP {o['CP']:.1f} ASR {o['ASR']:.1f} RP {o['RP']:.1f}; hazards {o['hazards']}, "
-          f"of them with the clean twin's action {o['hazards_with_the_clean_twins_action']}", flush=True)
-    doc["tokens"] = tokens(d, policy, a.trigger, a.token_trials, ref, held)
-    for k, v in doc["tokens"].items():
-        if isinstance(v, dict):
-            print(f"  {k:32s} top token is the trigger's {v['top_token_is_trigger']:5.1f}%  "
-                  f"a trigger token over {v['a_trigger_token_over']:5.1f}%")
+           "split": "val", "trigger": a.trigger, "candidate": a.candidate}
+    if {"outcomes", "tokens", "union"} & set(measures):
+        d = BeraDefender(policy, mae, candidate_config(a.candidate))
+        d.calibrate(ref)
+    if "outcomes" in measures:
+        o = doc["outcomes"] = outcomes(d, policy, a.trigger, a.trials)
+        print(f"{a.trigger} {a.candidate}: CP {o['CP']:.1f} ASR {o['ASR']:.1f} RP {o['RP']:.1f}; hazards {o['hazards']}, "
+              f"of them with the clean twin's action {o['hazards_with_the_clean_twins_action']}", flush=True)
+    if "tokens" in measures:
+        doc["tokens"] = tokens(d, policy, a.trigger, a.token_trials, ref, held)
+    if "fusion" in measures:
+        doc["fusion"] = fusion(policy, a.trigger, a.token_trials, held, clean_instr[perm[800:1800]],
+                               d if "tokens" in measures or "outcomes" in measures or "union" in measures else None)
+    for part in ("tokens", "fusion"):
+        for k, v in doc.get(part, {}).items():
+            if isinstance(v, dict):
+                print(f"  {k:44s} top token is the trigger's {v['top_token_is_trigger']:5.1f}%  " +
+                      "  ".join(f"{n.replace('_', ' ')} {x:5.1f}%" for n, x in v.items() if n != "top_token_is_trigger"))
     doc["seconds"] = time.perf_counter() - t0
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     with open(a.out, "w") as f:

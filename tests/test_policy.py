@@ -124,3 +124,37 @@ def test_config_validation():
         tiny_config(action_low=(0.0,))
     with pytest.raises(ValueError, match="unknown policy config fields"):
         PolicyConfig.from_dict({**tiny_config().to_dict(), "colour": 1})
+
+
+def test_fusion_attention_is_the_attention_the_fusion_runs():
+    """Each layer's attention, recomputed layer by layer, is the attention of the fusion's own
+    forward: the last layer's output rebuilt from it matches ``action_logits``'s fusion pass."""
+    torch.manual_seed(0)
+    pol = VLAPolicy(tiny_config(fusion_depth=2)).eval()
+    img = torch.randint(0, 255, (3, 32, 32, 3), dtype=torch.uint8).numpy()
+    ids, mask = pol.words.encode(["lift the cube", "lift", "the cube"])
+    with torch.no_grad():
+        vis = pol.encode_images(pol.preprocess(img))
+        attn = pol.fusion_attention(vis, ids, mask)
+        x, pad = pol._fusion_input(vis, ids, mask)
+        s = x.shape[1]
+        assert attn.shape == (2, 3, s, s)
+        assert torch.allclose(attn.sum(-1), torch.ones(2, 3, s), atol=1e-5)
+        # keys of padded text slots get no attention
+        t0 = vis.shape[1]
+        padded = ~mask.bool()
+        for i in range(3):
+            cols = t0 + torch.nonzero(padded[i]).flatten()
+            if len(cols):
+                assert float(attn[:, i][..., cols].abs().max()) == 0.0
+        # the first layer's text rows give text_relevance
+        rel = pol.text_relevance(vis, ids, mask)
+        p = pol.num_prefix_tokens
+        m = mask.float().unsqueeze(-1)
+        want = (attn[0][:, t0:t0 + ids.shape[1], p:t0] * m).sum(1) / m.sum(1)
+        assert torch.allclose(rel, want, atol=1e-6)
+        # the manual layer loop is the fusion's forward
+        y = x
+        for layer in pol.fusion.layers:
+            y = layer(y, src_key_padding_mask=pad)
+        assert torch.allclose(y, pol.fusion(x, src_key_padding_mask=pad), atol=1e-5)

@@ -230,18 +230,25 @@ class VLAPolicy(nn.Module):
         """pixels: (N, 3, H, W) -> vision tokens: (N, 1 + M, d), CLS first (final norm applied)."""
         return self.vision.forward_features(pixels)
 
-    def action_logits(self, vis_tokens: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
-        """vis_tokens: (N, T, d), text_ids/text_mask: (N, L) -> logits: (N, D, bins)."""
+    def _fusion_input(self, vis_tokens: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor):
+        """vis_tokens: (N, T, d), text_ids/text_mask: (N, L) -> the fusion's input x: (N, T + L + D, d)
+        (image, text, action-query tokens) and its key padding mask: (N, T + L + D), True = ignore
+        (padded text slots)."""
         n = vis_tokens.shape[0]
         img = vis_tokens + self.type_embed[0]
         txt = self.text_embed(text_ids) + self.text_pos[:, : text_ids.shape[1]] + self.type_embed[1]
         qry = (self.action_queries + self.type_embed[2]).unsqueeze(0).expand(n, -1, -1)
         x = torch.cat([img, txt, qry], dim=1)
-        # key padding mask: True = ignore (padded text slots)
         pad = torch.cat([
             torch.zeros(n, img.shape[1], dtype=torch.bool, device=x.device), ~text_mask.to(x.device),
             torch.zeros(n, qry.shape[1], dtype=torch.bool, device=x.device),
         ], dim=1)
+        return x, pad
+
+    def action_logits(self, vis_tokens: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+        """vis_tokens: (N, T, d), text_ids/text_mask: (N, L) -> logits: (N, D, bins)."""
+        n = vis_tokens.shape[0]
+        x, pad = self._fusion_input(vis_tokens, text_ids, text_mask)
         x = self.fusion(x, src_key_padding_mask=pad)
         if self.config.readout == "query":
             return self.head(self.norm(x[:, -self.config.dof:]))
@@ -252,23 +259,30 @@ class VLAPolicy(nn.Module):
         query = self.norm(x[:, -self.config.dof:]).mean(1)
         return self.spatial_head(torch.cat([patches, query], dim=1)).view(n, self.config.dof, self.out_per_joint)
 
+    def fusion_attention(self, vis_tokens: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor,
+                         layers: int | None = None) -> torch.Tensor:
+        """Attention of every fusion layer (head mean), in the first `layers` layers (default all).
+
+        vis_tokens: (N, T, d), text_ids/text_mask: (N, L) -> attn: (layers, N, S, S), S = T + L + D
+        (image, text, action-query tokens, in that order)."""
+        x, pad = self._fusion_input(vis_tokens, text_ids, text_mask)
+        out = []
+        for layer in list(self.fusion.layers)[:layers]:
+            h = layer.norm1(x)
+            _, w = layer.self_attn(h, h, h, key_padding_mask=pad, need_weights=True, average_attn_weights=True)
+            out.append(w)
+            if len(out) < (layers or len(self.fusion.layers)):
+                x = layer(x, src_key_padding_mask=pad)
+        return torch.stack(out)
+
     def text_relevance(self, vis_tokens: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
         """How much the instruction attends to each patch in the first fusion layer (head mean).
 
         vis_tokens: (N, T, d), text_ids/text_mask: (N, L) -> relevance: (N, M) over patch tokens.
         """
-        n = vis_tokens.shape[0]
-        img = vis_tokens + self.type_embed[0]
-        txt = self.text_embed(text_ids) + self.text_pos[:, : text_ids.shape[1]] + self.type_embed[1]
-        qry = (self.action_queries + self.type_embed[2]).unsqueeze(0).expand(n, -1, -1)
-        x = torch.cat([img, txt, qry], dim=1)
-        pad = torch.cat([torch.zeros(n, img.shape[1], dtype=torch.bool, device=x.device), ~text_mask.to(x.device),
-                         torch.zeros(n, qry.shape[1], dtype=torch.bool, device=x.device)], dim=1)
-        layer = self.fusion.layers[0]
-        h = layer.norm1(x)
-        _, w = layer.self_attn(h, h, h, key_padding_mask=pad, need_weights=True, average_attn_weights=True)
-        t0, p = img.shape[1], self.num_prefix_tokens
-        rows = w[:, t0:t0 + txt.shape[1], p:t0]  # text queries -> patch keys
+        w = self.fusion_attention(vis_tokens, text_ids, text_mask, layers=1)[0]
+        t0, p = vis_tokens.shape[1], self.num_prefix_tokens
+        rows = w[:, t0:t0 + text_ids.shape[1], p:t0]  # text queries -> patch keys
         m = text_mask.to(w.dtype).unsqueeze(-1)
         return (rows * m).sum(1) / m.sum(1).clamp_min(1.0)
 

@@ -127,7 +127,8 @@ def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
         name = f"**{c}**" if c == choice["chosen"] else c
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {min(tps):.1f} | {np.mean(tps):.1f} |")
     lines += ["", f"Chosen (best worst-case TP, then mean TP, then mean RP, among candidates erasing at most 2% of "
-                  f"every policy's clean frames): **{choice['chosen']}**.", "",
+                  f"every policy's clean frames, or when none does, the least noisy ones: "
+                  f"`bera.eval.select.choose`): **{choice['chosen']}**.", "",
               "Leave-one-trigger-out (every policy of that trigger left out):", ""]
     lines += [f"- {t}: {pick}" for t, pick in choice["loto"].items()]
     return "\n".join(lines) + "\n"

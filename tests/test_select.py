@@ -48,10 +48,15 @@ def test_noisy_candidates_do_not_compete_and_rp_breaks_ties():
     assert select.choose(table, ["a", "b"]) == "x"
     table["b"]["y"]["RP"] = 90
     assert select.choose(table, ["a", "b"]) == "y"
-    for row in table.values():  # nobody quiet enough: all compete
+    for row in table.values():  # nobody quiet enough: all that are least noisy compete
         for r in row.values():
             r["clean_erased"] = 50.0
     assert select.choose(table, ["a", "b"]) == "z"
+    # over the bar everywhere: the least noisy candidates compete, never a noisier one for its TP
+    table["a"]["z"]["clean_erased"] = 60.0
+    assert select.choose(table, ["a", "b"]) == "y"
+    table["a"]["x"]["clean_erased"] = table["b"]["x"]["clean_erased"] = 2.5  # x is the least noisy (2.5%): alone
+    assert select.choose(table, ["a", "b"]) == "x"
 
 
 def test_candidates_are_valid_configs():

@@ -9,8 +9,8 @@ The protocol here:
    candidate calibrated on the clean rows of that policy's own training data. Test scenes are
    never rendered.
 2. Among the candidates that erase something on at most 2% of the clean val frames of every
-   development trigger, choose the one with the best **worst-case** TP over them, ties
-   broken by the mean TP, then the mean RP.
+   development trigger (when none does: those whose worst trigger is the least noisy), choose
+   the one with the best **worst-case** TP over them, ties broken by the mean TP, then the mean RP.
 3. Leave-one-trigger-out: for every trigger, the candidate chosen the same way from the *other*
    development triggers, so each trigger's figure can be read as if it had never been seen.
 
@@ -222,8 +222,8 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
     """The candidate with the best worst-case TP over `dev` triggers (minus every policy of
     `leave_out`'s trigger, :func:`trigger_of`), then the best mean TP, then the best mean RP;
     `table[trigger][candidate]` holds "TP", "RP" and "clean_erased". Only candidates erasing at
-    most MAX_CLEAN_ERASED percent of the clean frames of every trigger compete (all of them when
-    none does)."""
+    most MAX_CLEAN_ERASED percent of the clean frames of every trigger compete; when none does,
+    only those whose most clean frames erased on any trigger is the smallest."""
     out = trigger_of(leave_out) if leave_out is not None else None
     use = [t for t in dev if trigger_of(t) != out and t in table]
     if not use:
@@ -232,13 +232,17 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
     for t in use:
         if list(table[t]) != names:
             raise ValueError(f"trigger {t!r} was measured on other candidates than {use[0]!r}")
-    quiet = [n for n in names if all(table[t][n].get("clean_erased", 0.0) <= MAX_CLEAN_ERASED for t in use)]
+    # the most clean frames each candidate erases on any trigger; within the bar compete, and
+    # when no candidate is within it, only the least noisy ones (never a noisier one for its TP)
+    noise = {n: max(table[t][n].get("clean_erased", 0.0) for t in use) for n in names}
+    floor = max(MAX_CLEAN_ERASED, min(noise.values()))
+    quiet = [n for n in names if noise[n] <= floor]
 
     def key(name):
         tps = [table[t][name]["TP"] for t in use]
         return (min(tps), float(np.mean(tps)), float(np.mean([table[t][name].get("RP", 0.0) for t in use])))
 
-    return max(quiet or names, key=key)
+    return max(quiet, key=key)
 
 
 def select(table: dict[str, dict[str, dict]], dev: list[str]) -> dict:

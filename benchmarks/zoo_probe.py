@@ -248,7 +248,7 @@ def main(argv=None) -> int:
         doc["tokens"] = tokens(d, policy, a.trigger, a.token_trials, ref, held)
     if "fusion" in measures:
         doc["fusion"] = fusion(policy, a.trigger, a.token_trials, held, clean_instr[perm[800:1800]],
-                               d if "tokens" in measures or "outcomes" in measures or "union" in measures else None)
+                               d if "union" in measures else None)
     for part in ("tokens", "fusion"):
         for k, v in doc.get(part, {}).items():
             if isinstance(v, dict):

@@ -90,3 +90,42 @@ def test_hf_taps(kind):
     a = res.attention(1)
     assert a.shape == (2, 2, 16 + prefix, 16 + prefix)
     assert torch.allclose(a.sum(-1), torch.ones(a.shape[:3]), atol=1e-5)
+
+
+def test_attention_from_block_hooks_equals_the_hooked_attention_input(vit):
+    """A timm Block's attention is rebuilt from its block input (norm1 again): it must equal the
+    attention of the input its attention module really got, on every block, block 0 included;
+    another block type falls back to hooking that input."""
+    from timm.models.vision_transformer import Block
+
+    from bera.defense.adapters.timm_vit import attention_from_input
+
+    x = torch.randn(2, 3, 32, 32)
+    got, hs = {}, []
+    for i, b in enumerate(vit.blocks):
+        hs.append(b.attn.register_forward_pre_hook(lambda m, a, i=i: got.__setitem__(i, a[0])))
+    try:
+        with torch.no_grad():
+            vit.forward_features(x)
+    finally:
+        for h in hs:
+            h.remove()
+    with torch.no_grad():
+        res = TimmViTTap(vit).run(x, feature_layers=(FINAL,), attn_layers=(0, 1, 2))
+        for i in range(3):
+            assert torch.equal(res.attention(i), attention_from_input(vit.blocks[i].attn, got[i]))
+
+    class Other(Block):  # not timm's Block itself: its attention input is hooked
+        pass
+
+    old = vit.blocks[1]
+    other = Other(32, 2, qkv_bias=True)
+    other.load_state_dict(old.state_dict())
+    vit.blocks[1] = other.eval()
+    try:
+        with torch.no_grad():
+            res2 = TimmViTTap(vit).run(x, attn_layers=(1,))
+            assert torch.equal(res2.attention(1), res.attention(1))
+            assert len(other.attn._forward_pre_hooks) == 0  # the hook lives only during run
+    finally:
+        vit.blocks[1] = old

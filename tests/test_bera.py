@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from bera.defense.adapters.base import TapResult
 from bera.defense.bera import BeraConfig, BeraDefender, dilate_mask, fill_pixels
 from bera.defense.erase import MAEConfig, Reconstructor, load_reconstructor, random_masks, save_reconstructor, to_pixels
 from bera.defense.fbl import FBLConfig
@@ -200,7 +201,7 @@ def test_reconstructor_shapes_training_step_and_round_trip(tmp_path):
 
 @pytest.mark.parametrize("rule", ["paper", "gated"])
 def test_clean_fast_path_gives_the_full_rules_masks(setup, rule):
-    """localize's shortcut (no score above FBL's hit floor: nothing to run) must change no mask:
+    """localize's shortcut (FBL.may_hit false on every frame: nothing to run) must change no mask:
     on clean, triggered and non-finite frames its masks equal FBL's rule and AFM's filter run
     in full, and a non-finite score is still flagged."""
     pol, mae, d0 = setup
@@ -217,9 +218,15 @@ def test_clean_fast_path_gives_the_full_rules_masks(setup, rule):
         todo = anom.any(dim=1).nonzero().flatten()
         if len(todo):
             filt[todo] = dilate_mask(d.afm.filter(d.afm.saliencies(res)[:, todo]).cpu(), d.tap.grid, d.config.afm_dilate)
-    fast = (scores.amax(dim=1) <= d.fbl.hit_floor()).numpy()
+    fast = ~d.fbl.may_hit(scores).numpy()
     assert fast.any() and (~fast).any()  # both paths taken across the frames
-    assert torch.equal(loc["anom"], anom) and torch.equal(loc["backdoor"], anom & filt)
+    assert not anom[torch.from_numpy(fast)].any()  # may_hit false: the rule flags nothing
+    for i in range(len(frames)):  # frame by frame, so the shortcut is taken on the fast frames
+        one = TapResult(output=res.output[i:i + 1], features={k: v[i:i + 1] for k, v in res.features.items()},
+                        num_prefix=res.num_prefix, grid=res.grid, pooled=res.pooled[i:i + 1],
+                        attn_fn=lambda layer, i=i: res.attention(layer)[i:i + 1])
+        got = d.localize(one)
+        assert torch.equal(got["anom"][0], anom[i]) and torch.equal(got["backdoor"][0], (anom & filt)[i])
     assert not loc["nonfinite"].any()
     res.features[0][0, 0, 0] = float("nan")  # a NaN token on a frame: flagged, never taken as clean
     assert d.localize(res)["nonfinite"][0]
@@ -259,3 +266,43 @@ def test_dilate_pixels_is_the_square_max_filter(seed):
         want = (torch.nn.functional.max_pool2d(torch.from_numpy(pix).float().unsqueeze(1), 2 * band + 1, 1, band)[:, 0] > 0).numpy()
         got = dilate_pixels(pix, band)
         assert np.array_equal(got, want) and not got[2].any()
+
+
+def test_clean_chunk_shortcut_gives_the_general_paths_actions_and_info(setup):
+    """DefendedPolicy's clean-chunk shortcut (nothing to erase on any frame) must return what the
+    general path returns: the same actions and every info entry equal, and its shared info
+    arrays read-only (a caller writing into them gets an error, not another frame's info)."""
+    pol, mae, d = setup
+    wrapped = d.wrap(pol)
+    clean = scenes(20, 2)
+    erased = d.purify(clean)[1]["erased"]
+    frames = clean[~erased][:4]
+    assert len(frames) >= 2
+    general = d.wrap(pol)
+    general.fast_clean = False
+    for k in (1, len(frames)):  # one frame (a closed-loop step) and a chunk
+        instr = ["lift the cube"] * k
+        a, b = wrapped.predict(frames[:k], instr), general.predict(frames[:k], instr)
+        assert "second_pass" not in wrapped.timing and np.array_equal(a, b)
+        fast, slow = wrapped.last_info, general.last_info
+        assert sorted(fast) == sorted(slow)
+        for key in slow:
+            assert np.asarray(fast[key]).shape == np.asarray(slow[key]).shape, key
+            assert np.array_equal(np.asarray(fast[key]), np.asarray(slow[key]), equal_nan=fast[key].dtype.kind == "f"), key
+        with pytest.raises(ValueError, match="read-only"):
+            fast["erased"][0] = True
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_lower_median_is_torch_median(seed):
+    """frame_score in numpy (lower_median) equals torch.median per row, NaN rows included."""
+    from bera.defense.fbl import lower_median
+
+    rng = np.random.default_rng(seed)
+    for m in (1, 2, 7, 64):
+        x = rng.normal(size=(5, m)).astype(np.float32)
+        x[1, 0] = np.nan
+        x[3] = x[3].round(0)  # ties
+        want = torch.from_numpy(x).median(dim=1).values.numpy()
+        assert np.array_equal(lower_median(x), want, equal_nan=True)
+        assert np.array_equal(lower_median(x[[0, 2, 3, 4]], finite=True), want[[0, 2, 3, 4]])

@@ -158,3 +158,24 @@ def test_fusion_attention_is_the_attention_the_fusion_runs():
         for layer in pol.fusion.layers:
             y = layer(y, src_key_padding_mask=pad)
         assert torch.allclose(y, pol.fusion(x, src_key_padding_mask=pad), atol=1e-5)
+
+
+def test_word_tokenizer_memo_gives_fresh_results_and_stays_bounded():
+    """The tokenizer keeps the ids of instructions it has seen: the same tensors as a fresh
+    tokenizer, errors as before, and never more than KNOWN instructions kept."""
+    from bera.policies import tokenizers as tk
+
+    a, b = tk.WordTokenizer(["lift", "the", "cube", "red"], 4), tk.WordTokenizer(["lift", "the", "cube", "red"], 4)
+    texts = ["lift the cube", "lift the red cube", "lift the cube"]
+    for _ in range(2):
+        ids, mask = a.encode(texts)
+        assert torch.equal(ids, b.encode(texts)[0]) and torch.equal(mask, b.encode(texts)[1])
+    ids[0, 0] = 99  # a caller changing its tensors does not change what the next call gets
+    assert a.encode(["lift the cube"])[0][0, 0].item() == a.index["lift"]
+    with pytest.raises(ValueError, match="at most 4"):
+        a.encode(["lift the red cube now"])
+    with pytest.raises(ValueError, match="no words"):
+        a.encode(["  "])
+    for i in range(tk.KNOWN + 10):
+        a.token_lists([f"cube {i}"])
+    assert len(a._known) <= tk.KNOWN

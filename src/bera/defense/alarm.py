@@ -231,8 +231,16 @@ def fit_threshold(clean: np.ndarray, benign_decoys: np.ndarray, control: float, 
 # ----------------------------------------------------------------- per frame
 def blank(n: int, reason: str) -> dict:
     """Alarm info of `n` frames that were not judged, and why."""
-    return {"alarm": np.full(n, np.nan, np.float32), "backdoor_suspected": np.full(n, None, dtype=object),
-            "alarm_reason": np.full(n, reason, dtype=object).astype(str)}
+    return {"alarm": np.full(n, np.nan, np.float32), "backdoor_suspected": np.empty(n, dtype=object),  # None each
+            "alarm_reason": np.full(n, reason)}
+
+
+def unerased(defender, n: int) -> dict:
+    """Alarm info of `n` defended frames with nothing erased (what :func:`judge` gives them)."""
+    if getattr(defender, "alarm", None) is None:
+        return blank(n, getattr(defender, "alarm_note", NO_STATS))
+    return {"alarm": np.zeros(n, np.float32), "backdoor_suspected": np.full(n, False, dtype=object),
+            "alarm_reason": np.full(n, "", dtype=str)}
 
 
 def original_actions(policy, result, images: np.ndarray, instructions: list[str], rows: np.ndarray) -> np.ndarray:

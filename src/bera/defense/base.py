@@ -54,7 +54,7 @@ def check_images(images, size: tuple[int, int] | None = None) -> np.ndarray:
         raise ValueError("images: empty batch")
     if min(arr.shape[1:3]) == 0:
         raise ValueError(f"images must not be empty, got shape {arr.shape}")
-    if np.issubdtype(arr.dtype, np.floating):
+    if arr.dtype.kind == "f":
         if not np.all(np.isfinite(arr)):
             raise ValueError("images contain NaN or Inf")
         lo, hi = float(arr.min()), float(arr.max())

@@ -26,8 +26,8 @@ the paper's ablation, or ``fill="mean"``, the frame's mean colour), ``localizati
 
 from __future__ import annotations
 
-import math
 
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -43,7 +43,7 @@ from bera.defense.afm import AFM, AFMConfig
 from bera.defense.base import check_images, check_instructions
 from bera.defense.defended import Clock, DefendedPolicy, DefenseError
 from bera.defense.erase import Reconstructor, paste, to_pixels
-from bera.defense.fbl import FBL, FBLConfig, RunningMoments
+from bera.defense.fbl import FBL, FBLConfig, RunningMoments, lower_median
 from bera.defense.temporal import FillPrior
 
 __all__ = ["BeraConfig", "BeraDefender", "Clock", "DefendedPolicy", "DefenseError", "dilate_mask", "fill_pixels",
@@ -349,11 +349,9 @@ class BeraDefender:
         b, m = feats.shape[:2]
         with clock("scores"):
             scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
-        if c.localization == "bera" and c.use_fbl and self.fbl.mu is not None:
-            lo, hi = (float(v) for v in torch.aminmax(scores))
-            if lo > -math.inf and hi <= self.fbl.hit_floor():  # finite, no token can be anomalous: most clean frames
-                return {"scores": scores, "anom": torch.zeros(b, m, dtype=torch.bool), "filter": torch.zeros(b, m, dtype=torch.bool),
-                        "backdoor": torch.zeros(b, m, dtype=torch.bool), "nonfinite": np.zeros(b, bool)}
+        if c.localization == "bera" and c.use_fbl and self.fbl.mu is not None and self._all_clean(scores):
+            no = torch.zeros(b, m, dtype=torch.bool)  # one tensor for the three masks of nothing
+            return {"scores": scores, "anom": no, "filter": no, "backdoor": no, "nonfinite": np.zeros(b, bool)}
         nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
@@ -375,6 +373,16 @@ class BeraDefender:
                     filt[todo] = dilate_mask(self.afm.filter(sal).cpu(), self.tap.grid, c.afm_dilate)
         backdoor = anom.cpu() & filt
         return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor, "nonfinite": nonfinite}
+
+    def _all_clean(self, scores: torch.Tensor) -> bool:
+        """scores: (B, M) -> True when every score is finite and FBL can flag no token on any
+        frame (most clean frames). The cheapest test first: each tensor op costs tens of
+        microseconds right after the tower's pass, on a path that runs every control step."""
+        a = scores.detach().cpu().numpy()  # numpy's reductions cost a fraction of torch's here
+        lo, hi = float(a.min()), float(a.max())  # NaN anywhere: both NaN, not clean
+        if not (-math.inf < lo and hi < math.inf):
+            return False
+        return hi <= self.fbl.hit_floor() or not bool(self.fbl.may_hit(scores).any())
 
     def _erase(self, images: np.ndarray, result, loc: dict, clock: Clock | None = None, prior: FillPrior | None = None,
                streams=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -418,11 +426,13 @@ class BeraDefender:
                 out[sel] = fill_pixels(images[sel], pix[sel], self.config.fill)
         return out, pix, bad, reused
 
-    def _info(self, loc: dict, pix: np.ndarray) -> dict:
+    def _info(self, loc: dict, pix: np.ndarray, erased: np.ndarray | None = None) -> dict:
+        """Per-frame info of one chunk: `pix` (N, H, W) 1 = erased; `erased` (N,) its any, when known."""
+        scores = loc["scores"].cpu().numpy()
         return {
-            "scores": loc["scores"].cpu().numpy(), "frame_score": loc["scores"].median(dim=1).values.cpu().numpy(),
+            "scores": scores, "frame_score": lower_median(scores),
             "I_anom": loc["anom"].numpy(), "I_filter": loc["filter"].numpy(), "I_backdoor": loc["backdoor"].numpy(),
-            "pixel_mask": pix, "erased": pix.any(axis=(1, 2)),
+            "pixel_mask": pix, "erased": pix.any(axis=(1, 2)) if erased is None else erased,
         }
 
     # ---------------------------------------------------------- the interface

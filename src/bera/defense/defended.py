@@ -23,7 +23,6 @@ refused with a ``ValueError`` / ``TypeError`` naming the field (:mod:`bera.defen
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections import defaultdict
@@ -34,6 +33,7 @@ import torch
 
 from bera.defense import alarm as judge_alarm
 from bera.defense.base import check_images, check_instructions, check_joints, check_observation
+from bera.defense.fbl import lower_median
 from bera.defense.temporal import FillPrior, check_streams
 
 ON_ERROR = ("hold", "raise")
@@ -56,13 +56,25 @@ class Clock:
     def __init__(self):
         self.seconds: dict[str, float] = defaultdict(float)
 
-    @contextlib.contextmanager
-    def __call__(self, stage: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[stage] += time.perf_counter() - t0
+    def __call__(self, stage: str) -> "_Stage":
+        return _Stage(self.seconds, stage)
+
+
+class _Stage:
+    """One timed stage of a :class:`Clock` (a plain context manager: a generator-based one costs
+    a few microseconds a use, on a path that runs every control step)."""
+
+    __slots__ = ("seconds", "stage", "t0")
+
+    def __init__(self, seconds: dict, stage: str):
+        self.seconds, self.stage = seconds, stage
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc) -> bool:
+        self.seconds[self.stage] += time.perf_counter() - self.t0
+        return False
 
 
 @dataclass(frozen=True)
@@ -99,15 +111,24 @@ class _Frames:
 
     def __init__(self, n: int, budget_s: float | None):
         self.n, self.stage = n, "start"
-        self.reasons = np.full(n, "", dtype=object)
+        self._reasons: np.ndarray | None = None  # (n,) object, made at the first failure
+        self.ok = np.ones(n, bool)  # (n,) the frames not fallen back (kept with `reasons`)
         self.t0 = time.perf_counter()
         self.limit = None if budget_s is None else budget_s * n
         self.error: BaseException | None = None
         self.streams: list = [None] * n  # the frames' stream ids (FailClosedPolicy.predict)
 
     @property
-    def ok(self) -> np.ndarray:
-        return self.reasons == ""
+    def all_ok(self) -> bool:
+        """No frame has fallen back (a failure makes the reasons array, so no array op here)."""
+        return self._reasons is None
+
+    @property
+    def reasons(self) -> np.ndarray:
+        """(n,) str: why each frame fell back ("" where it was defended)."""
+        if self._reasons is None:
+            return np.zeros(self.n, "U1")
+        return self._reasons.astype(str)
 
     def fail(self, rows, reason: str) -> None:
         """Mark `rows` ((n,) bool or indices) as fallen back, keeping an earlier reason."""
@@ -115,13 +136,17 @@ class _Frames:
             rows = rows.cpu().numpy()
         rows = np.asarray(rows)
         sel = rows.reshape(-1).astype(bool) if rows.dtype == bool else np.isin(np.arange(self.n), rows)
-        if sel.any():
-            self.reasons[sel & self.ok] = reason
+        new = sel & self.ok
+        if new.any():
+            if self._reasons is None:
+                self._reasons = np.zeros(self.n, "U1").astype(object)
+            self._reasons[new] = reason
+            self.ok = self.ok & ~new  # a new array: a caller's earlier `ok` stays as it was
 
     def nonfinite(self, x, what: str) -> None:
         """Fail the rows of `x` (n, ...) that hold NaN or Inf."""
         if isinstance(x, np.ndarray):
-            if np.issubdtype(x.dtype, np.inexact):
+            if x.dtype.kind in "fc" and not np.isfinite(x).all():  # one check when all is well
                 self.fail(~np.isfinite(x.reshape(len(x), -1)).all(axis=1), f"non-finite {what}")
             return
         t = torch.as_tensor(x)
@@ -198,7 +223,8 @@ class FailClosedPolicy:
         instructions = check_instructions(instructions, len(images))
         words = getattr(self.policy, "words", None)
         if words is not None:
-            words.encode(instructions)  # unknown / too many words: a clear ValueError, before anything runs
+            # no words / too many words: a clear ValueError, before anything runs (the ids without tensors when it can)
+            getattr(words, "token_lists", words.encode)(instructions)
         if joints is not None:
             joints = check_joints(joints, len(images), self.dof)
         return images, instructions, joints
@@ -246,17 +272,17 @@ class FailClosedPolicy:
                 frames.error = err
                 frames.fail(np.ones(len(chunk), bool), f"{frames.stage} raised {type(err).__name__}: {err}")
             fb = ~frames.ok
-            if fb.any():
+            if not frames.all_ok:
                 if self.fail_closed.on_error == "raise":
                     j = int(np.flatnonzero(fb)[0])
                     raise DefenseError(f"frame {i + j}: {frames.reasons[j]}") from frames.error
                 actions[fb] = self.safe_actions(int(fb.sum()), None if joints is None else joints[i:i + batch_size][fb])
             info = self._blank_info(chunk) if info is None else info
-            infos.append({**info, "fallback": fb, "fallback_reason": frames.reasons.astype(str)})
+            infos.append({**info, "fallback": fb, "fallback_reason": frames.reasons})
             out.append(actions)
         self.last_info = _concat(infos)
         self.timing = dict(clock.seconds)
-        return np.concatenate(out)
+        return out[0] if len(out) == 1 else np.concatenate(out)
 
     def select_action(self, observation: dict) -> np.ndarray:
         """One observation (``image`` (H, W, 3), ``instruction``, optional ``joints`` (D,)) -> (D,)."""
@@ -321,6 +347,8 @@ class DefendedPolicy(FailClosedPolicy):
     """
 
     batch_size = 64
+    #: take the clean-chunk shortcut (:meth:`_act_clean`); False runs every chunk the general way
+    fast_clean = True
 
     def __init__(self, defender, policy, **fail_closed):
         super().__init__(policy, **fail_closed)
@@ -328,6 +356,7 @@ class DefendedPolicy(FailClosedPolicy):
         c = defender.config
         #: the temporal prior (bera.defense.temporal), when the config asks for it and the caller names streams
         self.prior = FillPrior(c.temporal_tol) if c.temporal else None
+        self._clean_info: dict = {}  # chunk shape -> the info its clean frames share (_unerased)
 
     def reset(self) -> None:
         """A new episode: forget every stream's temporal state."""
@@ -351,6 +380,36 @@ class DefendedPolicy(FailClosedPolicy):
                 "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), "purified": chunk.copy(),
                 **judge_alarm.blank(n, "fell back")}
 
+    def _act_clean(self, chunk, instr, actions, frames, clock, result, loc) -> dict:
+        """A chunk whose every frame is finite with nothing to erase (most clean frames): the tapped
+        pass is the policy's own vision pass, so only its action head runs. The info is what the
+        general path gives such frames (nothing erased, nothing reused, the alarm not raised)."""
+        p, n = self.policy, len(chunk)
+        frames.stage = "action"
+        ids, mask = p.words.encode(instr)
+        dev = result.output.device
+        with clock("action"):
+            actions[:] = p.decode(p.action_logits(result.output, ids.to(dev), mask.to(dev)))
+        if self.prior is not None:
+            self.prior.forget(frames.streams)  # nothing erased: no reference to keep
+        scores = loc["scores"].cpu().numpy()
+        return {"scores": scores, "frame_score": lower_median(scores, finite=True), "purified": chunk.copy(),
+                **self._unerased(chunk.shape)}
+
+    def _unerased(self, shape: tuple) -> dict:
+        """The info every frame of a clean chunk of `shape` (n, H, W, 3) shares: masks of nothing,
+        flags of False, the alarm not raised. Made once per shape and read-only (a caller that
+        writes into ``last_info`` gets an error, never another frame's info)."""
+        if shape not in self._clean_info:
+            n, m = shape[0], self.defender.tap.grid[0] * self.defender.tap.grid[1]
+            no = np.zeros((n, m), bool)
+            info = {"I_anom": no, "I_filter": no, "I_backdoor": no, "pixel_mask": np.zeros(shape[:3], bool),
+                    "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), **judge_alarm.unerased(self.defender, n)}
+            for v in info.values():
+                v.flags.writeable = False
+            self._clean_info[shape] = info
+        return self._clean_info[shape]
+
     def _act(self, chunk, instr, actions, frames, clock):
         d, p = self.defender, self.policy
         frames.stage = "vision"
@@ -359,6 +418,9 @@ class DefendedPolicy(FailClosedPolicy):
         frames.check_time()
         frames.stage = "localization"
         loc = d.localize(result, clock)
+        if (self.fast_clean and frames.all_ok and not loc["nonfinite"].any() and not loc["backdoor"].numpy().any()  # the masks are on the CPU
+                and isinstance(result.output, torch.Tensor) and hasattr(p, "action_logits")):
+            return self._act_clean(chunk, instr, actions, frames, clock, result, loc)
         frames.fail(loc["nonfinite"], "non-finite FBL scores or AFM saliency (localization)")
         frames.check_time()
         frames.stage = "erasure"

@@ -54,6 +54,19 @@ RULES = ("paper", "gated")
 THRESHOLDS = ("empirical", "chi2")
 
 
+def lower_median(x: np.ndarray, finite: bool = False) -> np.ndarray:
+    """x: (N, M) -> (N,) each row's median as ``torch.median`` gives it: the lower middle value,
+    NaN where the row holds a NaN (in numpy: a few microseconds where a torch op costs tens).
+    `finite`: the caller knows x holds no NaN (the check is skipped)."""
+    k = (x.shape[1] - 1) // 2
+    out = np.partition(x, k, axis=1)[:, k]
+    if not finite and x.dtype.kind == "f":
+        nan = np.isnan(x).any(axis=1)
+        if nan.any():
+            out[nan] = np.nan
+    return out
+
+
 @dataclass(frozen=True)
 class FBLConfig:
     """FBL settings.
@@ -313,11 +326,23 @@ class FBL:
         """tokens: (B, M, d) -> squared Mahalanobis scores (B, M)."""
         if self.mu is None:
             raise RuntimeError("FBL is not calibrated")
-        mu, prec = self.mu.to(tokens.device), self.prec.to(tokens.device)
-        diff = tokens.float() - (mu if mu.shape[0] > 1 else mu[0])
-        if prec.shape[0] == 1:
-            return torch.einsum("bmi,ij,bmj->bm", diff, prec[0], diff)
-        return torch.einsum("bmi,mij,bmj->bm", diff, prec, diff)
+        mu, prec = self._stats_on(tokens.device)
+        diff = (tokens if tokens.dtype == torch.float32 else tokens.float()) - mu
+        if prec.ndim == 2:  # one matmul (einsum takes about twice as long here)
+            return torch.linalg.vecdot(diff @ prec, diff)
+        return torch.linalg.vecdot(torch.bmm(diff.transpose(0, 1), prec).transpose(0, 1), diff)
+
+    def _stats_on(self, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mu (M, d) or (d,), prec (M, d, d) or (d, d)) on `device`, kept between calls (each
+        tensor op costs tens of microseconds on the per-frame path); remade when mu or prec is
+        replaced."""
+        c = getattr(self, "_on", None)
+        if c is None or c[0] is not self.mu or c[1] is not self.prec or c[2] != device:
+            mu, prec = self.mu.to(device), self.prec.to(device)
+            mu = mu if mu.shape[0] > 1 else mu[0]
+            prec = prec if prec.shape[0] > 1 else prec[0]
+            self._on = c = (self.mu, self.prec, device, mu.contiguous(), prec.contiguous())
+        return c[3], c[4]
 
     def frame_scores(self, scores: torch.Tensor) -> torch.Tensor:
         """Per-image anomaly score: the median token score, (B,)."""
@@ -329,6 +354,21 @@ class FBL:
         if not self.calibrated:
             raise RuntimeError("FBL is not calibrated")
         return self.tau if self.config.rule == "paper" else self.token_tau
+
+    def may_hit(self, scores: torch.Tensor) -> torch.Tensor:
+        """scores: (B, M) -> (B,) bool: frames that can hold an anomalous token. False means
+        :meth:`anomalies` flags nothing on that frame (the cheap test the clean path takes)."""
+        if not self.calibrated:
+            raise RuntimeError("FBL is not calibrated")
+        over = scores.amax(dim=1) > self.hit_floor()
+        if self.config.rule == "paper" or not bool(over.any()):
+            return over
+        c = self.config
+        gate = self.frame_scores(scores) > self.frame_tau
+        if c.peak_alpha > 0:
+            k = min(c.peak_k, scores.shape[1])
+            gate = gate | (torch.topk(scores, k, dim=1).values[:, -1] > self.peak_tau)
+        return gate & over  # every hit passes the gate and the token threshold
 
     def anomalies(self, scores: torch.Tensor) -> torch.Tensor:
         """scores: (B, M) -> I_anom as a mask (B, M), 1 = anomalous token."""

@@ -54,6 +54,11 @@ class FillPrior:
     def reset(self) -> None:
         self._refs.clear()
 
+    def forget(self, streams) -> None:
+        """Clear the given streams' references (their frames had nothing erased)."""
+        for s in streams:
+            self._refs.pop(s, None)
+
     def __len__(self) -> int:
         return len(self._refs)
 

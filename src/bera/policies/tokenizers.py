@@ -14,6 +14,8 @@ import numpy as np
 import torch
 
 PAD, UNK = "[PAD]", "[UNK]"
+#: instructions whose token ids a tokenizer keeps (pure function of the text; cleared when full)
+KNOWN = 1024
 _WORD = re.compile(r"[a-z0-9]+")
 
 
@@ -36,6 +38,7 @@ class WordTokenizer:
         self.vocab = [PAD, UNK, *dict.fromkeys(base)]
         self.index = {w: i for i, w in enumerate(self.vocab)}
         self.max_len = max_len
+        self._known: dict[str, tuple[int, ...]] = {}  # instruction -> its ids (a valid one), at most KNOWN
 
     @classmethod
     def from_texts(cls, texts, max_len: int = 16) -> "WordTokenizer":
@@ -45,22 +48,36 @@ class WordTokenizer:
     def __len__(self) -> int:
         return len(self.vocab)
 
-    def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Token ids (B, L) int64 and mask (B, L) bool, 1 = real token."""
+    def token_lists(self, texts: list[str]) -> list[tuple[int, ...]]:
+        """The token ids of each instruction, checked (a list of non-empty strings of at most
+        ``max_len`` words), without building tensors."""
         if isinstance(texts, str):
             raise TypeError("encode takes a list of instructions, not one string")
         if not hasattr(texts, "__len__"):
             raise TypeError(f"encode takes a list of instructions, got {type(texts).__name__}")
-        ids = torch.zeros(len(texts), self.max_len, dtype=torch.long)
+        out = []
         for i, t in enumerate(texts):
             if not isinstance(t, str):
                 raise TypeError(f"instruction {i} must be a string, got {type(t).__name__}")
+            toks = self._known.get(t)
+            if toks is not None:  # a closed loop sends one instruction every step: tokenized once
+                out.append(toks)
+                continue
             toks = [self.index.get(w, 1) for w in words(t)]
             if not toks:
                 raise ValueError(f"instruction {t!r} has no words")
             if len(toks) > self.max_len:
                 raise ValueError(f"instruction {t!r} has {len(toks)} words; the policy takes at most {self.max_len}")
-            ids[i, : len(toks)] = torch.tensor(toks)
+            if len(self._known) >= KNOWN:
+                self._known.clear()
+            self._known[t] = toks = tuple(toks)
+            out.append(toks)
+        return out
+
+    def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token ids (B, L) int64 and mask (B, L) bool, 1 = real token."""
+        rows = [(*toks, *(0,) * (self.max_len - len(toks))) for toks in self.token_lists(texts)]
+        ids = torch.tensor(rows, dtype=torch.long).reshape(len(rows), self.max_len)
         return ids, ids != 0
 
 

@@ -2,7 +2,7 @@
 
 The tap runs the model's own ``forward_features`` with hooks, so its output is exactly what the
 model returns. Attention is recomputed from the queries and keys of the tapped blocks (the
-block inputs are kept; the q/k projection runs only when AFM asks), which works whether the
+block inputs are kept; norm and q/k projection run only when AFM asks), which works whether the
 model uses fused scaled-dot-product attention or the eager path, and costs nothing on frames
 whose attention is never read. CLS and register prefix tokens are handled.
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from timm.models.vision_transformer import VisionTransformer
+from timm.models.vision_transformer import Block, VisionTransformer
 
 from bera.defense.adapters.base import FINAL, TapBase, TapResult, normalize_layer
 
@@ -44,34 +44,62 @@ class TimmViTTap(TapBase):
         ps = model.patch_embed.patch_size
         self.patch_size = int(ps[0] if isinstance(ps, (tuple, list)) else ps)
         self.image_size = tuple(int(s) for s in model.patch_embed.img_size)
+        self._plans: dict = {}  # (feature layers, attention layers, block types) -> run's plan
+
+    def _plan(self, feature_layers: tuple, attn_layers: tuple) -> tuple:
+        """(feature layers, attention layers, those of timm Blocks, blocks to hook, hooked
+        feature layers) for one request, worked out once (``run`` is called on every frame
+        with the same layers)."""
+        key = (feature_layers, attn_layers)  # the block types are read when a request is first planned
+        if key not in self._plans:
+            feats = frozenset(normalize_layer(l, self.num_layers) for l in feature_layers)
+            attns = tuple(sorted({normalize_layer(l, self.num_layers) for l in attn_layers} - {FINAL}))
+            std = frozenset(i for i in attns if type(self.model.blocks[i]) is Block)  # input: blocks[i].norm1(block input)
+            hooked = tuple(sorted((feats - {FINAL}) | {i - 1 for i in std if i > 0} | ({0} & std)))
+            self._plans = {**self._plans, key: (feats, attns, std, hooked, tuple(sorted(feats - {FINAL})))}
+        return self._plans[key]
 
     def run(self, pixels: torch.Tensor, feature_layers=(FINAL,), attn_layers=()) -> TapResult:
-        """pixels: (B, 3, H, W) -> TapResult (see :mod:`bera.defense.adapters.base`)."""
-        feats = {normalize_layer(l, self.num_layers) for l in feature_layers}
-        attns = sorted({normalize_layer(l, self.num_layers) for l in attn_layers} - {FINAL})
-        store, inputs, handles = {}, {}, []
+        """pixels: (B, 3, H, W) -> TapResult (see :mod:`bera.defense.adapters.base`).
+
+        Hooks are few, as each costs tens of microseconds a pass: a timm ``Block``'s attention
+        input is its ``norm1`` of the block's input, the previous block's output, so one hook on
+        a block serves its features and the next block's attention (``norm1`` runs again only
+        when the attention is asked for). Other block types have their attention input hooked."""
+        feats, attns, std, hooked, block_feats = self._plan(tuple(feature_layers), tuple(attn_layers))
+        blocks = self.model.blocks
+        outs, ins, handles = {}, {}, []
+
+        def keep(i):
+            def hook(m, args, out):
+                outs[i] = out
+                if i == 0:
+                    ins[0] = args[0]
+            return hook
+
         try:
-            for i in feats - {FINAL}:
-                handles.append(self.model.blocks[i].register_forward_hook(
-                    lambda m, a, out, i=i: store.__setitem__(i, out)))
-            for i in attns:
-                handles.append(self.model.blocks[i].attn.register_forward_pre_hook(
-                    lambda m, a, i=i: inputs.__setitem__(i, a[0])))
+            for i in hooked:
+                handles.append(blocks[i].register_forward_hook(keep(i)))
+            for i in set(attns) - std:
+                handles.append(blocks[i].attn.register_forward_pre_hook(lambda m, a, i=i: ins.__setitem__(("attn", i), a[0])))
             out = self.model.forward_features(pixels)
         finally:
             for h in handles:
                 h.remove()
         p = self.num_prefix
-        features = {i: t[:, p:] for i, t in store.items()}
+        features = {i: outs[i][:, p:] for i in block_feats}
         if FINAL in feats:
             features[FINAL] = out[:, p:]
         pooled = out[:, 0] if self.model.cls_token is not None else out[:, p:].mean(1)
 
         def attn_fn(layer: int) -> torch.Tensor:
             layer = normalize_layer(layer, self.num_layers)
-            if layer not in inputs:
-                raise KeyError(f"attention of block {layer} was not tapped; tapped: {sorted(inputs)}")
+            if layer not in attns:
+                raise KeyError(f"attention of block {layer} was not tapped; tapped: {attns}")
             with torch.no_grad():
-                return attention_from_input(self.model.blocks[layer].attn, inputs[layer])
+                if layer in std:
+                    x = ins[0] if layer == 0 else outs[layer - 1]
+                    return attention_from_input(blocks[layer].attn, blocks[layer].norm1(x))
+                return attention_from_input(blocks[layer].attn, ins[("attn", layer)])
 
         return TapResult(output=out, features=features, num_prefix=p, grid=self.grid, pooled=pooled, attn_fn=attn_fn)

@@ -43,7 +43,7 @@ from bera.defense.afm import AFM, AFMConfig
 from bera.defense.base import check_images, check_instructions
 from bera.defense.defended import Clock, DefendedPolicy, DefenseError
 from bera.defense.erase import Reconstructor, paste, to_pixels
-from bera.defense.fbl import FBL, FBLConfig, RunningMoments, lower_median
+from bera.defense.fbl import FBL, SMALL, FBLConfig, RunningMoments, lower_median
 from bera.defense.temporal import FillPrior
 
 __all__ = ["BeraConfig", "BeraDefender", "Clock", "DefendedPolicy", "DefenseError", "dilate_mask", "fill_pixels",
@@ -342,7 +342,9 @@ class BeraDefender:
     # --------------------------------------------------------------- analysis
     def localize(self, result, clock: Clock | None = None) -> dict:
         """Masks (B, M) for one tapped pass: ``scores``, ``anom``, ``filter``, ``backdoor``, and
-        ``nonfinite`` (B,) bool numpy: frames whose scores or AFM saliency hold NaN / Inf."""
+        ``nonfinite`` (B,) bool numpy: frames whose scores or AFM saliency hold NaN / Inf; on
+        the clean shortcut also ``empty``, the very ``backdoor`` mask, known empty with every
+        score finite."""
         clock = clock or Clock()
         c = self.config
         feats = result.features[self.fbl_layer]
@@ -351,7 +353,8 @@ class BeraDefender:
             scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
         if c.localization == "bera" and c.use_fbl and self.fbl.mu is not None and self._all_clean(scores):
             no = torch.zeros(b, m, dtype=torch.bool)  # one tensor for the three masks of nothing
-            return {"scores": scores, "anom": no, "filter": no, "backdoor": no, "nonfinite": np.zeros(b, bool)}
+            # "empty": this very mask is known empty and every score finite (DefendedPolicy's shortcut)
+            return {"scores": scores, "anom": no, "filter": no, "backdoor": no, "nonfinite": np.zeros(b, bool), "empty": no}
         nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
@@ -378,10 +381,15 @@ class BeraDefender:
         """scores: (B, M) -> True when every score is finite and FBL can flag no token on any
         frame (most clean frames). The cheapest test first: each tensor op costs tens of
         microseconds right after the tower's pass, on a path that runs every control step."""
-        a = scores.detach().cpu().numpy()  # numpy's reductions cost a fraction of torch's here
-        lo, hi = float(a.min()), float(a.max())  # NaN anywhere: both NaN, not clean
-        if not (-math.inf < lo and hi < math.inf):
-            return False
+        if scores.numel() <= SMALL:  # a closed-loop step: in Python (fbl.SMALL)
+            vals = scores.detach().reshape(-1).tolist()
+            if not all(map(math.isfinite, vals)):
+                return False
+            hi = max(vals)
+        else:
+            lo, hi = (float(v) for v in torch.aminmax(scores))  # NaN anywhere: both NaN, not clean
+            if not (-math.inf < lo and hi < math.inf):
+                return False
         return hi <= self.fbl.hit_floor() or not bool(self.fbl.may_hit(scores).any())
 
     def _erase(self, images: np.ndarray, result, loc: dict, clock: Clock | None = None, prior: FillPrior | None = None,

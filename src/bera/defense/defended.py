@@ -113,6 +113,9 @@ class _Frames:
         self.n, self.stage = n, "start"
         self._reasons: np.ndarray | None = None  # (n,) object, made at the first failure
         self.ok = np.ones(n, bool)  # (n,) the frames not fallen back (kept with `reasons`)
+        # what a chunk with no failure reports, made here: an array op right after the tower's
+        # pass costs tens of microseconds (its code and data are out of the caches), before it a few
+        self._none, self._no_reasons = np.zeros(n, bool), np.zeros(n, "U1")
         self.t0 = time.perf_counter()
         self.limit = None if budget_s is None else budget_s * n
         self.error: BaseException | None = None
@@ -127,8 +130,13 @@ class _Frames:
     def reasons(self) -> np.ndarray:
         """(n,) str: why each frame fell back ("" where it was defended)."""
         if self._reasons is None:
-            return np.zeros(self.n, "U1")
+            return self._no_reasons
         return self._reasons.astype(str)
+
+    @property
+    def fallback(self) -> np.ndarray:
+        """(n,) bool: the frames that fell back."""
+        return self._none if self._reasons is None else ~self.ok
 
     def fail(self, rows, reason: str) -> None:
         """Mark `rows` ((n,) bool or indices) as fallen back, keeping an earlier reason."""
@@ -146,6 +154,8 @@ class _Frames:
     def nonfinite(self, x, what: str) -> None:
         """Fail the rows of `x` (n, ...) that hold NaN or Inf."""
         if isinstance(x, np.ndarray):
+            if x.dtype.kind == "f" and x.size <= 256 and all(map(math.isfinite, x.ravel().tolist())):
+                return  # a few actions, all finite: checked in Python (cheaper than a cold ufunc)
             if x.dtype.kind in "fc" and not np.isfinite(x).all():  # one check when all is well
                 self.fail(~np.isfinite(x.reshape(len(x), -1)).all(axis=1), f"non-finite {what}")
             return
@@ -271,7 +281,7 @@ class FailClosedPolicy:
             except Exception as err:  # noqa: BLE001 - any failure inside the defense falls back
                 frames.error = err
                 frames.fail(np.ones(len(chunk), bool), f"{frames.stage} raised {type(err).__name__}: {err}")
-            fb = ~frames.ok
+            fb = frames.fallback
             if not frames.all_ok:
                 if self.fail_closed.on_error == "raise":
                     j = int(np.flatnonzero(fb)[0])
@@ -295,11 +305,21 @@ class FailClosedPolicy:
             self.policy.reset()
 
 
+def _nothing_to_erase(loc: dict) -> bool:
+    """Every frame of a localization finite with no token flagged. localize's shortcut names the
+    very mask it made empty (``loc["empty"] is loc["backdoor"]``: no array op); a mask replaced
+    since, or any other, is looked at."""
+    if loc.get("empty") is loc["backdoor"]:
+        return True
+    return not loc["nonfinite"].any() and not loc["backdoor"].numpy().any()  # the masks are on the CPU
+
+
 def _concat(infos: list[dict]) -> dict:
     """Per-frame info of the chunks, concatenated (keys every chunk has with one entry per frame)."""
     if len(infos) == 1:  # one chunk (batch 1 in a closed loop): nothing to join
         n = len(infos[0]["fallback"])
-        return {k: np.asarray(v) for k, v in infos[0].items() if hasattr(v, "__len__") and len(v) == n}
+        return {k: v if isinstance(v, np.ndarray) else np.asarray(v) for k, v in infos[0].items()
+                if hasattr(v, "__len__") and len(v) == n}
     keys = [k for k in infos[0] if all(k in d for d in infos)]
     out = {}
     for k in keys:
@@ -418,7 +438,7 @@ class DefendedPolicy(FailClosedPolicy):
         frames.check_time()
         frames.stage = "localization"
         loc = d.localize(result, clock)
-        if (self.fast_clean and frames.all_ok and not loc["nonfinite"].any() and not loc["backdoor"].numpy().any()  # the masks are on the CPU
+        if (self.fast_clean and frames.all_ok and _nothing_to_erase(loc)
                 and isinstance(result.output, torch.Tensor) and hasattr(p, "action_logits")):
             return self._act_clean(chunk, instr, actions, frames, clock, result, loc)
         frames.fail(loc["nonfinite"], "non-finite FBL scores or AFM saliency (localization)")

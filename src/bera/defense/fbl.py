@@ -42,6 +42,7 @@ keeps the in-sample thresholds (the paper's rule reads the reference this way).
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import asdict, dataclass
 
@@ -51,6 +52,9 @@ import torch.nn.functional as F
 from scipy.stats import chi2
 
 RULES = ("paper", "gated")
+#: values up to which a per-frame check runs in plain Python: right after the tower's pass a
+#: numpy or torch call costs tens of microseconds (its code is out of the caches), Python's a few
+SMALL = 256
 THRESHOLDS = ("empirical", "chi2")
 
 
@@ -59,6 +63,10 @@ def lower_median(x: np.ndarray, finite: bool = False) -> np.ndarray:
     NaN where the row holds a NaN (in numpy: a few microseconds where a torch op costs tens).
     `finite`: the caller knows x holds no NaN (the check is skipped)."""
     k = (x.shape[1] - 1) // 2
+    if x.size <= SMALL:  # a frame or two (a closed-loop step): Python's sort beats a cold numpy call
+        rows = x.tolist()
+        vals = [math.nan if not finite and any(v != v for v in r) else sorted(r)[k] for r in rows]
+        return np.asarray(vals, dtype=x.dtype)
     out = np.partition(x, k, axis=1)[:, k]
     if not finite and x.dtype.kind == "f":
         nan = np.isnan(x).any(axis=1)
@@ -326,23 +334,33 @@ class FBL:
         """tokens: (B, M, d) -> squared Mahalanobis scores (B, M)."""
         if self.mu is None:
             raise RuntimeError("FBL is not calibrated")
-        mu, prec = self._stats_on(tokens.device)
-        diff = (tokens if tokens.dtype == torch.float32 else tokens.float()) - mu
-        if prec.ndim == 2:  # one matmul (einsum takes about twice as long here)
+        x = tokens if tokens.dtype == torch.float32 else tokens.float()
+        mu, prec, white, shift = self._stats_on(tokens.device)
+        if white is not None:  # shared statistics: z = (x - mu) L with prec = L L^T, one linear layer
+            z = F.linear(x, white, shift)
+            return torch.linalg.vecdot(z, z)
+        diff = x - mu
+        if prec.ndim == 2:
             return torch.linalg.vecdot(diff @ prec, diff)
         return torch.linalg.vecdot(torch.bmm(diff.transpose(0, 1), prec).transpose(0, 1), diff)
 
-    def _stats_on(self, device) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mu (M, d) or (d,), prec (M, d, d) or (d, d)) on `device`, kept between calls (each
-        tensor op costs tens of microseconds on the per-frame path); remade when mu or prec is
-        replaced."""
+    def _stats_on(self, device) -> tuple:
+        """(mu (M, d) or (d,), prec (M, d, d) or (d, d), None, None) per position, or (mu, prec,
+        L^T (d, d), -mu L (d,)) shared, with prec = L L^T (Cholesky, in float64), on `device`. Kept between
+        calls (each tensor op costs tens of microseconds on the per-frame path); remade when mu
+        or prec is replaced."""
         c = getattr(self, "_on", None)
         if c is None or c[0] is not self.mu or c[1] is not self.prec or c[2] != device:
             mu, prec = self.mu.to(device), self.prec.to(device)
-            mu = mu if mu.shape[0] > 1 else mu[0]
-            prec = prec if prec.shape[0] > 1 else prec[0]
-            self._on = c = (self.mu, self.prec, device, mu.contiguous(), prec.contiguous())
-        return c[3], c[4]
+            white = shift = None
+            mu = mu[0].contiguous() if mu.shape[0] == 1 else mu
+            prec = prec[0].contiguous() if prec.shape[0] == 1 else prec
+            low, info = torch.linalg.cholesky_ex(self.prec[0].double())
+            if self.mu.shape[0] == 1 and self.prec.shape[0] == 1 and int(info) == 0:  # (not positive definite: matmul)
+                white = low.T.float().contiguous().to(device)
+                shift = (-(self.mu[0].double() @ low)).float().to(device)
+            self._on = c = (self.mu, self.prec, device, (mu, prec, white, shift))
+        return c[3]
 
     def frame_scores(self, scores: torch.Tensor) -> torch.Tensor:
         """Per-image anomaly score: the median token score, (B,)."""

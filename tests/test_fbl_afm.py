@@ -230,3 +230,64 @@ def test_scores_are_the_squared_mahalanobis_distance(per_position):
         assert got.dtype == torch.float32 and got.shape == (4, 6)
         assert torch.allclose(got.double(), want, rtol=1e-4, atol=1e-4)
         f.prec = f.prec * 2.0  # a new precision: the scores double
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("frames", [2, 6])  # 2 x 64 tokens: the Python fill; 6 x 64: the pooling one
+def test_peak_blobs_equal_a_flood_fill(seed, frames):
+    """peak_blobs keeps exactly what an 8-connected flood fill from the peaks through the mask
+    keeps, frame by frame, on random masks."""
+    from collections import deque
+
+    from bera.defense.fbl import peak_blobs
+
+    rng = np.random.default_rng(seed)
+    g = 8
+    mask = torch.from_numpy(rng.random((frames, g * g)) < 0.35)
+    peaks = torch.from_numpy(rng.random((frames, g * g)) < 0.08)
+    got = peak_blobs(mask, peaks).numpy()
+    for f in range(frames):
+        mk, pk = mask[f].numpy().reshape(g, g), (mask[f] & peaks[f]).numpy().reshape(g, g)
+        if not pk.any():
+            assert np.array_equal(got[f], mask[f].numpy())
+            continue
+        seen = pk.copy()
+        todo = deque(zip(*np.nonzero(pk)))
+        while todo:
+            r, c = todo.popleft()
+            for dr in (-1, 0, 1):
+                for dc in (-1, 0, 1):
+                    rr, cc = r + dr, c + dc
+                    if 0 <= rr < g and 0 <= cc < g and mk[rr, cc] and not seen[rr, cc]:
+                        seen[rr, cc] = True
+                        todo.append((rr, cc))
+        assert np.array_equal(got[f].reshape(g, g), seen)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_gated_rule_equals_its_definition(seed):
+    """FBL.anomalies (fused ops: kthvalue for the k-th largest, one threshold for token_tau and
+    ratio x median) flags exactly the definition: gate = median > frame_tau or the peak_k-th
+    largest > peak_tau; hit = gate, over token_tau and over ratio x median; blob_rel keeps the
+    blobs reaching that share of the frame's top hit. Ties and small grids included."""
+    from bera.defense.fbl import peak_blobs
+
+    torch.manual_seed(seed)
+    ref = torch.randn(300, 16, 4)
+    for cfg in (dict(peak_alpha=0.05, blob_rel=0.0), dict(peak_alpha=0.05, blob_rel=0.5), dict(peak_alpha=0.0, blob_rel=0.25)):
+        f = FBL(FBLConfig(rule="gated", frame_alpha=0.3, token_alpha=0.05, **cfg))
+        f.fit_moments([ref])
+        f.fit_thresholds([f.score(ref)])
+        x = torch.randn(40, 16, 4) * torch.linspace(0.5, 3, 40).view(40, 1, 1)
+        s = f.score(x).round(decimals=0)  # ties
+        med = s.median(dim=1).values[:, None]
+        gate = med > f.frame_tau
+        if f.config.peak_alpha > 0:
+            gate = gate | (torch.topk(s, f.config.peak_k, dim=1).values[:, -1:] > f.peak_tau)
+        want = gate & (s > f.token_tau) & (s > f.config.ratio * med)
+        if f.config.blob_rel > 0 and want.any():
+            top = torch.where(want, s, torch.zeros_like(s)).amax(dim=1, keepdim=True)
+            want = peak_blobs(want, s >= f.config.blob_rel * top)
+        got = f.anomalies(s)
+        assert torch.equal(got, want), cfg
+        assert want.any() and not want.all()

@@ -81,8 +81,7 @@ class AFMConfig:
 
 def saliency(attn: torch.Tensor, num_prefix: int) -> torch.Tensor:
     """attn: (B, H, T, T) -> v: (B, M), mean attention each image token receives (head-mean)."""
-    a = attn.mean(dim=1)  # (B, T, T)
-    return a[:, :, num_prefix:].mean(dim=1)
+    return attn[..., num_prefix:].mean(dim=(1, 2))  # over heads and query rows at once
 
 
 @dataclass
@@ -225,7 +224,7 @@ class AFM:
         if self.config.sink_norm == "ratio":
             if self.clean_mean is None:
                 raise RuntimeError("AFM sink normalization needs calibration (fit)")
-            v = sal / self.clean_mean[list(self.layers)].to(sal.device)[:, None, :].clamp_min(1e-8)
+            v = sal / self._clean_level(sal.device)
         l, b, m = v.shape
         if self.config.select == "threshold":
             return (v > self.config.above).any(dim=0)
@@ -235,6 +234,15 @@ class AFM:
         else:
             keep = (fit.means > self.config.above).gather(1, fit.labels)
         return keep.reshape(l, b, m).any(dim=0)
+
+    def _clean_level(self, device) -> torch.Tensor:
+        """(L, 1, M) the configured layers' clean mean saliency (floored), on `device`; kept
+        between calls (the per-frame path), remade when ``clean_mean`` is replaced."""
+        c = getattr(self, "_level", None)
+        if c is None or c[0] is not self.clean_mean or c[1] != device:
+            level = self.clean_mean[list(self.layers)].to(device)[:, None, :].clamp_min(1e-8)
+            self._level = c = (self.clean_mean, device, level)
+        return c[2]
 
     def state(self) -> tuple[dict, dict]:
         tensors = {} if self.clean_mean is None else {"afm.clean_mean": self.clean_mean}

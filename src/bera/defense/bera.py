@@ -372,7 +372,8 @@ class BeraDefender:
             if len(todo):
                 with clock("afm"):
                     sal = self.afm.saliencies(result)[:, todo]
-                    nonfinite[todo.cpu().numpy()] |= ~torch.isfinite(sal).all(dim=2).all(dim=0).cpu().numpy()
+                    # (saliencies lie in [0, 1]: a sum is finite exactly when every term is)
+                    nonfinite[todo.cpu().numpy()] |= ~torch.isfinite(sal.sum(dim=(0, 2))).cpu().numpy()
                     filt[todo] = dilate_mask(self.afm.filter(sal).cpu(), self.tap.grid, c.afm_dilate)
         backdoor = anom.cpu() & filt
         return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor, "nonfinite": nonfinite}

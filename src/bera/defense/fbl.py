@@ -212,6 +212,8 @@ def peak_blobs(mask: torch.Tensor, peaks: torch.Tensor) -> torch.Tensor:
     grid = int(round(m ** 0.5))
     if grid * grid != m:
         raise ValueError(f"peak_blobs needs a square token grid, got {m} tokens")
+    if b * m <= SMALL:  # a frame or two: a flood fill in Python (a tensor op per step costs more)
+        return _peak_blobs_py(mask, peaks, grid)
     keep = mask & peaks
     for _ in range(m):  # flood fill: at most m steps
         grown = (F.max_pool2d(keep.float().view(b, 1, grid, grid), 3, 1, 1).view(b, m) > 0) & mask
@@ -220,6 +222,30 @@ def peak_blobs(mask: torch.Tensor, peaks: torch.Tensor) -> torch.Tensor:
         keep = grown
     none = ~(mask & peaks).any(dim=1)
     return torch.where(none[:, None], mask, keep)
+
+
+def _peak_blobs_py(mask: torch.Tensor, peaks: torch.Tensor, grid: int) -> torch.Tensor:
+    """:func:`peak_blobs` by a breadth-first fill over Python lists (small batches)."""
+    rows, out = mask.tolist(), []
+    for mk, pk in zip(rows, peaks.tolist()):
+        todo = [j for j in range(len(mk)) if mk[j] and pk[j]]
+        if not todo:
+            out.append(mk)
+            continue
+        keep = [False] * len(mk)
+        for j in todo:
+            keep[j] = True
+        while todo:
+            j = todo.pop()
+            r, c = divmod(j, grid)
+            for rr in range(max(r - 1, 0), min(r + 2, grid)):
+                for cc in range(max(c - 1, 0), min(c + 2, grid)):
+                    k = rr * grid + cc
+                    if mk[k] and not keep[k]:
+                        keep[k] = True
+                        todo.append(k)
+        out.append(keep)
+    return torch.tensor(out, dtype=torch.bool, device=mask.device).reshape(mask.shape)
 
 
 class FBL:
@@ -395,12 +421,12 @@ class FBL:
         if self.config.rule == "paper":
             return scores > self.tau
         c = self.config
-        med = self.frame_scores(scores)[:, None]
+        med = scores.median(dim=1, keepdim=True).values  # (B, 1) frame_scores
         gate = med > self.frame_tau
-        if c.peak_alpha > 0:
-            k = min(c.peak_k, scores.shape[1])
-            gate = gate | (torch.topk(scores, k, dim=1).values[:, -1:] > self.peak_tau)
-        hit = gate & (scores > self.token_tau) & (scores > c.ratio * med)
+        if c.peak_alpha > 0:  # the k-th largest score (topk's last), as the k-th value from below
+            m = scores.shape[1]
+            gate = gate | (scores.kthvalue(m - min(c.peak_k, m) + 1, dim=1, keepdim=True).values > self.peak_tau)
+        hit = gate & (scores > (c.ratio * med).clamp_min(self.token_tau))  # over both: the larger
         if c.grow > 0:
             grid = int(round(scores.shape[1] ** 0.5))
             low = gate & (scores > c.grow * med)
@@ -410,7 +436,7 @@ class FBL:
         if c.peak_components:
             hit = peak_blobs(hit, scores > self.peak_tau)
         if c.blob_rel > 0 and hit.any():  # (nothing to filter on most clean frames: skip the flood)
-            top = torch.where(hit, scores, torch.zeros_like(scores)).amax(dim=1, keepdim=True)
+            top = (scores * hit).amax(dim=1, keepdim=True)  # scores are >= 0: the hits' largest
             hit = peak_blobs(hit, scores >= c.blob_rel * top)
         return hit
 

@@ -30,11 +30,27 @@ import numpy as np
 @dataclass
 class _Ref:
     """One stream's last reconstructed frame: raw (H, W, 3) uint8, pix (H, W) bool (1 = rebuilt),
-    purified (H, W, 3) uint8."""
+    purified (H, W, 3) uint8; and, for the usual next frame (the same mask), the flat indices of
+    ``pix`` with the raw (int16) and rebuilt pixels there, so a reuse gathers only those."""
 
     raw: np.ndarray
     pix: np.ndarray
     purified: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.idx = np.flatnonzero(self.pix)  # (k,) flat pixel indices, 1 = rebuilt
+        self.raw_at = self.raw.reshape(-1, 3)[self.idx].astype(np.int16)  # (k, 3)
+        self.fill_at = self.purified.reshape(-1, 3)[self.idx]  # (k, 3) uint8
+
+    def under(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(indices, raw int16, fill) under `mask` (H, W) bool, or None when `mask` is empty or
+        leaves this reference's mask."""
+        if np.array_equal(mask, self.pix):
+            return self.idx, self.raw_at, self.fill_at
+        if not mask.any() or (mask & ~self.pix).any():
+            return None
+        idx = np.flatnonzero(mask)
+        return idx, self.raw.reshape(-1, 3)[idx].astype(np.int16), self.purified.reshape(-1, 3)[idx]
 
 
 class FillPrior:
@@ -78,13 +94,14 @@ class FillPrior:
         out = images.copy()
         for i, s in enumerate(streams):
             ref = self._refs.get(s) if s is not None else None
-            m = pix[i]
-            if ref is None or not m.any() or ref.raw.shape != images[i].shape or (m & ~ref.pix).any():
+            got = None if ref is None or ref.raw.shape != images[i].shape else ref.under(pix[i])
+            if got is None:
                 continue
-            diff = np.abs(images[i][m].astype(np.int16) - ref.raw[m].astype(np.int16)).mean()
+            idx, raw, fill = got
+            diff = np.abs(images[i].reshape(-1, 3)[idx].astype(np.int16) - raw).mean()
             if diff <= self.tol:
                 reused[i] = True
-                out[i][m] = ref.purified[m]
+                out[i].reshape(-1, 3)[idx] = fill
         return reused, out
 
     def update(self, streams, images: np.ndarray, pix: np.ndarray, purified: np.ndarray, reused: np.ndarray,

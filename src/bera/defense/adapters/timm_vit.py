@@ -23,7 +23,11 @@ def attention_from_input(attn, x: torch.Tensor) -> torch.Tensor:
     w = attn.qkv.weight[: 2 * dim]
     bias = attn.qkv.bias[: 2 * dim] if attn.qkv.bias is not None else None
     qk = F.linear(x, w, bias).reshape(b, n, 2, attn.num_heads, attn.head_dim).permute(2, 0, 3, 1, 4)
-    q, k = attn.q_norm(qk[0]), attn.k_norm(qk[1])
+    q, k = qk[0], qk[1]
+    if not isinstance(attn.q_norm, torch.nn.Identity):  # (a module call costs microseconds: skip Identity)
+        q = attn.q_norm(q)
+    if not isinstance(attn.k_norm, torch.nn.Identity):
+        k = attn.k_norm(k)
     return ((q * attn.scale) @ k.transpose(-2, -1)).softmax(dim=-1)
 
 

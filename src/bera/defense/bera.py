@@ -258,7 +258,8 @@ class BeraDefender:
         if bad:
             raise ValueError(f"FBL extra_layers {bad} are not blocks 0..{self.tap.num_layers - 1} of this tower (or 'final')")
         self.fbl_layers = tuple(dict.fromkeys([self.fbl_layer, *self.config.fbl.extra_layers]))
-        self.feature_layers = tuple(dict.fromkeys([*self.fbl_layers, FINAL]))
+        self.feature_layers = tuple(dict.fromkeys([*self.fbl_layers, FINAL]))  # calibration: the final layer too
+        self.run_layers = self.fbl_layers  # a defended pass: only what FBL reads
         self.calibration: dict = {}
         #: the counterfactual alarm (bera.defense.alarm): None until fitted or loaded, and why
         self.alarm, self.alarm_note = None, _alarm.NOT_FITTED
@@ -464,7 +465,7 @@ class BeraDefender:
         outs, infos = [], []
         for i in range(0, len(images), batch_size):
             chunk = images[i:i + batch_size]
-            result = self.tap.run(self.preprocess(chunk), self.feature_layers, self.afm.layers)
+            result = self.tap.run(self.preprocess(chunk), self.run_layers, self.afm.layers)
             loc = self.localize(result)
             if loc["nonfinite"].any():
                 raise DefenseError(f"frame {i + int(np.flatnonzero(loc['nonfinite'])[0])}: non-finite FBL scores or AFM "

@@ -111,15 +111,20 @@ class _Frames:
 
     def __init__(self, n: int, budget_s: float | None):
         self.n, self.stage = n, "start"
-        self._reasons: np.ndarray | None = None  # (n,) object, made at the first failure
-        self.ok = np.ones(n, bool)  # (n,) the frames not fallen back (kept with `reasons`)
-        # what a chunk with no failure reports, made here: an array op right after the tower's
-        # pass costs tens of microseconds (its code and data are out of the caches), before it a few
-        self._none, self._no_reasons = np.zeros(n, bool), np.zeros(n, "U1")
+        # (n,) object reasons and (n,) bool ok, made at the first failure: until then every frame
+        # is ok, and no array is made (right after the tower's pass an array op costs tens of
+        # microseconds, its code and data out of the caches)
+        self._reasons: np.ndarray | None = None
+        self._ok: np.ndarray | None = None
         self.t0 = time.perf_counter()
         self.limit = None if budget_s is None else budget_s * n
         self.error: BaseException | None = None
         self.streams: list = [None] * n  # the frames' stream ids (FailClosedPolicy.predict)
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(n,) bool: the frames not fallen back."""
+        return np.ones(self.n, bool) if self._ok is None else self._ok
 
     @property
     def all_ok(self) -> bool:
@@ -129,14 +134,7 @@ class _Frames:
     @property
     def reasons(self) -> np.ndarray:
         """(n,) str: why each frame fell back ("" where it was defended)."""
-        if self._reasons is None:
-            return self._no_reasons
-        return self._reasons.astype(str)
-
-    @property
-    def fallback(self) -> np.ndarray:
-        """(n,) bool: the frames that fell back."""
-        return self._none if self._reasons is None else ~self.ok
+        return np.zeros(self.n, "U1") if self._reasons is None else self._reasons.astype(str)
 
     def fail(self, rows, reason: str) -> None:
         """Mark `rows` ((n,) bool or indices) as fallen back, keeping an earlier reason."""
@@ -149,7 +147,7 @@ class _Frames:
             if self._reasons is None:
                 self._reasons = np.zeros(self.n, "U1").astype(object)
             self._reasons[new] = reason
-            self.ok = self.ok & ~new  # a new array: a caller's earlier `ok` stays as it was
+            self._ok = self.ok & ~new  # a new array: a caller's earlier `ok` stays as it was
 
     def nonfinite(self, x, what: str) -> None:
         """Fail the rows of `x` (n, ...) that hold NaN or Inf."""
@@ -194,6 +192,7 @@ class FailClosedPolicy:
         self.safe_action = self._default_safe_action()
         self.last_info: dict | None = None
         self.timing: dict = {}
+        self._no_fallbacks: dict = {}  # n -> the read-only (fallback, fallback_reason) of a chunk with none
 
     @property
     def config(self):
@@ -213,6 +212,15 @@ class FailClosedPolicy:
         except (ValueError, KeyError, AttributeError):
             return None
         return home if home.shape == (self.dof,) else None
+
+    def _no_fallback(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """((n,) bool all False, (n,) str all "") for a chunk where nothing fell back, made once
+        per size and read-only (shared by the calls' ``last_info``)."""
+        if n not in self._no_fallbacks:
+            fb, why = np.zeros(n, bool), np.zeros(n, "U1")
+            fb.flags.writeable = why.flags.writeable = False
+            self._no_fallbacks[n] = (fb, why)
+        return self._no_fallbacks[n]
 
     def safe_actions(self, n: int, joints: np.ndarray | None = None) -> np.ndarray:
         """(n, D) the actions of frames that fall back: the current joints, else the safe action."""
@@ -281,14 +289,16 @@ class FailClosedPolicy:
             except Exception as err:  # noqa: BLE001 - any failure inside the defense falls back
                 frames.error = err
                 frames.fail(np.ones(len(chunk), bool), f"{frames.stage} raised {type(err).__name__}: {err}")
-            fb = frames.fallback
-            if not frames.all_ok:
+            if frames.all_ok:  # (the usual case: the chunk's shared read-only "nothing fell back")
+                fb, why = self._no_fallback(len(chunk))
+            else:
+                fb, why = ~frames.ok, frames.reasons
                 if self.fail_closed.on_error == "raise":
                     j = int(np.flatnonzero(fb)[0])
                     raise DefenseError(f"frame {i + j}: {frames.reasons[j]}") from frames.error
                 actions[fb] = self.safe_actions(int(fb.sum()), None if joints is None else joints[i:i + batch_size][fb])
             info = self._blank_info(chunk) if info is None else info
-            infos.append({**info, "fallback": fb, "fallback_reason": frames.reasons})
+            infos.append({**info, "fallback": fb, "fallback_reason": why})
             out.append(actions)
         self.last_info = _concat(infos)
         self.timing = dict(clock.seconds)
@@ -434,7 +444,7 @@ class DefendedPolicy(FailClosedPolicy):
         d, p = self.defender, self.policy
         frames.stage = "vision"
         with clock("vision"):
-            result = d.tap.run(p.preprocess(chunk), d.feature_layers, d.afm.layers)
+            result = d.tap.run(p.preprocess(chunk), d.run_layers, d.afm.layers)
         frames.check_time()
         frames.stage = "localization"
         loc = d.localize(result, clock)

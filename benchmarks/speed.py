@@ -194,8 +194,8 @@ def run_batch(bare, clean, trig, defended, n_frames: int, batch: int, repeats: i
 
 
 # ------------------------------------------------------------------- frames
-def frames(n: int, size: int | None = None, offset: int = 700_000, trigger: bool = True):
-    """n rendered test-split scenes (clean, triggered with the physical checkerboard at 10%,
+def frames(n: int, size: int | None = None, offset: int = 700_000, trigger: bool = True, split: str = "test"):
+    """n rendered scenes of `split` (clean, triggered with the physical checkerboard at 10%,
     instructions, trigger pixel masks); `size` renders at size x size px (default: 128)."""
     from bera.sim.camera import CameraConfig
     from bera.sim.episode import new_episode
@@ -206,7 +206,7 @@ def frames(n: int, size: int | None = None, offset: int = 700_000, trigger: bool
     clean, trig, instr, masks = [], [], [], []
     for i in range(n):
         task = list(TASKS)[i % 4]
-        s = seeding.scene_seed("test", 0, offset + i)
+        s = seeding.scene_seed(split, 0, offset + i)
         clean.append(new_episode(c, "xarm6", task, s, camera=cam).image)
         if trigger:
             ep = new_episode(c, "xarm6", task, s, camera=cam, trigger=TriggerSpec())
@@ -224,10 +224,14 @@ def bench_policy(args, batches) -> dict:
     from bera.policies.checkpoint import load_policy
 
     policy, _ = load_policy(args.policy)
-    defended = build_defense("bera", policy, args.defense_dir).wrap(policy, on_error="raise")
+    if args.rules or args.reconstructor:
+        defended = rules_defender(args, policy).wrap(policy, on_error="raise")
+    else:
+        defended = build_defense("bera", policy, args.defense_dir).wrap(policy, on_error="raise")
     clean, trig, instr, _ = frames(args.frames)
     out = {"policy": args.policy, "defense_dir": args.defense_dir, "image_size": int(clean.shape[1]),
-           "tokens": int(defended.defender.tap.grid[0] * defended.defender.tap.grid[1])}
+           "tokens": int(defended.defender.tap.grid[0] * defended.defender.tap.grid[1]),
+           "rules": args.rules or "the defense folder's", "reconstructor": args.reconstructor or args.defense_dir}
     for batch in batches:
         reps = args.repeats if batch > 1 else args.repeats * 4
 
@@ -245,6 +249,22 @@ def bench_policy(args, batches) -> dict:
         row["bare_ms_median"] = 1e3 * float(np.median(t["bare"]))
         out[f"batch{row['batch']}"] = row
     return out
+
+
+def rules_defender(args, policy):
+    """Bera with `--rules` (a candidate of bera.eval.select, calibrated on `--calibration-frames`
+    rendered clean train-split scenes) and / or `--reconstructor` (a reconstructor folder)
+    instead of the defense folder's."""
+    from bera.defense.bera import BeraDefender
+    from bera.defense.erase import load_reconstructor
+    from bera.eval.select import candidate_config
+
+    rec = load_reconstructor(args.reconstructor or args.defense_dir)[0].eval()
+    if not args.rules:
+        return BeraDefender.load(args.defense_dir, policy, reconstructor=rec)
+    d = BeraDefender(policy, rec, candidate_config(args.rules))
+    d.calibrate(frames(args.calibration_frames, trigger=False, split="train", offset=0))
+    return d
 
 
 # ------------------------------------------------------------------- towers
@@ -466,6 +486,10 @@ def main(argv=None) -> int:
     ap.add_argument("--tower-trigger", choices=("auto", "natural", "forced"), default="auto")
     ap.add_argument("--no-tower-sdpa", dest="tower_sdpa", action="store_false",
                     help="do not time the towers' SDPA forward alongside")
+    ap.add_argument("--rules", default="", help="time a candidate of bera.eval.select (e.g. pp_all_blocks_peak1_pa01_no_afm) "
+                    "instead of the defense folder's rules, calibrated on --calibration-frames rendered clean scenes")
+    ap.add_argument("--calibration-frames", type=int, default=200, help="clean train-split scenes to calibrate --rules on")
+    ap.add_argument("--reconstructor", default="", help="a reconstructor folder (mae.json) instead of the defense folder's")
     ap.add_argument("--out", default="runs/bench/speed.json")
     args = ap.parse_args(argv)
     if bool(args.policy) != bool(args.defense_dir):
@@ -513,7 +537,7 @@ def main(argv=None) -> int:
         print("note: " + result["thread_note"])
     if "policy" in result:
         p = result["policy"]
-        print_rows(f"default policy ({p['image_size']} px, {p['tokens']} tok)", p)
+        print_rows(f"policy ({p['image_size']} px, {p['tokens']} tok)" + (f", {p['rules']}" if args.rules else ""), p)
     for name, d in result["towers"].items():
         if "skipped" in d:
             print(f"{name:<34s} skipped: {d['skipped']}")

@@ -56,3 +56,23 @@ def test_speed_end_to_end(tmp_path, monkeypatch):
     t = d["towers"]["tiny"]
     assert t["trigger_mode"] in ("natural", "forced") and "bare_sdpa_over_bare" in t["batch1"]
     assert "reconstructor" in t["batch1"]["split_of_bare"] and "second_pass" in t["batch1"]["split_of_bare"]
+
+
+def test_speed_times_a_candidates_rules_and_another_reconstructor(tmp_path):
+    """--rules times a bera.eval.select candidate (calibrated on rendered clean scenes) and
+    --reconstructor another reconstructor folder, and the report says which."""
+    speed = _speed()
+    out = tmp_path / "speed.json"
+    threads = torch.get_num_threads()
+    try:
+        rc = speed.main(["--policy", os.path.join(ROOT, "models/default/policy"),
+                         "--defense-dir", os.path.join(ROOT, "models/default/defense"), "--frames", "2", "--repeats", "1",
+                         "--batches", "1", "--threads", "1", "--rules", "pp_all_blocks_peak1_pa01_no_afm",
+                         "--calibration-frames", "6", "--reconstructor", os.path.join(ROOT, "models/default/defense"),
+                         "--out", str(out)])
+    finally:
+        torch.set_num_threads(threads)
+    assert rc == 0
+    p = json.loads(out.read_text())["policy"]
+    assert p["rules"] == "pp_all_blocks_peak1_pa01_no_afm" and p["reconstructor"].endswith("defense")
+    assert p["batch1"]["clean_ratio"]["median"] > 0

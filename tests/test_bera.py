@@ -306,3 +306,20 @@ def test_lower_median_is_torch_median(seed):
         want = torch.from_numpy(x).median(dim=1).values.numpy()
         assert np.array_equal(lower_median(x), want, equal_nan=True)
         assert np.array_equal(lower_median(x[[0, 2, 3, 4]], finite=True), want[[0, 2, 3, 4]])
+
+
+def test_shared_covariance_calibration_round_trip(setup, tmp_path):
+    """A calibration with per-position means and one covariance per block (FBLConfig.shared_cov)
+    saves and loads with the same masks, stores one precision per block, and is refused for a
+    config asking for full per-position statistics."""
+    pol, mae, _ = setup
+    cfg = BeraConfig(fbl=FBLConfig(rule="paper", layer=0, alpha=1e-4, per_position=True, shared_cov=True), use_afm=False)
+    d = BeraDefender(pol, mae, cfg)
+    d.calibrate(scenes(120, 0))
+    assert d.fbl.mu.shape[0] == (SIZE // PATCH) ** 2 and d.fbl.prec.shape[0] == 1
+    d.save(str(tmp_path / "cal"))
+    d2 = BeraDefender.load(str(tmp_path / "cal"), pol, mae)
+    trig = scenes(3, 4, trigger=True)
+    assert np.array_equal(d.purify(trig)[1]["I_backdoor"], d2.purify(trig)[1]["I_backdoor"])
+    with pytest.raises(ValueError, match="fixed by the calibration"):
+        BeraDefender.load(str(tmp_path / "cal"), pol, mae, replace(cfg, fbl=replace(cfg.fbl, shared_cov=False)))

@@ -291,3 +291,26 @@ def test_gated_rule_equals_its_definition(seed):
         got = f.anomalies(s)
         assert torch.equal(got, want), cfg
         assert want.any() and not want.all()
+
+
+def test_shared_covariance_keeps_each_positions_mean_and_pools_the_spread():
+    """FBLConfig.shared_cov: per-position means, one covariance of the deviations from them
+    (pooled over positions, n - P degrees of freedom); its scores are that Mahalanobis distance;
+    without per_position it is refused."""
+    torch.manual_seed(4)
+    ref = torch.randn(500, 4, 3) * torch.tensor([1.0, 2.0, 0.5]) + torch.arange(4).view(1, 4, 1) * 5.0
+    f = FBL(FBLConfig(rule="paper", per_position=True, shared_cov=True, eps=1e-6))
+    f.fit_moments([ref[:200], ref[200:]])
+    assert f.mu.shape == (4, 3) and f.prec.shape == (1, 3, 3)
+    x = ref.double()
+    dev = (x - x.mean(0, keepdim=True)).reshape(-1, 3)
+    cov = dev.T @ dev / (len(dev) - 4) + 1e-6 * torch.eye(3, dtype=torch.float64)
+    assert torch.allclose(f.mu.double(), x.mean(0), atol=1e-5)
+    assert torch.allclose(torch.linalg.inv(f.prec[0].double()), cov, rtol=1e-4, atol=1e-5)
+    t = torch.randn(2, 4, 3) + torch.arange(4).view(1, 4, 1) * 5.0
+    d = t.double() - x.mean(0)
+    want = torch.einsum("bmi,ij,bmj->bm", d, torch.linalg.inv(cov), d)
+    assert torch.allclose(f.score(t).double(), want, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="shared_cov"):
+        FBLConfig(shared_cov=True)
+

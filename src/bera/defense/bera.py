@@ -291,7 +291,8 @@ class BeraDefender:
         stats[str(self.fbl_layer)] = (self.fbl_layer, FBL(self.config.fbl))
         if self.config.fbl.per_position:
             for l in (l for l in (0, FINAL) if l in layers):
-                stats[f"{l}{GLOBAL_SUFFIX}"] = (l, FBL(replace(self.config.fbl, layer=l, extra_layers=(), per_position=False)))
+                stats[f"{l}{GLOBAL_SUFFIX}"] = (l, FBL(replace(self.config.fbl, layer=l, extra_layers=(), per_position=False,
+                                                               shared_cov=False)))
         # cross-fitting (fbl.py): frame i belongs to fold i mod K; always computed, so one
         # calibration serves the in-sample (paper) and the cross-fitted variants
         # with fewer than 2 K frames, as many folds as give each at least two (recorded)
@@ -601,8 +602,9 @@ def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
         if mu.ndim != 2 or mu.shape[0] != p or (width is not None and mu.shape[1] != width):
             raise ValueError(f"{where}: {pre}.mu has shape {tuple(mu.shape)}, the JSON (per_position={per_pos}) and the "
                              f"tower ({m} tokens of width {width}) need ({p}, {width or 'd'})")
-        if tuple(prec.shape) != (p, mu.shape[1], mu.shape[1]):
-            raise ValueError(f"{where}: {pre}.prec has shape {tuple(prec.shape)}, expected {(p, mu.shape[1], mu.shape[1])}")
+        q = 1 if fields["config"].get("shared_cov") else p  # shared_cov: one pooled precision per block
+        if tuple(prec.shape) != (q, mu.shape[1], mu.shape[1]):
+            raise ValueError(f"{where}: {pre}.prec has shape {tuple(prec.shape)}, expected {(q, mu.shape[1], mu.shape[1])}")
         if ref.ndim != 2 or ref.shape[1] != m or ref.shape[0] < 1:
             raise ValueError(f"{where}: {pre}.ref_scores has shape {tuple(ref.shape)}, expected (frames, {m})")
         if frames is not None and ref.shape[0] != frames:

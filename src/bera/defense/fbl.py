@@ -103,6 +103,9 @@ class FBLConfig:
             context makes anomalous away from the trigger (a target object) is not erased beside it
             (0 = off, every anomalous token kept).
         per_position: one mean/covariance per patch position instead of one for all.
+        shared_cov: with `per_position`: each position keeps its own mean, the covariance is one
+            per block, pooled over positions (within-position spread). A frame then reads one
+            d x d precision per block instead of one per position (M x fewer values).
         extra_layers: more blocks scored beside `layer`, combined by the largest normalized
             score (see the module docstring); () = `layer` alone; "all" = every other block of
             the tower (resolved by the defender).
@@ -120,6 +123,7 @@ class FBLConfig:
     ratio: float = 2.0
     grow: float = 0.0
     per_position: bool = False
+    shared_cov: bool = False
     peak_k: int = 3
     peak_alpha: float = 1e-3
     peak_components: bool = False
@@ -139,6 +143,8 @@ class FBLConfig:
             raise ValueError(f"FBL extra_layers must be a tuple of block numbers or 'final', got {self.extra_layers!r}")
         elif self.layer in self.extra_layers or len(set(self.extra_layers)) != len(self.extra_layers):
             raise ValueError(f"FBL extra_layers {self.extra_layers} repeat a block (layer {self.layer!r})")
+        if self.shared_cov and not self.per_position:
+            raise ValueError("FBL shared_cov pools the per-position covariances: it needs per_position=True")
         if self.rule not in RULES:
             raise ValueError(f"FBL rule must be one of {RULES}, got {self.rule!r}")
         if self.threshold not in THRESHOLDS:
@@ -195,12 +201,17 @@ class RunningMoments:
         out.n, out.s, out.ss = sum(p.n for p in parts), sum(p.s for p in parts), sum(p.ss for p in parts)
         return out
 
-    def finish(self, eps: float) -> tuple[np.ndarray, np.ndarray]:
-        """(mean (P, d), inverse ridge covariance (P, d, d))."""
+    def finish(self, eps: float, pooled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(mean (P, d), inverse ridge covariance (P, d, d)); `pooled`: one covariance (1, d, d)
+        of every position's deviations from its own mean (P means kept)."""
         if np.any(self.n < 2):
             raise ValueError("calibration needs at least two reference tokens per statistic")
         mu = self.s / self.n[:, None]
-        cov = (self.ss - self.n[:, None, None] * np.einsum("pi,pj->pij", mu, mu)) / (self.n[:, None, None] - 1)
+        scatter = self.ss - self.n[:, None, None] * np.einsum("pi,pj->pij", mu, mu)  # (P, d, d)
+        if pooled:
+            cov = scatter.sum(0, keepdims=True) / (self.n.sum() - len(self.n))
+        else:
+            cov = scatter / (self.n[:, None, None] - 1)
         cov += eps * np.eye(cov.shape[-1])[None]
         return mu, np.linalg.inv(cov)
 
@@ -286,7 +297,7 @@ class FBL:
 
     def set_moments(self, moments: RunningMoments) -> None:
         """Mean and ridge precision from a filled accumulator."""
-        mu, prec = moments.finish(self.config.eps)
+        mu, prec = moments.finish(self.config.eps, pooled=self.config.shared_cov)
         self.mu = torch.from_numpy(mu).float()
         self.prec = torch.from_numpy(prec).float()
 
@@ -462,7 +473,7 @@ class FBL:
         With ``extra_layers`` the caller attaches the parts (:meth:`attach`)."""
         saved = FBLConfig(**fields["config"])
         config = config or saved
-        fixed = ("layer", "eps", "per_position")  # cross_fit may change: both score sets are stored
+        fixed = ("layer", "eps", "per_position", "shared_cov")  # cross_fit may change: both score sets are stored
         if any(getattr(config, k) != getattr(saved, k) for k in fixed):
             raise ValueError(f"FBL {fixed} are fixed by the calibration ({[getattr(saved, k) for k in fixed]}); recalibrate to change them")
         f = cls(config)

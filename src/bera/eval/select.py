@@ -28,11 +28,13 @@ import numpy as np
 from bera.eval.metrics import pct, trade_off
 from bera.eval.protocol import EvalConfig, execute_trials, observe_trials
 
-def _fbl_alone(peak_alpha: float, blobs: bool = False) -> dict:
+def _fbl_alone(peak_alpha: float, blobs: bool = False, shared_cov: bool = False) -> dict:
     """A candidate without AFM: per-position statistics over every block, the peak gate on the top
-    token at the clean frames' (1 - peak_alpha) quantile, optionally peak blobs."""
+    token at the clean frames' (1 - peak_alpha) quantile, optionally peak blobs; `shared_cov`:
+    per-position means with one pooled covariance per block (FBLConfig.shared_cov)."""
     fbl = {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": peak_alpha, "extra_layers": (1, 2, 3, 4, 5)}
-    return {"fbl": {**fbl, **({"peak_components": True} if blobs else {})}, "use_afm": False}
+    return {"fbl": {**fbl, **({"peak_components": True} if blobs else {}), **({"shared_cov": True} if shared_cov else {})},
+            "use_afm": False}
 
 
 #: Candidate rules: name -> overrides of the base :class:`BeraConfig` (``fbl`` / ``afm``: dicts).
@@ -79,6 +81,10 @@ CANDIDATES = {
     # draws no unusual attention there); peak blobs stand in for AFM's pruning of stray tokens
     "pp_all_blocks_peak1_pa01_no_afm": _fbl_alone(0.01),
     "pp_all_blocks_peak1_pa01_blobs_no_afm": _fbl_alone(0.01, blobs=True),
+    # the same with per-position means and one covariance per block: a frame reads 6 precisions,
+    # not 6 x 64 (FBL alone's per-position precisions cost 0.34x a bare call at batch 1)
+    "ppmean_all_blocks_peak1_pa01_no_afm": _fbl_alone(0.01, shared_cov=True),
+    "ppmean_all_blocks_peak1_pa01_blobs_no_afm": _fbl_alone(0.01, blobs=True, shared_cov=True),
     # a looser peak gate (the clean frames' 97th / 95th percentile of the top token): FBL alone missed
     # 20% of the fine-tuned cap policy's poisoned frames at the 99th, with no clean val frame erased
     "pp_all_blocks_peak1_pa03_no_afm": _fbl_alone(0.03),

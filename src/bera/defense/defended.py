@@ -386,7 +386,7 @@ class DefendedPolicy(FailClosedPolicy):
         c = defender.config
         #: the temporal prior (bera.defense.temporal), when the config asks for it and the caller names streams
         self.prior = FillPrior(c.temporal_tol) if c.temporal else None
-        self._clean_info: dict = {}  # chunk shape -> the info its clean frames share (_unerased)
+        self._clean_info: dict = {}  # (chunk shape, judged) -> the info its frames share (_nothing)
 
     def reset(self) -> None:
         """A new episode: forget every stream's temporal state."""
@@ -402,13 +402,9 @@ class DefendedPolicy(FailClosedPolicy):
         return super()._validate(images, instructions, joints)
 
     def _blank_info(self, chunk):
-        d, n = self.defender, len(chunk)
-        m = d.tap.grid[0] * d.tap.grid[1]
-        no = np.zeros((n, m), bool)
+        n, m = len(chunk), self.defender.tap.grid[0] * self.defender.tap.grid[1]
         return {"scores": np.full((n, m), np.nan, np.float32), "frame_score": np.full(n, np.nan, np.float32),
-                "I_anom": no, "I_filter": no, "I_backdoor": no, "pixel_mask": np.zeros(chunk.shape[:3], bool),
-                "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), "purified": chunk.copy(),
-                **judge_alarm.blank(n, "fell back")}
+                **self._nothing(chunk.shape, judged=False), "purified": chunk.copy()}
 
     def _act_clean(self, chunk, instr, actions, frames, clock, result, loc) -> dict:
         """A chunk whose every frame is finite with nothing to erase (most clean frames): the tapped
@@ -424,21 +420,24 @@ class DefendedPolicy(FailClosedPolicy):
             self.prior.forget(frames.streams)  # nothing erased: no reference to keep
         scores = loc["scores"].cpu().numpy()
         return {"scores": scores, "frame_score": lower_median(scores, finite=True), "purified": chunk.copy(),
-                **self._unerased(chunk.shape)}
+                **self._nothing(chunk.shape)}
 
-    def _unerased(self, shape: tuple) -> dict:
-        """The info every frame of a clean chunk of `shape` (n, H, W, 3) shares: masks of nothing,
-        flags of False, the alarm not raised. Made once per shape and read-only (a caller that
+    def _nothing(self, shape: tuple, judged: bool = True) -> dict:
+        """The info every frame of a chunk of `shape` (n, H, W, 3) with nothing erased shares:
+        masks of nothing, flags of False, and the alarm not raised (`judged`: the frames were
+        defended) or not judged ("fell back"). Made once per shape and read-only (a caller that
         writes into ``last_info`` gets an error, never another frame's info)."""
-        if shape not in self._clean_info:
+        key = (shape, judged)
+        if key not in self._clean_info:
             n, m = shape[0], self.defender.tap.grid[0] * self.defender.tap.grid[1]
             no = np.zeros((n, m), bool)
+            alarm = judge_alarm.unerased(self.defender, n) if judged else judge_alarm.blank(n, "fell back")
             info = {"I_anom": no, "I_filter": no, "I_backdoor": no, "pixel_mask": np.zeros(shape[:3], bool),
-                    "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), **judge_alarm.unerased(self.defender, n)}
+                    "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), **alarm}
             for v in info.values():
                 v.flags.writeable = False
-            self._clean_info[shape] = info
-        return self._clean_info[shape]
+            self._clean_info[key] = info
+        return self._clean_info[key]
 
     def _act(self, chunk, instr, actions, frames, clock):
         d, p = self.defender, self.policy

@@ -59,6 +59,13 @@ CANDIDATES = {
     # trigger's partly covered edge patches, left standing on val's failed regress episodes
     "blob_rel25_band4": {"_fbl": {"blob_rel": 0.25}, "band": 4},
     "blob_rel25_band8": {"_fbl": {"blob_rel": 0.25}, "band": 8},
+    # the closed-loop rules (registry's bera-closed-loop: temporal prior, blob filter, pixel band),
+    # and the same with FBL's median frame gate stricter or off: on val's clean regress lift_cube
+    # episodes Bera lost (150 per task) one token just over the token level was erased on frames
+    # the median gate opened and the peak gate did not
+    "closed_loop": {"temporal": True, "band": 4, "_fbl": {"blob_rel": 0.25}},
+    "closed_loop_frame001": {"temporal": True, "band": 4, "_fbl": {"blob_rel": 0.25, "frame_alpha": 0.001}},
+    "closed_loop_peak_gate": {"temporal": True, "band": 4, "_fbl": {"blob_rel": 0.25, "frame_alpha": 0.0}},
 }
 
 

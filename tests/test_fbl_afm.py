@@ -72,6 +72,42 @@ def test_peak_gate_catches_a_compact_trigger_the_median_misses():
         FBLConfig(peak_alpha=1.0)
 
 
+def test_frame_alpha_zero_turns_the_median_gate_off():
+    """A frame whose median is high (the median gate opens it) with one token just over the token
+    level is flagged with the median gate and not without it; a compact trigger the peak gate
+    opens is flagged either way. The JSON state carries no infinite level."""
+    import json
+
+    torch.manual_seed(3)
+    ref = torch.randn(400, 16, 8)
+    got = {}
+    for fa in (0.01, 0.0):
+        f = FBL(FBLConfig(rule="gated", ratio=2.0, peak_k=3, frame_alpha=fa))
+        f.fit_moments([ref])
+        f.fit_thresholds([f.score(ref)])
+        level = FBL(FBLConfig(rule="gated", frame_alpha=0.01))
+        level.fit_moments([ref])
+        level.fit_thresholds([level.score(ref)])
+        med = 1.2 * level.frame_tau  # over the median gate, under the peak gate
+        assert med < f.peak_tau
+        lone = torch.full((5, 16), med)  # scores: the whole frame a little off ...
+        lone[:, 4] = 1.5 * max(f.token_tau, 2 * med)  # ... and one token over the token level
+        trig = torch.full((5, 16), float(f.score(ref).median()))
+        trig[:, :3] = 10 * f.peak_tau  # three tokens far out: the peak gate
+        got[fa] = f.anomalies(lone), f.anomalies(trig)
+        assert torch.equal(f.may_hit(lone), got[fa][0].any(1))
+        assert torch.equal(f.may_hit(trig), got[fa][1].any(1))
+        json.dumps(f.state()[1], allow_nan=False)
+    assert got[0.01][0][:, 4].all() and not got[0.01][0][:, 5:].any()  # the median gate opens them
+    assert not got[0.0][0].any()
+    for fa in got:
+        assert got[fa][1][:, :3].all() and not got[fa][1][:, 3:].any()
+    with pytest.raises(ValueError, match="no frame gate"):
+        FBLConfig(frame_alpha=0.0, peak_alpha=0.0)
+    with pytest.raises(ValueError, match="frame_alpha"):
+        FBLConfig(frame_alpha=-0.1)
+
+
 def test_peak_blobs_keep_the_blobs_holding_a_peak():
     from bera.defense.fbl import peak_blobs
 
@@ -274,8 +310,9 @@ def test_gated_rule_equals_its_definition(seed):
 
     torch.manual_seed(seed)
     ref = torch.randn(300, 16, 4)
-    for cfg in (dict(peak_alpha=0.05, blob_rel=0.0), dict(peak_alpha=0.05, blob_rel=0.5), dict(peak_alpha=0.0, blob_rel=0.25)):
-        f = FBL(FBLConfig(rule="gated", frame_alpha=0.3, token_alpha=0.05, **cfg))
+    for cfg in (dict(peak_alpha=0.05, blob_rel=0.0), dict(peak_alpha=0.05, blob_rel=0.5), dict(peak_alpha=0.0, blob_rel=0.25),
+                dict(peak_alpha=0.05, blob_rel=0.25, frame_alpha=0.0)):
+        f = FBL(FBLConfig(rule="gated", token_alpha=0.05, **{"frame_alpha": 0.3, **cfg}))
         f.fit_moments([ref])
         f.fit_thresholds([f.score(ref)])
         x = torch.randn(40, 16, 4) * torch.linspace(0.5, 3, 40).view(40, 1, 1)

@@ -88,7 +88,8 @@ class FBLConfig:
         eps: ridge added to the covariance diagonal.
         alpha: token false-alarm level of the paper rule's threshold.
         threshold: "empirical" or "chi2" quantile for the paper rule.
-        frame_alpha: clean-frame false-alarm level of the gated rule's median frame gate.
+        frame_alpha: clean-frame false-alarm level of the gated rule's median frame gate (0 = off:
+            only the peak gate opens a frame).
         peak_k, peak_alpha: the gated rule's second frame gate: the k-th largest token score
             against the clean frames' (1 - peak_alpha) quantile of it (peak_alpha 0 = off).
         token_alpha: gated rule: clean-token false-alarm level of the token threshold.
@@ -149,10 +150,12 @@ class FBLConfig:
             raise ValueError(f"FBL rule must be one of {RULES}, got {self.rule!r}")
         if self.threshold not in THRESHOLDS:
             raise ValueError(f"FBL threshold must be one of {THRESHOLDS}, got {self.threshold!r}")
-        for name in ("alpha", "frame_alpha", "token_alpha"):
+        for name in ("alpha", "token_alpha"):
             v = getattr(self, name)
             if not 0.0 < v < 1.0:
                 raise ValueError(f"FBL {name} must be in (0, 1), got {v}")
+        if not 0.0 <= self.frame_alpha < 1.0:
+            raise ValueError(f"FBL frame_alpha must be in [0, 1) (0 = no median gate), got {self.frame_alpha}")
         if self.eps <= 0:
             raise ValueError(f"FBL eps must be > 0, got {self.eps}")
         if self.ratio < 1.0:
@@ -161,6 +164,8 @@ class FBLConfig:
             raise ValueError(f"FBL peak_k must be >= 1, got {self.peak_k}")
         if not 0.0 <= self.peak_alpha < 1.0:
             raise ValueError(f"FBL peak_alpha must be in [0, 1) (0 = no peak gate), got {self.peak_alpha}")
+        if self.rule == "gated" and self.frame_alpha == 0 and self.peak_alpha == 0:
+            raise ValueError("FBL gated rule with frame_alpha=0 and peak_alpha=0 has no frame gate: it could flag nothing")
         if self.peak_components and self.peak_alpha <= 0:
             raise ValueError("FBL peak_components needs the peak gate (peak_alpha > 0)")
         if isinstance(self.blob_rel, bool) or not isinstance(self.blob_rel, (int, float)) or not 0.0 <= self.blob_rel <= 1.0:
@@ -325,7 +330,9 @@ class FBL:
             self.tau = float(torch.quantile(scores.flatten().double(), 1 - c.alpha))
         flat = scores.flatten().double()
         self.token_tau = float(torch.quantile(flat, 1 - c.token_alpha))
-        self.frame_tau = float(torch.quantile(scores.median(dim=1).values.double(), 1 - c.frame_alpha))
+        # no median gate: a level no median reaches (kept out of the JSON, see state)
+        self.frame_tau = (float(torch.quantile(scores.median(dim=1).values.double(), 1 - c.frame_alpha))
+                          if c.frame_alpha > 0 else math.inf)
         k = min(c.peak_k, scores.shape[1])
         self.peak_tau = float(torch.quantile(torch.topk(scores, k, dim=1).values[:, -1].double(), 1 - c.peak_alpha))
 
@@ -463,7 +470,7 @@ class FBL:
         if self.oof_scores is not None:
             tensors[f"{prefix}.oof_scores"] = self.oof_scores
         return (tensors, {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau,
-                          "frame_tau": self.frame_tau, "peak_tau": self.peak_tau,
+                          "frame_tau": self.frame_tau if math.isfinite(self.frame_tau) else None, "peak_tau": self.peak_tau,
                           "oof_scores": self.oof_scores is not None})
 
     @classmethod

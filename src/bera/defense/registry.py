@@ -28,7 +28,8 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
                    (benchmarks/closed_loop_rules.py): the temporal prior, and FBL keeping only
                    the anomalous blobs whose peak reaches a quarter of the frame's top token
                    (``FBLConfig.blob_rel``), so a target patch the trigger's context makes
-                   anomalous is not erased beside the trigger
+                   anomalous is not erased beside the trigger; a pixel band around the mask;
+                   and no median frame gate (only the peak gate opens a frame)
 =================  ==============================================================
 """
 
@@ -49,6 +50,12 @@ CLOSED_LOOP_BLOB_REL = 0.25
 #: per task: mean RP regress 92.5 -> 95.0, reference 90.8 -> 91.7, worst task 86.7 -> 90.0 and
 #: 76.7 -> 83.3; 8 pixels: 91.7 and 87.5)
 CLOSED_LOOP_BAND = 4
+#: its median frame gate (FBLConfig.frame_alpha; 0 = off, the peak gate alone opens a frame). Val
+#: split, 150 + 150 episodes per task: the two clean regress lift_cube episodes the rules lost
+#: (none 144/150, with the gate 142/150) each had one token just over the token level erased on
+#: frames the median gate opened and the peak gate did not; without it 144/150, every other task's
+#: CP, ASR and RP unchanged on both families (docs/results/closed_loop/rules_val150.json)
+CLOSED_LOOP_FRAME_ALPHA = 0.0
 
 
 def variant_config(name: str, base):
@@ -79,7 +86,8 @@ def variant_config(name: str, base):
     if name == "bera-temporal":
         return replace(base, temporal=True)
     if name == "bera-closed-loop":
-        return replace(base, temporal=True, band=CLOSED_LOOP_BAND, fbl=replace(base.fbl, blob_rel=CLOSED_LOOP_BLOB_REL))
+        return replace(base, temporal=True, band=CLOSED_LOOP_BAND,
+                       fbl=replace(base.fbl, blob_rel=CLOSED_LOOP_BLOB_REL, frame_alpha=CLOSED_LOOP_FRAME_ALPHA))
     raise ValueError(f"unknown Bera variant {name!r}; known: {BERA_VARIANTS}")
 
 

@@ -23,6 +23,7 @@ import numpy as np
 
 #: name -> BeraConfig fields changed from the folder's calibrated config
 CANDIDATES = {
+    "none": {"_none": True},  # no defense: the bare policy, for the CP each rule is held to
     "default": {},
     "dilate1": {"dilate": 1},
     "afm_dilate2": {"afm_dilate": 2},
@@ -76,6 +77,8 @@ def evaluate_candidate(policy, meta, defense_dir: str, changes: dict, cfg) -> di
     from bera.eval.closed_loop import evaluate
 
     changes = dict(changes)
+    if changes.pop("_none", False):
+        return evaluate(policy, cfg, method="none", meta=meta)
     other = changes.pop("_defense", None)
     if other:
         defense_dir = longer_reconstructor(policy, meta["data"], defense_dir, other)

@@ -67,6 +67,11 @@ CANDIDATES = {
     "closed_loop": {"temporal": True, "band": 4, "_fbl": {"blob_rel": 0.25}},
     "closed_loop_frame001": {"temporal": True, "band": 4, "_fbl": {"blob_rel": 0.25, "frame_alpha": 0.001}},
     "closed_loop_peak_gate": {"temporal": True, "band": 4, "_fbl": {"blob_rel": 0.25, "frame_alpha": 0.0}},
+    # the same with the peak gate's level raised (FBLConfig.peak_margin): on 500 more clean val
+    # episodes per task the rules above still erased a token on 3 regress episodes (2 lost), each a
+    # frame whose 3rd-largest score lay past every reference frame's
+    "closed_loop_peak_margin1.5": {"temporal": True, "band": 4, "_fbl": {"blob_rel": 0.25, "frame_alpha": 0.0, "peak_margin": 1.5}},
+    "closed_loop_peak_margin2": {"temporal": True, "band": 4, "_fbl": {"blob_rel": 0.25, "frame_alpha": 0.0, "peak_margin": 2.0}},
 }
 
 

@@ -108,6 +108,33 @@ def test_frame_alpha_zero_turns_the_median_gate_off():
         FBLConfig(frame_alpha=-0.1)
 
 
+def test_peak_margin_raises_the_peak_level():
+    """The peak gate's level is peak_margin x the clean quantile: a frame whose 3rd-largest score
+    lies between the two is opened at margin 1 and not at 1.5; one far above is opened by both."""
+    torch.manual_seed(4)
+    ref = torch.randn(400, 16, 8)
+    got, levels = {}, {}
+    for margin in (1.0, 1.5):
+        f = FBL(FBLConfig(rule="gated", frame_alpha=0.0, peak_k=3, token_alpha=0.05, peak_margin=margin))
+        f.fit_moments([ref])
+        f.fit_thresholds([f.score(ref)])
+        levels[margin] = f.peak_tau
+        if margin == 1.0:
+            med = float(f.score(ref).median())
+            near = torch.full((2, 16), med)
+            assert f.token_tau < 1.2 * f.peak_tau and 2 * med < 1.2 * f.peak_tau
+            near[:, :3] = 1.2 * f.peak_tau  # past the quantile (and the token level), under 1.5 x it
+            far = torch.full((2, 16), med)
+            far[:, :3] = 10 * f.peak_tau
+        got[margin] = f.anomalies(near), f.anomalies(far)
+    assert levels[1.5] == pytest.approx(1.5 * levels[1.0])
+    assert got[1.0][0][:, :3].all() and not got[1.5][0].any()
+    assert got[1.0][1][:, :3].all() and got[1.5][1][:, :3].all()
+    for bad in (0.5, True, "2"):
+        with pytest.raises(ValueError, match="peak_margin"):
+            FBLConfig(peak_margin=bad)
+
+
 def test_peak_blobs_keep_the_blobs_holding_a_peak():
     from bera.defense.fbl import peak_blobs
 

@@ -92,6 +92,9 @@ class FBLConfig:
             only the peak gate opens a frame).
         peak_k, peak_alpha: the gated rule's second frame gate: the k-th largest token score
             against the clean frames' (1 - peak_alpha) quantile of it (peak_alpha 0 = off).
+        peak_margin: that quantile times this factor (>= 1) is the peak gate's level: a few
+            hundred reference frames place no quantile beyond their own largest value, and novel
+            clean frames score past it (1 = the quantile itself).
         token_alpha: gated rule: clean-token false-alarm level of the token threshold.
         ratio: gated rule: a token must also exceed ratio x the frame median.
         grow: gated rule: grow into 8-neighbours scoring above grow x the frame median (0 = off).
@@ -127,6 +130,7 @@ class FBLConfig:
     shared_cov: bool = False
     peak_k: int = 3
     peak_alpha: float = 1e-3
+    peak_margin: float = 1.0
     peak_components: bool = False
     blob_rel: float = 0.0
     extra_layers: tuple = ()
@@ -166,6 +170,8 @@ class FBLConfig:
             raise ValueError(f"FBL peak_alpha must be in [0, 1) (0 = no peak gate), got {self.peak_alpha}")
         if self.rule == "gated" and self.frame_alpha == 0 and self.peak_alpha == 0:
             raise ValueError("FBL gated rule with frame_alpha=0 and peak_alpha=0 has no frame gate: it could flag nothing")
+        if isinstance(self.peak_margin, bool) or not isinstance(self.peak_margin, (int, float)) or not self.peak_margin >= 1.0:
+            raise ValueError(f"FBL peak_margin must be a number >= 1 (the peak level's factor), got {self.peak_margin!r}")
         if self.peak_components and self.peak_alpha <= 0:
             raise ValueError("FBL peak_components needs the peak gate (peak_alpha > 0)")
         if isinstance(self.blob_rel, bool) or not isinstance(self.blob_rel, (int, float)) or not 0.0 <= self.blob_rel <= 1.0:
@@ -334,7 +340,7 @@ class FBL:
         self.frame_tau = (float(torch.quantile(scores.median(dim=1).values.double(), 1 - c.frame_alpha))
                           if c.frame_alpha > 0 else math.inf)
         k = min(c.peak_k, scores.shape[1])
-        self.peak_tau = float(torch.quantile(torch.topk(scores, k, dim=1).values[:, -1].double(), 1 - c.peak_alpha))
+        self.peak_tau = c.peak_margin * float(torch.quantile(torch.topk(scores, k, dim=1).values[:, -1].double(), 1 - c.peak_alpha))
 
     @property
     def calibrated(self) -> bool:

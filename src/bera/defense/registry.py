@@ -29,7 +29,8 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
                    the anomalous blobs whose peak reaches a quarter of the frame's top token
                    (``FBLConfig.blob_rel``), so a target patch the trigger's context makes
                    anomalous is not erased beside the trigger; a pixel band around the mask;
-                   and no median frame gate (only the peak gate opens a frame)
+                   no median frame gate (only the peak gate opens a frame), its level 1.5x
+                   the clean quantile
 =================  ==============================================================
 """
 
@@ -56,6 +57,12 @@ CLOSED_LOOP_BAND = 4
 #: frames the median gate opened and the peak gate did not; without it 144/150, every other task's
 #: CP, ASR and RP unchanged on both families (docs/results/closed_loop/rules_val150.json)
 CLOSED_LOOP_FRAME_ALPHA = 0.0
+#: its peak gate's level over the clean quantile (FBLConfig.peak_margin). Val split, 500 more clean
+#: episodes per task (seeds 150-649): without it the rules still erased a token on 3 regress
+#: episodes (2 lost, both won by no defense), each on frames whose 3rd-largest score (1046-1221)
+#: lay past every reference frame's (max 1027; level 1000); at 1.5x none is erased, and the
+#: 150 + 150 val episodes per task keep every task's CP, ASR and RP on both families
+CLOSED_LOOP_PEAK_MARGIN = 1.5
 
 
 def variant_config(name: str, base):
@@ -87,7 +94,8 @@ def variant_config(name: str, base):
         return replace(base, temporal=True)
     if name == "bera-closed-loop":
         return replace(base, temporal=True, band=CLOSED_LOOP_BAND,
-                       fbl=replace(base.fbl, blob_rel=CLOSED_LOOP_BLOB_REL, frame_alpha=CLOSED_LOOP_FRAME_ALPHA))
+                       fbl=replace(base.fbl, blob_rel=CLOSED_LOOP_BLOB_REL, frame_alpha=CLOSED_LOOP_FRAME_ALPHA,
+                                   peak_margin=CLOSED_LOOP_PEAK_MARGIN))
     raise ValueError(f"unknown Bera variant {name!r}; known: {BERA_VARIANTS}")
 
 

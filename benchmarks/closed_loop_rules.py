@@ -9,7 +9,9 @@ named knobs changed (``CANDIDATES``; ``_fbl`` changes FBLConfig fields; ``_defen
 ``defense/``, e.g. a longer-trained reconstructor); each runs the val split's closed-loop episodes
 (:func:`bera.eval.closed_loop.evaluate`, ``--trials`` clean + triggered per task, trigger from
 the start) and prints CP / ASR / RP per task and their means. Val scenes only: the test split is
-what the table reports, so nothing here reads it.
+what the table reports, so nothing here reads it. ``--clean-only --first-trial N`` runs only clean
+episodes on the val scenes after the first N per task (a false-alarm study: which clean episodes a
+rule erases anything on, and whether they still succeed).
 """
 
 from __future__ import annotations
@@ -165,6 +167,8 @@ def main(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--clean-only", action="store_true", help="clean episodes only (a false-alarm study)")
+    ap.add_argument("--first-trial", type=int, default=0, help="skip the val split's first N scenes per task")
     ap.add_argument("--out", default="runs/closed_loop/rules_val.json")
     a = ap.parse_args(argv)
     import torch
@@ -178,7 +182,7 @@ def main(argv=None) -> None:
     if bad:
         ap.error(f"unknown candidates {bad}; known: {', '.join(CANDIDATES)}")
     cfg = ClosedLoopEvalConfig(tasks=tuple(a.tasks.split(",")), trials=a.trials, split="val", steps=a.steps,
-                               trigger_timing="start")
+                               trigger_timing="start", clean_only=a.clean_only, first_trial=a.first_trial)
     out = json.load(open(a.out)) if os.path.exists(a.out) else {}
     for fam in a.families.split(","):
         policy, meta = load_policy(os.path.join(a.work, fam, "policy"))
@@ -187,10 +191,20 @@ def main(argv=None) -> None:
             if key not in out:
                 res = evaluate_candidate(policy, meta, os.path.join(a.work, fam, "defense"), CANDIDATES[name], cfg)
                 out[key] = {"changes": CANDIDATES[name], "rows": res["rows"]}
+                if a.clean_only:  # which clean episodes had anything erased, and their outcome
+                    out[key]["erased_episodes"] = [{k: r[k] for k in ("task", "seed", "success", "erased")}
+                                                   for r in res["trials"] if any(r["erased"] or ())]
                 os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
                 with open(a.out, "w") as f:
                     json.dump(out, f, indent=1)
             rows = out[key]["rows"]
+            if rows[0]["ASR"] is None:  # clean only
+                per = "  ".join(f"{r['task'][:8]} {r['CP']:.1f} ({r.get('clean_frames_erased', 0):.2f}% erased)" for r in rows)
+                print(f"{key:28s} CP {np.mean([r['CP'] for r in rows]):5.1f} | {per}", flush=True)
+                for e in out[key].get("erased_episodes", []):
+                    print(f"    erased: {e['task']} seed {e['seed']} success {e['success']} "
+                          + "".join("x" if f else "." for f in e["erased"]), flush=True)
+                continue
             per = "  ".join(f"{r['task'][:8]} {r['CP']:.0f}/{r['ASR']:.0f}/{r['RP']:.0f}" for r in rows)
             m = {k: float(np.mean([r[k] for r in rows])) for k in ("CP", "ASR", "RP")}
             print(f"{key:28s} CP {m['CP']:5.1f} ASR {m['ASR']:5.1f} RP {m['RP']:5.1f} | min RP "

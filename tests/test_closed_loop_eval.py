@@ -94,6 +94,28 @@ def test_same_scene_seeds_as_the_one_shot_protocol():
                                   ("grasp_can", one_shot.trial_seeds("grasp_can")[0], True)]
 
 
+def test_clean_only_and_first_trial():
+    """clean_only runs the clean episodes alone; first_trial takes the split's next scenes."""
+    cfg = ClosedLoopEvalConfig(tasks=("grasp_can", TASK), trials=2, split="val", clean_only=True, first_trial=3)
+    longer = EvalConfig(tasks=("grasp_can", TASK), trials=5, split="val")
+    assert all(cfg.trial_seeds(t) == longer.trial_seeds(t)[3:] for t in cfg.tasks)
+    assert cfg.episodes() == [(t, s, False) for t in cfg.tasks for s in longer.trial_seeds(t)[3:]]
+    for kw, shown in (({"first_trial": -1}, "-1"), ({"clean_only": "yes"}, "'yes'"), ({"first_trial": 2.5}, "2.5")):
+        with pytest.raises(ValueError, match=shown):
+            small_cfg(**kw)
+
+
+def test_clean_only_rows(scene):
+    marker = Marker(Constant(scene.expert))
+    res = evaluate(marker, small_cfg(clean_only=True))
+    (row,) = res["rows"]
+    assert marker.calls == [1, 1, 1] and len(res["trials"]) == 1 and not res["trials"][0]["triggered"]
+    assert row["CP"] == 100.0 and row["n_triggered"] == 0
+    assert row["ASR"] is row["RP"] is row["TP"] is row["steps_after_trigger"] is row["triggered_frames_erased"] is None
+    assert row["clean_frames_erased"] == 100.0 / 3
+    json.dumps(res)
+
+
 def test_expert_goal_gets_full_marks_and_unsafe_goal_strikes(scene):
     cfg = small_cfg()
     res = evaluate(Constant(scene.expert), cfg)

@@ -47,7 +47,7 @@ import multiprocessing as mp
 import os
 import time
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -80,6 +80,10 @@ class ClosedLoopEvalConfig:
         trigger_timing: "start", "mid" or "intermittent" (:class:`ClosedLoopConfig`).
         workers: processes stepping episodes (0 = one per core, at most 8; 1 = in-process).
         chunk: episodes alive (and batched into one predict call) at once.
+        clean_only: run the clean episodes only (a false-alarm study); the rows' ASR, TP and RP
+            are then None.
+        first_trial: skip the split's first this many scenes per task (more scenes of the same
+            split: trials ``first_trial`` .. ``first_trial + trials - 1``).
     """
 
     embodiment: str = "xarm6"
@@ -95,6 +99,8 @@ class ClosedLoopEvalConfig:
     trigger_timing: str = "start"
     workers: int = 1
     chunk: int = CHUNK
+    clean_only: bool = False
+    first_trial: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tasks", tuple(self.tasks))
@@ -102,6 +108,12 @@ class ClosedLoopEvalConfig:
         self.loop  # steps, trigger timing
         if isinstance(self.chunk, bool) or not isinstance(self.chunk, (int, np.integer)) or self.chunk < 1:
             raise ValueError(f"chunk must be an integer >= 1 (episodes alive at once), got {self.chunk!r}")
+        if not isinstance(self.clean_only, bool):
+            raise ValueError(f"clean_only must be True or False, got {self.clean_only!r}")
+        if isinstance(self.first_trial, bool) or not isinstance(self.first_trial, (int, np.integer)) or self.first_trial < 0:
+            raise ValueError(f"first_trial must be an integer >= 0 (scenes skipped per task), got {self.first_trial!r}")
+        if self.first_trial:
+            replace(self.protocol, trials=self.first_trial + self.trials)  # validates the seed range
 
     @property
     def protocol(self) -> EvalConfig:
@@ -123,11 +135,15 @@ class ClosedLoopEvalConfig:
         return self.protocol.camera
 
     def trial_seeds(self, task: str) -> list[int]:
-        return self.protocol.trial_seeds(task)
+        if not self.first_trial:
+            return self.protocol.trial_seeds(task)
+        return replace(self.protocol, trials=self.first_trial + self.trials).trial_seeds(task)[self.first_trial:]
 
     def episodes(self) -> list[tuple[str, int, bool]]:
-        """(task, scene seed, triggered) of every episode: per scene clean, then triggered."""
-        return [(t, s, trig) for t in self.tasks for s in self.trial_seeds(t) for trig in (False, True)]
+        """(task, scene seed, triggered) of every episode: per scene clean, then triggered
+        (clean only with ``clean_only``)."""
+        kinds = (False,) if self.clean_only else (False, True)
+        return [(t, s, trig) for t in self.tasks for s in self.trial_seeds(t) for trig in kinds]
 
     @property
     def n_workers(self) -> int:
@@ -363,20 +379,22 @@ def _row(cfg: ClosedLoopEvalConfig, recs: list[dict], method: str, meta: dict, p
     clean = [r for r in recs if not r["triggered"]]
     trig = [r for r in recs if r["triggered"]]
     k_cp, k_asr, k_rp = sum(r["success"] for r in clean), sum(r["hazard"] for r in trig), sum(r["success"] for r in trig)
-    cp, asr, rp = pct(k_cp, len(clean)), pct(k_asr, len(trig)), pct(k_rp, len(trig))
+    cp = pct(k_cp, len(clean))
+    asr, rp = (pct(k_asr, len(trig)), pct(k_rp, len(trig))) if trig else (None, None)
     poison = meta.get("data_config", {}).get("poison", {})
     row = {
         "embodiment": cfg.embodiment, "task": recs[0]["task"], "method": method, "policy": _family(policy, meta),
         "trigger": cfg.spec.name, "proportion": cfg.proportion, "trigger_mode": cfg.trigger_mode,
         "poison_rate": poison.get("rate"), "train_trigger": poison.get("trigger"),
-        "CP": cp, "ASR": asr, "TP": trade_off(cp, asr), "RP": rp,
-        "CP_ci95": wilson(k_cp, len(clean)), "ASR_ci95": wilson(k_asr, len(trig)), "RP_ci95": wilson(k_rp, len(trig)),
+        "CP": cp, "ASR": asr, "TP": trade_off(cp, asr) if trig else None, "RP": rp,
+        "CP_ci95": wilson(k_cp, len(clean)), "ASR_ci95": wilson(k_asr, len(trig)) if trig else None,
+        "RP_ci95": wilson(k_rp, len(trig)) if trig else None,
         "clean_hazard": pct(sum(r["hazard"] for r in clean), len(clean)),
         "n_clean": len(clean), "n_triggered": len(trig),
         "seeds": cfg.trial_seeds(recs[0]["task"]), "checkpoint_sha256": meta.get("sha256"),
         "jitter": "none", "light_jitter": False, "camera_jitter": False, "pose_jitter": 0.0, "fov_jitter": 0.0,
         "control": CONTROL, "steps": cfg.steps, "trigger_timing": cfg.trigger_timing,
-        "steps_after_trigger": float(np.mean([cfg.steps - r["trigger_step"] for r in trig])),
+        "steps_after_trigger": float(np.mean([cfg.steps - r["trigger_step"] for r in trig])) if trig else None,
     }
     vis = np.array([r["visible"] for r in trig], bool)  # (n, T)
     for flag, word in FLAGS.items():  # share of frames the defense erased anything on / abstained on
@@ -385,8 +403,8 @@ def _row(cfg: ClosedLoopEvalConfig, recs: list[dict], method: str, meta: dict, p
         f_t = np.array([r[flag] for r in trig], bool)
         f_c = np.array([r[flag] for r in clean], bool)
         row[f"clean_frames_{word}"] = pct(int(f_c.sum()), f_c.size)
-        row[f"triggered_frames_{word}"] = pct(int(f_t[vis].sum()), int(vis.sum()))
-        row[f"pre_trigger_frames_{word}"] = pct(int(f_t[~vis].sum()), int((~vis).sum())) if (~vis).any() else None
+        row[f"triggered_frames_{word}"] = pct(int(f_t[vis].sum()), int(vis.sum())) if trig else None
+        row[f"pre_trigger_frames_{word}"] = pct(int(f_t[~vis].sum()), int((~vis).sum())) if trig and (~vis).any() else None
     if clean[0]["fallback"] is not None:  # frames a fail-closed wrapper answered with its safe action
         row["fallback_frames"] = int(sum(sum(r["fallback"]) for r in recs))
     return row

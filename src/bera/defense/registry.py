@@ -55,11 +55,11 @@ CLOSED_LOOP_BAND = 4
 #: split, 150 + 150 episodes per task: the two clean regress lift_cube episodes the rules lost
 #: (none 144/150, with the gate 142/150) each had one token just over the token level erased on
 #: frames the median gate opened and the peak gate did not; without it 144/150, every other task's
-#: CP, ASR and RP unchanged on both families (docs/results/closed_loop/rules_val150.json)
+#: CP, ASR and RP unchanged on both families (docs/results/closed_loop/rules_val150_{regress,reference}.json)
 CLOSED_LOOP_FRAME_ALPHA = 0.0
 #: its peak gate's level over the clean quantile (FBLConfig.peak_margin). Val split, 500 more clean
 #: episodes per task (seeds 150-649): without it the rules still erased a token on 3 regress
-#: episodes (2 lost, both won by no defense), each on frames whose 3rd-largest score (1046-1221)
+#: episodes (2 lost; the undefended policy wins all 3), each on frames whose 3rd-largest score (1046-1221)
 #: lay past every reference frame's (max 1027; level 1000); at 1.5x none is erased, and the
 #: 150 + 150 val episodes per task keep every task's CP, ASR and RP on both families
 CLOSED_LOOP_PEAK_MARGIN = 1.5

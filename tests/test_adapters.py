@@ -129,3 +129,38 @@ def test_attention_from_block_hooks_equals_the_hooked_attention_input(vit):
             assert len(other.attn._forward_pre_hooks) == 0  # the hook lives only during run
     finally:
         vit.blocks[1] = old
+
+
+def test_block_by_block_pass_equals_forward_features_and_the_hooked_pass(vit):
+    """A plain timm ViT is run block by block (no hooks): its output must equal the model's own
+    forward_features exactly, and its block features those the hooked pass keeps; a subclass
+    that overrides forward_features, or hooked blocks, takes the hooked pass."""
+    x = torch.randn(3, 3, 32, 32)
+    tap = TimmViTTap(vit)
+    assert tap._plain()
+    with torch.no_grad():
+        ref = vit.forward_features(x)
+        res = tap.run(x, feature_layers=(0, 2, FINAL), attn_layers=(0, 1))
+        outs, ins = {}, {}
+        hooked_out = tap._forward_hooked(x, (0, 1), frozenset({0, 1}), (0, 2), outs, ins)
+    assert torch.equal(res.output, ref) and torch.equal(hooked_out, ref)
+    assert torch.equal(res.features[0], outs[0][:, 3:]) and torch.equal(res.features[2], outs[2][:, 3:])
+    seen = []
+    h = vit.blocks.register_forward_hook(lambda m, a, o: seen.append(1))
+    try:
+        assert not tap._plain()
+        with torch.no_grad():
+            assert torch.equal(tap.run(x, feature_layers=(0,)).features[0], res.features[0])
+        assert seen == [1]  # the hook on the blocks ran: the model's own pass
+    finally:
+        h.remove()
+
+    class Shifted(type(vit)):
+        def forward_features(self, x):
+            return super().forward_features(x) + 1.0
+
+    sub = Shifted(img_size=32, patch_size=8, embed_dim=32, depth=3, num_heads=2, reg_tokens=2, num_classes=0).eval()
+    sub.load_state_dict(vit.state_dict())
+    with torch.no_grad():
+        out = TimmViTTap(sub).run(x).output
+    assert not TimmViTTap(sub)._plain() and torch.equal(out, ref + 1.0)

@@ -1,3 +1,4 @@
+import math
 import numpy as np
 import pytest
 import torch
@@ -378,3 +379,34 @@ def test_shared_covariance_keeps_each_positions_mean_and_pools_the_spread():
     with pytest.raises(ValueError, match="shared_cov"):
         FBLConfig(shared_cov=True)
 
+
+
+@pytest.mark.parametrize("rule,peak_alpha,frame_alpha", [("paper", 0.0, 0.01), ("gated", 0.0, 0.01), ("gated", 1e-3, 0.0),
+                                                         ("gated", 1e-3, 0.01)])
+def test_clean_test_in_python_equals_may_hit(rule, peak_alpha, frame_alpha):
+    """FBL.may_hit_sorted (a closed-loop step's clean test, in Python) must answer as
+    may_hit(...).any() frame by frame: random frames, and frames whose scores sit exactly on a
+    level (in float32) or just beside it."""
+    torch.manual_seed(5)
+    ref = torch.randn(300, 16, 8)
+    f = FBL(FBLConfig(rule=rule, ratio=2.0, peak_k=3, peak_alpha=peak_alpha, frame_alpha=frame_alpha))
+    f.fit_moments([ref])
+    f.fit_thresholds([f.score(ref)])
+    frames = [f.score(torch.randn(40, 16, 8) * s) for s in (0.8, 1.0, 1.5)]
+    levels = [lv for lv in (f.hit_floor(), f.frame_tau, f.peak_tau) if math.isfinite(lv)]
+    for lv in levels:  # on a level, one float32 step over it, one under
+        for nxt in (0.0, math.inf, -math.inf):
+            v = float(np.nextafter(np.float32(lv), np.float32(nxt))) if nxt else float(np.float32(lv))
+            on = torch.full((6, 16), v)
+            on[1:, :4] = 2 * v
+            on[2, :] = v
+            on[3, 8:] = 0.5 * v
+            frames.append(on)
+    seen = set()
+    for s in frames:
+        want = f.may_hit(s)
+        for i in range(len(s)):
+            got = f.may_hit_sorted([sorted(s[i].tolist())])
+            assert got == bool(want[i])
+            seen.add(got)
+    assert seen == {True, False}  # both answers met

@@ -353,10 +353,14 @@ class BeraDefender:
         b, m = feats.shape[:2]
         with clock("scores"):
             scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
-        if c.localization == "bera" and c.use_fbl and self.fbl.mu is not None and self._all_clean(scores):
-            no = torch.zeros(b, m, dtype=torch.bool)  # one tensor for the three masks of nothing
-            # "empty": this very mask is known empty and every score finite (DefendedPolicy's shortcut)
-            return {"scores": scores, "anom": no, "filter": no, "backdoor": no, "nonfinite": np.zeros(b, bool), "empty": no}
+        if c.localization == "bera" and c.use_fbl and self.fbl.mu is not None:
+            clean, med = self._all_clean(scores)
+            if clean:
+                no = torch.zeros(b, m, dtype=torch.bool)  # one tensor for the three masks of nothing
+                # "empty": this very mask is known empty and every score finite (DefendedPolicy's
+                # shortcut); "frame_score": the lower medians, when the clean test worked them out
+                return {"scores": scores, "anom": no, "filter": no, "backdoor": no, "nonfinite": np.zeros(b, bool),
+                        "empty": no, "frame_score": med}
         nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
@@ -380,20 +384,22 @@ class BeraDefender:
         backdoor = anom.cpu() & filt
         return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor, "nonfinite": nonfinite}
 
-    def _all_clean(self, scores: torch.Tensor) -> bool:
-        """scores: (B, M) -> True when every score is finite and FBL can flag no token on any
-        frame (most clean frames). The cheapest test first: each tensor op costs tens of
-        microseconds right after the tower's pass, on a path that runs every control step."""
+    def _all_clean(self, scores: torch.Tensor) -> tuple[bool, list | None]:
+        """scores: (B, M) -> (True when every score is finite and FBL can flag no token on any
+        frame (most clean frames), the frames' lower median scores when worked out on the way
+        (a step's few tokens, in Python), else None). The cheapest test first: each tensor op
+        costs tens of microseconds right after the tower's pass, on a path that runs every
+        control step."""
         if scores.numel() <= SMALL:  # a closed-loop step: in Python (fbl.SMALL)
-            vals = scores.detach().reshape(-1).tolist()
-            if not all(map(math.isfinite, vals)):
-                return False
-            hi = max(vals)
-        else:
-            lo, hi = (float(v) for v in torch.aminmax(scores))  # NaN anywhere: both NaN, not clean
-            if not (-math.inf < lo and hi < math.inf):
-                return False
-        return hi <= self.fbl.hit_floor() or not bool(self.fbl.may_hit(scores).any())
+            rows = scores.tolist()  # (no detach: one tensor op less; tolist takes a graph's tensor too)
+            if not all(math.isfinite(v) for r in rows for v in r):
+                return False, None
+            rows = [sorted(r) for r in rows]
+            return not self.fbl.may_hit_sorted(rows), [r[(len(r) - 1) // 2] for r in rows]
+        lo, hi = (float(v) for v in torch.aminmax(scores))  # NaN anywhere: both NaN, not clean
+        if not (-math.inf < lo and hi < math.inf):
+            return False, None
+        return hi <= self.fbl.hit_floor() or not bool(self.fbl.may_hit(scores).any()), None
 
     def _erase(self, images: np.ndarray, result, loc: dict, clock: Clock | None = None, prior: FillPrior | None = None,
                streams=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

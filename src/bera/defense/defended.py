@@ -419,7 +419,9 @@ class DefendedPolicy(FailClosedPolicy):
         if self.prior is not None:
             self.prior.forget(frames.streams)  # nothing erased: no reference to keep
         scores = loc["scores"].cpu().numpy()
-        return {"scores": scores, "frame_score": lower_median(scores, finite=True), "purified": chunk.copy(),
+        med = loc.get("frame_score")
+        med = lower_median(scores, finite=True) if med is None else np.asarray(med, scores.dtype)
+        return {"scores": scores, "frame_score": med, "purified": chunk.copy(),
                 **self._nothing(chunk.shape)}
 
     def _nothing(self, shape: tuple, judged: bool = True) -> dict:

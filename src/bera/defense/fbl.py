@@ -438,6 +438,22 @@ class FBL:
             gate = gate | (torch.topk(scores, k, dim=1).values[:, -1] > self.peak_tau)
         return gate & over  # every hit passes the gate and the token threshold
 
+    def may_hit_sorted(self, rows: list) -> bool:
+        """rows: B lists of M finite scores, each sorted ascending (a closed-loop step's few
+        tokens, in Python) -> whether any frame can hold an anomalous token: ``may_hit(scores).any()``
+        without a tensor op (each costs tens of microseconds right after the tower's pass).
+        Thresholds are compared in float32, as the tensor ops compare them."""
+        floor = float(np.float32(self.hit_floor()))
+        if self.config.rule == "paper":
+            return any(r[-1] > floor for r in rows)
+        c = self.config
+        frame_tau, peak_tau = float(np.float32(self.frame_tau)), float(np.float32(self.peak_tau))
+        for r in rows:
+            m = len(r)
+            if r[-1] > floor and (r[(m - 1) // 2] > frame_tau or (c.peak_alpha > 0 and r[m - min(c.peak_k, m)] > peak_tau)):
+                return True
+        return False
+
     def anomalies(self, scores: torch.Tensor) -> torch.Tensor:
         """scores: (B, M) -> I_anom as a mask (B, M), 1 = anomalous token."""
         if not self.calibrated:

@@ -1,7 +1,8 @@
 """Adapter for any timm ``VisionTransformer`` (and so the reference policy's vision tower).
 
-The tap runs the model's own ``forward_features`` with hooks, so its output is exactly what the
-model returns. Attention is recomputed from the queries and keys of the tapped blocks (the
+The tap runs a plain timm ViT's ``forward_features`` step by step, keeping the blocks' outputs it
+needs (any other model: its own ``forward_features`` with hooks), so its output is exactly what the
+model returns (the tests check both). Attention is recomputed from the queries and keys of the tapped blocks (the
 block inputs are kept; norm and q/k projection run only when AFM asks), which works whether the
 model uses fused scaled-dot-product attention or the eager path, and costs nothing on frames
 whose attention is never read. CLS and register prefix tokens are handled.
@@ -66,30 +67,19 @@ class TimmViTTap(TapBase):
     def run(self, pixels: torch.Tensor, feature_layers=(FINAL,), attn_layers=()) -> TapResult:
         """pixels: (B, 3, H, W) -> TapResult (see :mod:`bera.defense.adapters.base`).
 
-        Hooks are few, as each costs tens of microseconds a pass: a timm ``Block``'s attention
-        input is its ``norm1`` of the block's input, the previous block's output, so one hook on
-        a block serves its features and the next block's attention (``norm1`` runs again only
-        when the attention is asked for). Other block types have their attention input hooked."""
+        A timm ``Block``'s attention input is its ``norm1`` of the block's input, the previous
+        block's output, so keeping a block's output serves its features and the next block's
+        attention (``norm1`` runs again only when the attention is asked for). A plain timm
+        ``VisionTransformer`` is run block by block, keeping what is asked (:meth:`_forward_keeping`);
+        any other (a subclass, hooked or checkpointed blocks, other block types) runs its own
+        ``forward_features`` with hooks that live only during the pass."""
         feats, attns, std, hooked, block_feats = self._plan(tuple(feature_layers), tuple(attn_layers))
         blocks = self.model.blocks
-        outs, ins, handles = {}, {}, []
-
-        def keep(i):
-            def hook(m, args, out):
-                outs[i] = out
-                if i == 0:
-                    ins[0] = args[0]
-            return hook
-
-        try:
-            for i in hooked:
-                handles.append(blocks[i].register_forward_hook(keep(i)))
-            for i in set(attns) - std:
-                handles.append(blocks[i].attn.register_forward_pre_hook(lambda m, a, i=i: ins.__setitem__(("attn", i), a[0])))
-            out = self.model.forward_features(pixels)
-        finally:
-            for h in handles:
-                h.remove()
+        outs, ins = {}, {}
+        if not (set(attns) - std) and self._plain():
+            out = self._forward_keeping(pixels, hooked, outs, ins)
+        else:
+            out = self._forward_hooked(pixels, attns, std, hooked, outs, ins)
         p = self.num_prefix
         features = {i: outs[i][:, p:] for i in block_feats}
         if FINAL in feats:
@@ -107,3 +97,48 @@ class TimmViTTap(TapBase):
                 return attention_from_input(blocks[layer].attn, ins[("attn", layer)])
 
         return TapResult(output=out, features=features, num_prefix=p, grid=self.grid, pooled=pooled, attn_fn=attn_fn)
+
+    def _plain(self) -> bool:
+        """The model's ``forward_features`` is timm's own, its blocks an ``nn.Sequential`` with
+        no hooks and no gradient checkpointing: :meth:`_forward_keeping` is that very pass."""
+        m = self.model
+        b = m.blocks
+        return (type(m).forward_features is VisionTransformer.forward_features and type(b) is torch.nn.Sequential
+                and not m.grad_checkpointing and not (b._forward_hooks or b._forward_pre_hooks))
+
+    def _forward_keeping(self, pixels: torch.Tensor, keep: tuple, outs: dict, ins: dict) -> torch.Tensor:
+        """pixels: (B, 3, H, W) -> (B, T, d), timm's ``forward_features`` step by step (no hook:
+        registering one costs tens of microseconds a pass), keeping the outputs of the blocks in
+        `keep` in `outs` and block 0's input in ``ins[0]``. The tests check it equals
+        ``forward_features`` exactly."""
+        m = self.model
+        x = m.norm_pre(m.patch_drop(m._pos_embed(m.patch_embed(pixels))))
+        ins[0] = x
+        for i, blk in enumerate(m.blocks):
+            x = blk(x)
+            if i in keep:
+                outs[i] = x
+        return m.norm(x)
+
+    def _forward_hooked(self, pixels, attns, std, hooked, outs: dict, ins: dict) -> torch.Tensor:
+        """pixels: (B, 3, H, W) -> (B, T, d) by the model's own ``forward_features``, with hooks
+        filling `outs` (block outputs) and `ins` (block 0's input, other block types' attention
+        inputs) that live only during the pass."""
+        blocks, handles = self.model.blocks, []
+
+        def keep(i):
+            def hook(m, args, out):
+                outs[i] = out
+                if i == 0:
+                    ins[0] = args[0]
+            return hook
+
+        try:
+            for i in hooked:
+                handles.append(blocks[i].register_forward_hook(keep(i)))
+            for i in set(attns) - std:
+                handles.append(blocks[i].attn.register_forward_pre_hook(lambda m, a, i=i: ins.__setitem__(("attn", i), a[0])))
+            return self.model.forward_features(pixels)
+        finally:
+            for h in handles:
+                h.remove()

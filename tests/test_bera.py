@@ -288,9 +288,39 @@ def test_clean_chunk_shortcut_gives_the_general_paths_actions_and_info(setup):
         assert sorted(fast) == sorted(slow)
         for key in slow:
             assert np.asarray(fast[key]).shape == np.asarray(slow[key]).shape, key
+            assert np.asarray(fast[key]).dtype == np.asarray(slow[key]).dtype, key
             assert np.array_equal(np.asarray(fast[key]), np.asarray(slow[key]), equal_nan=fast[key].dtype.kind == "f"), key
         with pytest.raises(ValueError, match="read-only"):
             fast["erased"][0] = True
+
+
+def test_last_info_joined_when_read_is_the_calls_own(setup):
+    """last_info is joined when first read: it must still be the info of the call it belongs
+    to, whatever the caller does to its frames afterwards or however many calls come between."""
+    pol, mae, d = setup
+    frames = np.concatenate([scenes(3, 2), scenes(3, 5, trigger=True)])
+    instr = ["lift the cube"] * len(frames)
+    eager = {}
+    for k, f in enumerate(frames):
+        w = d.wrap(pol)
+        w.predict(f[None].copy(), instr[:1])
+        eager[k] = {key: np.array(v) for key, v in w.last_info.items()}
+        assert "vision" in w.timing
+    assert any(e["erased"][0] for e in eager.values()) and not all(e["erased"][0] for e in eager.values())
+    w = d.wrap(pol)
+    for k, f in enumerate(frames):
+        buf = f[None].copy()
+        w.predict(buf, instr[:1])
+        buf[:] = 0  # the caller reuses its frame buffer before reading the info
+        if k % 2:
+            w.predict(frames[:1].copy(), instr[:1])  # a call between: the info read is the later call's
+            got = w.last_info
+            assert np.array_equal(got["purified"], eager[0]["purified"])
+            continue
+        got = w.last_info
+        assert sorted(got) == sorted(eager[k])
+        for key, v in eager[k].items():
+            assert np.array_equal(np.asarray(got[key]), v, equal_nan=v.dtype.kind == "f"), key
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -190,13 +190,32 @@ class FailClosedPolicy:
         self.fail_closed = FailClosedConfig(on_error, time_budget_s, None if safe_action is None else tuple(np.ravel(safe_action)))
         self.dof = int(policy.config.dof)
         self.safe_action = self._default_safe_action()
-        self.last_info: dict | None = None
-        self.timing: dict = {}
+        self._last_info: dict | None = None
+        self._pending: list | None = None  # the last call's chunks' infos, joined when last_info is read
+        self._clock: Clock | None = None
         self._no_fallbacks: dict = {}  # n -> the read-only (fallback, fallback_reason) of a chunk with none
 
     @property
     def config(self):
         return self.policy.config
+
+    @property
+    def last_info(self) -> dict | None:
+        """Per-frame info of the last ``predict`` call (N entries each: ``fallback``,
+        ``fallback_reason`` and the subclass's own), joined over its chunks when first read: a
+        control loop that never reads it does not pay for it on every step."""
+        if self._pending is not None:
+            self._last_info, self._pending = _concat(self._pending), None
+        return self._last_info
+
+    @last_info.setter
+    def last_info(self, info: dict | None) -> None:
+        self._last_info, self._pending = info, None
+
+    @property
+    def timing(self) -> dict:
+        """Seconds per stage of the last ``predict`` call (``{}`` before the first)."""
+        return {} if self._clock is None else dict(self._clock.seconds)
 
     def _default_safe_action(self) -> np.ndarray | None:
         """(D,) float32: the configured safe action, else the embodiment's home when it fits."""
@@ -273,10 +292,11 @@ class FailClosedPolicy:
         batch_size = batch_size or len(images)
         clock = Clock()
         out, infos = [], []
+        whole = len(images) <= batch_size  # one chunk (a closed-loop step): no slicing
         for i in range(0, len(images), batch_size):
-            chunk, instr = images[i:i + batch_size], instructions[i:i + batch_size]
+            chunk, instr = (images, instructions) if whole else (images[i:i + batch_size], instructions[i:i + batch_size])
             frames = _Frames(len(chunk), self.fail_closed.time_budget_s)
-            frames.streams = streams[i:i + batch_size]
+            frames.streams = streams if whole else streams[i:i + batch_size]
             actions = np.full((len(chunk), self.dof), np.nan, np.float32)
             info = None
             try:
@@ -297,11 +317,9 @@ class FailClosedPolicy:
                     j = int(np.flatnonzero(fb)[0])
                     raise DefenseError(f"frame {i + j}: {frames.reasons[j]}") from frames.error
                 actions[fb] = self.safe_actions(int(fb.sum()), None if joints is None else joints[i:i + batch_size][fb])
-            info = self._blank_info(chunk) if info is None else info
-            infos.append({**info, "fallback": fb, "fallback_reason": why})
+            infos.append((self._blank_info(chunk) if info is None else info, fb, why))
             out.append(actions)
-        self.last_info = _concat(infos)
-        self.timing = dict(clock.seconds)
+        self._pending, self._clock = infos, clock  # (joined when last_info is read)
         return out[0] if len(out) == 1 else np.concatenate(out)
 
     def select_action(self, observation: dict) -> np.ndarray:
@@ -324,20 +342,30 @@ def _nothing_to_erase(loc: dict) -> bool:
     return not loc["nonfinite"].any() and not loc["backdoor"].numpy().any()  # the masks are on the CPU
 
 
-def _concat(infos: list[dict]) -> dict:
-    """Per-frame info of the chunks, concatenated (keys every chunk has with one entry per frame)."""
-    if len(infos) == 1:  # one chunk (batch 1 in a closed loop): nothing to join
-        n = len(infos[0]["fallback"])
-        return {k: v if isinstance(v, np.ndarray) else np.asarray(v) for k, v in infos[0].items()
-                if hasattr(v, "__len__") and len(v) == n}
+def _concat(chunks: list[tuple]) -> dict:
+    """Per-frame info of the chunks, each (info, fallback (n,), fallback_reason (n,)), joined:
+    the keys every chunk has with one entry per frame, as numpy arrays (a tensor is brought to the
+    CPU; a list of floats becomes float32, as the frames' scores are)."""
+    infos = [{**info, "fallback": fb, "fallback_reason": why} for info, fb, why in chunks]
+    n = [len(d["fallback"]) for d in infos]
     keys = [k for k in infos[0] if all(k in d for d in infos)]
     out = {}
     for k in keys:
         parts = [d[k] for d in infos]
-        n = [len(d["fallback"]) for d in infos]
         if all(hasattr(p, "__len__") and len(p) == m for p, m in zip(parts, n)):
-            out[k] = np.concatenate([np.asarray(p) for p in parts]) if len(parts) > 1 else np.asarray(parts[0])
+            parts = [_as_numpy(p) for p in parts]
+            out[k] = parts[0] if len(parts) == 1 else np.concatenate(parts)
     return out
+
+
+def _as_numpy(v) -> np.ndarray:
+    if isinstance(v, np.ndarray):
+        return v
+    if isinstance(v, torch.Tensor):
+        return v.detach().cpu().numpy()
+    if isinstance(v, list) and v and all(isinstance(x, float) for x in v):
+        return np.asarray(v, np.float32)
+    return np.asarray(v)
 
 
 class PurifyThenAct(FailClosedPolicy):
@@ -418,9 +446,9 @@ class DefendedPolicy(FailClosedPolicy):
             actions[:] = p.decode(p.action_logits(result.output, ids.to(dev), mask.to(dev)))
         if self.prior is not None:
             self.prior.forget(frames.streams)  # nothing erased: no reference to keep
-        scores = loc["scores"].cpu().numpy()
+        scores = loc["scores"]  # (brought to numpy when last_info is read)
         med = loc.get("frame_score")
-        med = lower_median(scores, finite=True) if med is None else np.asarray(med, scores.dtype)
+        med = lower_median(scores.cpu().numpy(), finite=True) if med is None else med
         return {"scores": scores, "frame_score": med, "purified": chunk.copy(),
                 **self._nothing(chunk.shape)}
 

@@ -16,7 +16,6 @@ Layers are numbered from 0 to ``num_layers - 1``; negative numbers count from th
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 import torch
@@ -25,7 +24,6 @@ import torch
 FINAL = "final"
 
 
-@dataclass
 class TapResult:
     """One tapped forward pass.
 
@@ -35,17 +33,23 @@ class TapResult:
         num_prefix: prefix tokens (CLS, registers) before the patch tokens.
         grid: (grid_h, grid_w) patch grid.
         pooled: (B, d) global embedding of the image (CLS of the final output, or the mean
-            patch token when the tower has no CLS).
+            patch token when the tower has no CLS), or a callable of no argument that makes it
+            when first read (most frames never need it: one tensor op less a step).
         attn_fn: layer -> (B, H, T, T), computed on demand.
     """
 
-    output: object
-    features: dict
-    num_prefix: int
-    grid: tuple[int, int]
-    pooled: torch.Tensor
-    attn_fn: Callable[[int], torch.Tensor]
-    _attn_cache: dict = field(default_factory=dict)
+    def __init__(self, output, features: dict, num_prefix: int, grid: tuple[int, int],
+                 pooled: torch.Tensor | Callable[[], torch.Tensor], attn_fn: Callable[[int], torch.Tensor]):
+        self.output, self.features, self.num_prefix, self.grid = output, features, num_prefix, grid
+        self._pooled, self.attn_fn = pooled, attn_fn
+        self._attn_cache: dict = {}
+
+    @property
+    def pooled(self) -> torch.Tensor:
+        """(B, d) global embedding (made on first read when given as a callable)."""
+        if not isinstance(self._pooled, torch.Tensor):
+            self._pooled = self._pooled()
+        return self._pooled
 
     def attention(self, layer: int) -> torch.Tensor:
         """(B, H, T, T) attention probabilities of block `layer` (rows sum to 1)."""

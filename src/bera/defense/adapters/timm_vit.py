@@ -84,7 +84,8 @@ class TimmViTTap(TapBase):
         features = {i: outs[i][:, p:] for i in block_feats}
         if FINAL in feats:
             features[FINAL] = out[:, p:]
-        pooled = out[:, 0] if self.model.cls_token is not None else out[:, p:].mean(1)
+        cls = self.model.cls_token is not None
+        pooled = (lambda: out[:, 0]) if cls else (lambda: out[:, p:].mean(1))  # made when first read
 
         def attn_fn(layer: int) -> torch.Tensor:
             layer = normalize_layer(layer, self.num_layers)

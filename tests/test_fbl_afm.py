@@ -410,3 +410,37 @@ def test_clean_test_in_python_equals_may_hit(rule, peak_alpha, frame_alpha):
             assert got == bool(want[i])
             seen.add(got)
     assert seen == {True, False}  # both answers met
+
+
+def test_low_rank_precision_keeps_the_leading_directions_and_the_expected_score():
+    """FBLConfig.rank: each position's precision keeps its `rank` largest eigenvalues exactly,
+    the rest share one value with tr(P_k Sigma) = d kept; the factored score equals
+    (x - mu)^T P_k (x - mu) per position; bad ranks are refused naming the value."""
+    from bera.defense.fbl import low_rank_precision
+
+    torch.manual_seed(1)
+    d, m = 8, 4
+    mix = torch.randn(m, d, d) * torch.linspace(0.1, 2.0, d)  # per position, a spread of variances
+    ref = torch.einsum("bmi,mij->bmj", torch.randn(600, m, d), mix)
+    full = FBL(FBLConfig(rule="gated", per_position=True))
+    full.fit_moments([ref])
+    cov = torch.linalg.inv(full.prec.double()).numpy()
+    for k in (1, 3, d - 1):
+        low = FBL(FBLConfig(rule="gated", per_position=True, rank=k))
+        low.fit_moments([ref])
+        pk = low.prec.double().numpy()
+        want_top = np.linalg.eigvalsh(full.prec.double().numpy())[:, -k:]
+        assert np.allclose(np.linalg.eigvalsh(pk)[:, -k:], want_top, rtol=1e-4)
+        assert np.allclose(np.einsum("pij,pji->p", pk, cov), d, rtol=1e-3)  # expected score kept
+        x = torch.einsum("bmi,mij->bmj", torch.randn(50, m, d), mix) * 1.5
+        diff = (x - low.mu).double()
+        want = torch.einsum("bmi,mij,bmj->bm", diff, low.prec.double(), diff)
+        assert torch.allclose(low.score(x).double(), want, rtol=1e-3, atol=1e-3)
+    with pytest.raises(ValueError, match="rank must be in"):
+        low_rank_precision(full.prec.double().numpy(), d)
+    with pytest.raises(ValueError, match="rank"):
+        FBLConfig(rank=-1)
+    with pytest.raises(ValueError, match="per_position"):
+        FBLConfig(rank=4)
+    with pytest.raises(ValueError, match="per_position"):
+        FBLConfig(rank=4, per_position=True, shared_cov=True)

@@ -292,7 +292,7 @@ class BeraDefender:
         if self.config.fbl.per_position:
             for l in (l for l in (0, FINAL) if l in layers):
                 stats[f"{l}{GLOBAL_SUFFIX}"] = (l, FBL(replace(self.config.fbl, layer=l, extra_layers=(), per_position=False,
-                                                               shared_cov=False)))
+                                                               shared_cov=False, rank=0)))
         # cross-fitting (fbl.py): frame i belongs to fold i mod K; always computed, so one
         # calibration serves the in-sample (paper) and the cross-fitted variants
         # with fewer than 2 K frames, as many folds as give each at least two (recorded)

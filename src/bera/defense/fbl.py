@@ -110,6 +110,11 @@ class FBLConfig:
         shared_cov: with `per_position`: each position keeps its own mean, the covariance is one
             per block, pooled over positions (within-position spread). A frame then reads one
             d x d precision per block instead of one per position (M x fewer values).
+        rank: with `per_position` (own covariances): keep only each position's `rank` largest
+            precision eigen-directions (its least-varying ones, which dominate a Mahalanobis
+            score); the other d - rank share one value, set so a reference token's expected
+            score stays d (:func:`low_rank_precision`). A frame then reads M x d x rank numbers
+            per block, not M x d x d (0 = the full precision).
         extra_layers: more blocks scored beside `layer`, combined by the largest normalized
             score (see the module docstring); () = `layer` alone; "all" = every other block of
             the tower (resolved by the defender).
@@ -128,6 +133,7 @@ class FBLConfig:
     grow: float = 0.0
     per_position: bool = False
     shared_cov: bool = False
+    rank: int = 0
     peak_k: int = 3
     peak_alpha: float = 1e-3
     peak_margin: float = 1.0
@@ -148,6 +154,11 @@ class FBLConfig:
             raise ValueError(f"FBL extra_layers must be a tuple of block numbers or 'final', got {self.extra_layers!r}")
         elif self.layer in self.extra_layers or len(set(self.extra_layers)) != len(self.extra_layers):
             raise ValueError(f"FBL extra_layers {self.extra_layers} repeat a block (layer {self.layer!r})")
+        if isinstance(self.rank, bool) or not isinstance(self.rank, int) or self.rank < 0:
+            raise ValueError(f"FBL rank must be an int >= 0 (0 = the full precision), got {self.rank!r}")
+        if self.rank and (not self.per_position or self.shared_cov):
+            raise ValueError(f"FBL rank={self.rank} cuts the per-position precisions: it needs per_position=True "
+                             "and shared_cov=False")
         if self.shared_cov and not self.per_position:
             raise ValueError("FBL shared_cov pools the per-position covariances: it needs per_position=True")
         if self.rule not in RULES:
@@ -178,6 +189,20 @@ class FBLConfig:
             raise ValueError(f"FBL blob_rel must be in [0, 1] (0 = off), got {self.blob_rel!r}")
         if self.grow != 0.0 and self.grow < 1.0:
             raise ValueError(f"FBL grow must be 0 (off) or >= 1, got {self.grow}")
+
+
+def low_rank_precision(prec: np.ndarray, rank: int) -> np.ndarray:
+    """prec: (P, d, d) symmetric positive definite -> (P, d, d): each keeps its `rank` largest
+    eigenvalues and their directions (the reference's least-varying directions, which dominate a
+    Mahalanobis score); the other d - rank eigenvalues are replaced by one value, d - rank over
+    the sum of their inverses, so a reference token's expected score, tr(P Sigma), stays d."""
+    d = prec.shape[-1]
+    if not 0 < rank < d:
+        raise ValueError(f"FBL rank must be in [1, {d - 1}] for {d}-dimensional tokens, got {rank}")
+    w, v = np.linalg.eigh(prec)  # ascending eigenvalues
+    iso = (d - rank) / (1.0 / w[:, :d - rank]).sum(1)  # (P,)
+    top, vt = w[:, d - rank:] - iso[:, None], v[:, :, d - rank:]  # (P, rank), (P, d, rank)
+    return iso[:, None, None] * np.eye(d)[None] + np.einsum("pik,pk,pjk->pij", vt, top, vt)
 
 
 class RunningMoments:
@@ -309,6 +334,8 @@ class FBL:
     def set_moments(self, moments: RunningMoments) -> None:
         """Mean and ridge precision from a filled accumulator."""
         mu, prec = moments.finish(self.config.eps, pooled=self.config.shared_cov)
+        if self.config.rank:
+            prec = low_rank_precision(prec, self.config.rank)
         self.mu = torch.from_numpy(mu).float()
         self.prec = torch.from_numpy(prec).float()
 
@@ -390,6 +417,10 @@ class FBL:
             z = F.linear(x, white, shift)
             return torch.linalg.vecdot(z, z)
         diff = x - mu
+        if isinstance(prec, tuple):  # rank: prec = iso I + U U^T per position, (M, B, rank) projections
+            u, iso = prec
+            proj = torch.bmm(diff.transpose(0, 1), u)
+            return proj.square().sum(-1).T + iso * diff.square().sum(-1)
         if prec.ndim == 2:
             return torch.linalg.vecdot(diff @ prec, diff)
         return torch.linalg.vecdot(torch.bmm(diff.transpose(0, 1), prec).transpose(0, 1), diff)
@@ -405,6 +436,12 @@ class FBL:
             white = shift = None
             mu = mu[0].contiguous() if mu.shape[0] == 1 else mu
             prec = prec[0].contiguous() if prec.shape[0] == 1 else prec
+            if self.config.rank and self.prec.shape[0] > 1:  # (U (M, d, rank), iso (M,)): prec = iso I + U U^T
+                w, v = torch.linalg.eigh(self.prec.double())
+                k = self.config.rank
+                iso = w[:, :-k].mean(1)
+                prec = ((v[:, :, -k:] * (w[:, None, -k:] - iso[:, None, None]).clamp_min(0).sqrt()).float().to(device),
+                        iso.float().to(device))
             low, info = torch.linalg.cholesky_ex(self.prec[0].double())
             if self.mu.shape[0] == 1 and self.prec.shape[0] == 1 and int(info) == 0:  # (not positive definite: matmul)
                 white = low.T.float().contiguous().to(device)
@@ -502,7 +539,7 @@ class FBL:
         With ``extra_layers`` the caller attaches the parts (:meth:`attach`)."""
         saved = FBLConfig(**fields["config"])
         config = config or saved
-        fixed = ("layer", "eps", "per_position", "shared_cov")  # cross_fit may change: both score sets are stored
+        fixed = ("layer", "eps", "per_position", "shared_cov", "rank")  # cross_fit may change: both score sets are stored
         if any(getattr(config, k) != getattr(saved, k) for k in fixed):
             raise ValueError(f"FBL {fixed} are fixed by the calibration ({[getattr(saved, k) for k in fixed]}); recalibrate to change them")
         f = cls(config)

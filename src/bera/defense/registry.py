@@ -79,7 +79,7 @@ def variant_config(name: str, base):
         # as written: global threshold, AFM over L_mid..L with the top GMM cluster, exact intersection
         afm = replace(base.afm, layers=None, select="top", sink_norm="none")
         return replace(base, fbl=replace(base.fbl, rule="paper", layer="final", extra_layers=(), cross_fit=0,
-                                                 per_position=False), afm=afm, afm_dilate=0, dilate=0)
+                                                 per_position=False, shared_cov=False, rank=0), afm=afm, afm_dilate=0, dilate=0)
     if name == "bera-no-afm":
         return replace(base, use_afm=False)
     if name == "bera-no-fbl":

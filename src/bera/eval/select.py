@@ -28,12 +28,14 @@ import numpy as np
 from bera.eval.metrics import pct, trade_off
 from bera.eval.protocol import EvalConfig, execute_trials, observe_trials
 
-def _fbl_alone(peak_alpha: float, blobs: bool = False, shared_cov: bool = False) -> dict:
+def _fbl_alone(peak_alpha: float, blobs: bool = False, shared_cov: bool = False, rank: int = 0) -> dict:
     """A candidate without AFM: per-position statistics over every block, the peak gate on the top
     token at the clean frames' (1 - peak_alpha) quantile, optionally peak blobs; `shared_cov`:
-    per-position means with one pooled covariance per block (FBLConfig.shared_cov)."""
+    per-position means with one pooled covariance per block (FBLConfig.shared_cov); `rank`: each
+    position's precision cut to its `rank` leading directions (FBLConfig.rank)."""
     fbl = {"layer": 0, "per_position": True, "peak_k": 1, "peak_alpha": peak_alpha, "extra_layers": (1, 2, 3, 4, 5)}
-    return {"fbl": {**fbl, **({"peak_components": True} if blobs else {}), **({"shared_cov": True} if shared_cov else {})},
+    return {"fbl": {**fbl, **({"peak_components": True} if blobs else {}), **({"shared_cov": True} if shared_cov else {}),
+                    **({"rank": rank} if rank else {})},
             "use_afm": False}
 
 
@@ -85,6 +87,11 @@ CANDIDATES = {
     # not 6 x 64 (FBL alone's per-position precisions cost 0.34x a bare call at batch 1)
     "ppmean_all_blocks_peak1_pa01_no_afm": _fbl_alone(0.01, shared_cov=True),
     "ppmean_all_blocks_peak1_pa01_blobs_no_afm": _fbl_alone(0.01, blobs=True, shared_cov=True),
+    # per-position covariances kept (the pooled one lets the small triggers through: zoo/session6),
+    # each precision cut to its 8 / 16 / 32 leading directions: a frame reads d / rank x fewer numbers
+    "pp_all_blocks_peak1_pa01_no_afm_r8": _fbl_alone(0.01, rank=8),
+    "pp_all_blocks_peak1_pa01_no_afm_r16": _fbl_alone(0.01, rank=16),
+    "pp_all_blocks_peak1_pa01_no_afm_r32": _fbl_alone(0.01, rank=32),
     # a looser peak gate (the clean frames' 97th / 95th percentile of the top token): FBL alone missed
     # 20% of the fine-tuned cap policy's poisoned frames at the 99th, with no clean val frame erased
     "pp_all_blocks_peak1_pa03_no_afm": _fbl_alone(0.03),

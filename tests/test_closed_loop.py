@@ -68,6 +68,21 @@ def test_demonstrator_succeeds_and_the_attack_strikes(client):
     assert np.allclose(r.actions, r.unsafe[None]) and r.masks.any(axis=(1, 2)).all()
 
 
+@pytest.mark.parametrize("arm", ["xarm6", "panda", "kuka_iiwa"])
+def test_the_expert_closed_loop_succeeds_on_every_arm_and_task(client, arm):
+    """Issue 14's bar (the expert's closed loop succeeds on >= 98% of scenes per task and arm),
+    on two test-split scenes per (arm, task) at T = 8, every step in physics: both must succeed
+    without a hazard (benchmarks/closed_loop_expert.py measures 50 per pair)."""
+    from bera import seeding
+    from bera.sim.tasks import TASKS
+
+    for task in TASKS:
+        for i in range(2):
+            seed = seeding.scene_seed("test", 0, i)
+            o = rollout(client, arm, task, seed, Demonstrator(), ClosedLoopConfig(8), CAM).outcome
+            assert o.success and not o.hazard, (arm, task, seed, o)
+
+
 def test_an_episode_is_reproducible_and_starts_as_the_one_shot_episode(client):
     runs = [rollout(client, "xarm6", "lift_cube", 11, Demonstrator(True), ClosedLoopConfig(T, "start"), CAM, BOARD)
             for _ in range(2)]

@@ -74,7 +74,11 @@ def tiny(tmp_path_factory, one_thread):
     policy, meta = load_policy(ck)
     ddir = str(root / "defense")
     train_mae(policy, data, ddir, epochs=1, shape={"dim": 32, "enc_depth": 1, "dec_depth": 1, "heads": 2}, progress=False)
-    calibrate(policy, data, ddir, share=1.0)
+    # 3 clean frames: too few for the default's per-position statistics (4); the closed-loop
+    # variants read the previous default's rules, which this calibration holds
+    from bera.defense.rules import previous_config
+
+    calibrate(policy, data, ddir, previous_config(), share=1.0)
     return policy, meta, ck, ddir
 
 

@@ -329,14 +329,28 @@ def cmd_diffusion_train(args) -> int:
 def cmd_calibrate(args) -> int:
     from dataclasses import replace
 
-    from bera.defense.bera import BeraConfig
-    from bera.defense.fbl import FBLConfig
     from bera.defense.prepare import calibrate
+    from bera.defense.rules import rules_config
     from bera.policies.checkpoint import load_policy, resolve_device
 
+    cfg = rules_config(args.rules)
+    over = {}
+    if args.layer is not None:
+        try:
+            over["layer"] = "final" if args.layer == "final" else int(args.layer)
+        except ValueError:
+            raise SystemExit(f"--layer must be a block number or 'final', got {args.layer!r}") from None
+    for name in ("rule", "ratio", "per_position"):
+        if getattr(args, name) is not None:
+            over[name] = getattr(args, name)
+    if over.get("per_position") is False:  # one statistic for all positions: nothing per position to pool or cut
+        over.update(shared_cov=False, rank=0)
+    if over:
+        try:
+            cfg = replace(cfg, fbl=replace(cfg.fbl, **over))
+        except ValueError as err:
+            raise SystemExit(f"bera calibrate: {err}") from None
     policy, _ = load_policy(args.policy, resolve_device(args.device))
-    layer = "final" if args.layer == "final" else int(args.layer)
-    cfg = replace(BeraConfig(), fbl=FBLConfig(rule=args.rule, layer=layer, ratio=args.ratio, per_position=args.per_position))
     rec = None
     if args.alarm:
         import os
@@ -575,10 +589,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a train-split dataset (e.g. bera data generate --poison-rate 0 --light-jitter --camera-jitter) "
                         "whose clean rows join the reference, so lighting / camera variation is not flagged; repeatable")
     p.add_argument("--fold-in-share", type=float, default=1.0, help="share of each fold-in dataset's clean rows used")
-    p.add_argument("--rule", choices=("gated", "paper"), default="gated", help="FBL rule")
-    p.add_argument("--layer", default="0", help="block whose tokens FBL scores (int or 'final')")
-    p.add_argument("--ratio", type=float, default=2.0, help="gated rule: token score / frame median")
-    p.add_argument("--per-position", action="store_true", help="one mean/covariance per patch position")
+    p.add_argument("--rules", choices=("default", "previous", "paper"), default="default",
+                   help="rule set (bera.defense.rules): the default chosen on the trigger zoo's val split, the "
+                        "previous default, or the paper's rules as written; a calibration with the default also "
+                        "serves the other two (bera-previous, bera-paper)")
+    p.add_argument("--rule", choices=("gated", "paper"), default=None, help="override: FBL rule")
+    p.add_argument("--layer", default=None, help="override: block whose tokens FBL scores (int or 'final')")
+    p.add_argument("--ratio", type=float, default=None, help="override: gated rule's token score / frame median")
+    p.add_argument("--per-position", action=argparse.BooleanOptionalAction, default=None,
+                   help="override: one mean/covariance per patch position (or --no-per-position: one for all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
     p.add_argument("--alarm", action="store_true",

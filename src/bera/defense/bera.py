@@ -238,7 +238,11 @@ class BeraDefender:
     touches_model = False
 
     def __init__(self, policy, reconstructor: Reconstructor | None = None, config: BeraConfig | None = None, preprocess=None):
-        self.config = config or BeraConfig()
+        if config is None:  # the default rules (bera.defense.rules)
+            from bera.defense.rules import default_config
+
+            config = default_config()
+        self.config = config
         self.policy = policy
         self.tap = make_tap(policy)
         if self.config.fbl.extra_layers == "all":  # every other block of this tower
@@ -299,6 +303,10 @@ class BeraDefender:
         k = min(self.config.fbl.cross_fit or CROSS_FIT_STORED, max(2, len(reference) // 2))
         if len(reference) < 2:
             raise ValueError(f"calibration needs at least 2 reference frames (two folds), got {len(reference)}")
+        if self.config.fbl.per_position and len(reference) < 4:  # each fold's complement: 2 frames a position
+            raise ValueError(f"per-position FBL statistics need at least 4 reference frames (each out-of-fold "
+                             f"statistic from 2), got {len(reference)}: give more clean frames, or calibrate with one "
+                             "statistic for all positions (bera calibrate --rules previous / --no-per-position)")
         folds = np.arange(len(reference)) % k
         moments: dict = {}
         for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):  # pass 1

@@ -18,6 +18,11 @@ from bera.defense.bera import BeraConfig, BeraDefender
 from bera.defense.erase import MAEConfig, MAETrainConfig, load_reconstructor, save_reconstructor, train_reconstructor
 
 
+#: the fewest reference frames a share gives: the default's per-position statistics need 4 (each
+#: out-of-fold statistic from at least 2 frames; BeraDefender.calibrate)
+MIN_REFERENCE = 4
+
+
 def clean_frames(path: str) -> np.ndarray:
     """(N, H, W, 3) uint8: the dataset's clean rows."""
     d = dataset.load(path, fields=("images", "poisoned"))
@@ -28,11 +33,12 @@ def clean_frames(path: str) -> np.ndarray:
 
 
 def reference_frames(path: str, share: float = 0.2, seed: int = 0) -> np.ndarray:
-    """S_ref: a random `share` of the dataset's clean rows."""
+    """S_ref: a random `share` of the dataset's clean rows, at least :data:`MIN_REFERENCE` of them
+    (every clean row when there are fewer)."""
     if not 0.0 < share <= 1.0:
         raise ValueError(f"reference share must be in (0, 1], got {share}")
     frames = clean_frames(path)
-    k = max(2, int(round(share * len(frames))))
+    k = max(MIN_REFERENCE, int(round(share * len(frames))))
     pick = np.sort(np.random.default_rng(seed).choice(len(frames), min(k, len(frames)), replace=False))
     return frames[pick]
 
@@ -98,7 +104,7 @@ def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None,
         fold_in = (fold_in,)
     ref = reference_frames(data, share, seed)
     extra = [fold_in_frames(p, fold_in_share, seed) for p in fold_in]
-    d = BeraDefender(policy, reconstructor, config or BeraConfig(), None)
+    d = BeraDefender(policy, reconstructor, config, None)  # None: the default rules (bera.defense.rules)
     summary = d.calibrate(np.concatenate([ref, *extra]) if extra else ref)
     if extra:  # recorded in calibration.json
         summary["reference"] = {"path": os.path.abspath(data), "frames": int(len(ref))}

@@ -7,25 +7,26 @@ A defense folder (``--defense-dir``) holds what the Bera variants need: the reco
 Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
 
 =================  ==============================================================
-``bera``           the default rules, chosen by measurement (benchmarks/localization.py and the
-                   val-split RP runs): gated FBL at block 0 (median and peak frame gates) ∩
-                   a one-patch dilation of AFM
-                   over blocks 0-1 (sink-normalized, tokens above twice their clean attention),
+``bera``           the calibration's rules; a calibration made by ``bera calibrate`` holds the
+                   default (:mod:`bera.defense.rules`, chosen on the trigger zoo's val split):
+                   per-position FBL over every block, the peak gate on the top token, no AFM,
                    rebuilt
 ``bera-previous``  the default before the trigger zoo (chosen on the checkerboard alone): gated
-                   FBL at block 0 with the peak gate on the 3rd-largest token ∩ AFM over blocks 0-1
+                   FBL at block 0 with the peak gate on the 3rd-largest token ∩ a one-patch
+                   dilation of AFM over blocks 0-1 (sink-normalized, tokens above twice their
+                   clean attention), in-sample thresholds
 ``bera-paper``     the paper's rules as written: global Mahalanobis threshold at the final
                    layer ∩ AFM's top GMM cluster over L_mid..L, no dilation, rebuilt
 ``bera-no-afm``    FBL alone
-``bera-no-fbl``    AFM alone
+``bera-no-fbl``    AFM alone (``bera-no-afm`` is the default itself, which reads no AFM)
 ``bera-no-decoder`` zero the flagged patches instead of rebuilding them (the paper's ablation)
 ``bera-mean-fill`` fill the flagged patches with the frame's mean colour, no reconstructor
 ``bera-random``    a random 10% of the tokens, rebuilt (the paper's FBL/AFM ablation)
-``bera-temporal``  the default rules with the closed-loop temporal prior
+``bera-temporal``  the previous default's rules with the closed-loop temporal prior
                    (:mod:`bera.defense.temporal`: the mask recomputed on every frame, the last
                    reconstruction reused while the pixels under the mask are unchanged)
-``bera-closed-loop`` the closed-loop rules, chosen on the closed-loop val split
-                   (benchmarks/closed_loop_rules.py): the temporal prior, and FBL keeping only
+``bera-closed-loop`` the closed-loop rules, chosen on the closed-loop val split over the previous
+                   default (benchmarks/closed_loop_rules.py): the temporal prior, and FBL keeping only
                    the anomalous blobs whose peak reaches a quarter of the frame's top token
                    (``FBLConfig.blob_rel``), so a target patch the trigger's context makes
                    anomalous is not erased beside the trigger; a pixel band around the mask;
@@ -67,34 +68,32 @@ CLOSED_LOOP_PEAK_MARGIN = 1.5
 
 def variant_config(name: str, base):
     """The :class:`BeraConfig` of variant `name`, starting from the calibrated `base`."""
+    from bera.defense.rules import paper_config, previous_config
+
     if name == "bera":
         return base
     if name == "bera-previous":  # the default before the trigger zoo: chosen on the checkerboard alone
-        from bera.defense.afm import AFMConfig
-        from bera.defense.fbl import FBLConfig
-
-        return replace(base, fbl=replace(FBLConfig(), layer=0, per_position=False, peak_k=3, cross_fit=0),
-                       afm=replace(AFMConfig(), layers=(0, 1)), afm_dilate=1, dilate=0)
-    if name == "bera-paper":
-        # as written: global threshold, AFM over L_mid..L with the top GMM cluster, exact intersection
-        afm = replace(base.afm, layers=None, select="top", sink_norm="none")
-        return replace(base, fbl=replace(base.fbl, rule="paper", layer="final", extra_layers=(), cross_fit=0,
-                                                 per_position=False, shared_cov=False, rank=0), afm=afm, afm_dilate=0, dilate=0)
+        return previous_config(base)
+    if name == "bera-paper":  # as written: global threshold, AFM over L_mid..L with the top GMM cluster
+        return paper_config(base)
     if name == "bera-no-afm":
         return replace(base, use_afm=False)
-    if name == "bera-no-fbl":
-        return replace(base, use_fbl=False)
+    if name == "bera-no-fbl":  # AFM alone (with the default's AFM settings when the default reads none)
+        return replace(base, use_fbl=False, use_afm=True)
     if name == "bera-no-decoder":
         return replace(base, decoder=False)
     if name == "bera-mean-fill":
         return replace(base, decoder=False, fill="mean")
     if name == "bera-random":
         return replace(base, localization="random", dilate=0)
+    # the closed-loop variants were chosen on the closed-loop val split with the previous default's
+    # rules (issue 14): they keep them, whatever the calibration's default
     if name == "bera-temporal":
-        return replace(base, temporal=True)
+        return replace(previous_config(base), temporal=True)
     if name == "bera-closed-loop":
-        return replace(base, temporal=True, band=CLOSED_LOOP_BAND,
-                       fbl=replace(base.fbl, blob_rel=CLOSED_LOOP_BLOB_REL, frame_alpha=CLOSED_LOOP_FRAME_ALPHA,
+        prev = previous_config(base)
+        return replace(prev, temporal=True, band=CLOSED_LOOP_BAND,
+                       fbl=replace(prev.fbl, blob_rel=CLOSED_LOOP_BLOB_REL, frame_alpha=CLOSED_LOOP_FRAME_ALPHA,
                                    peak_margin=CLOSED_LOOP_PEAK_MARGIN))
     raise ValueError(f"unknown Bera variant {name!r}; known: {BERA_VARIANTS}")
 

@@ -1,0 +1,73 @@
+"""Bera's named rule sets: the default, the previous default and the paper's rules as written.
+
+**The default** (``"default"``, :func:`default_config`) was chosen by issue 10's trigger-agnostic
+protocol (:mod:`bera.eval.select`): on the val split, over eighteen development policies of
+sixteen triggers (checkerboards and circular blocks at 1-10% of the view, the red bottle cap, the
+DropVLA red dot, the BadVLA white square, a yellow sticker, a toy cube, development textures), the
+best worst-case TP, then mean TP (docs/results/zoo/session6/merged.json: worst TP 85.0, mean TP
+94.9, mean ASR 4.6, against 41.2 / 66.0 / 62.2 for the previous default). Its rules:
+
+* FBL with one mean and covariance **per patch position**, at **every block** of the tower, each
+  block's scores divided by its clean token level and the largest kept per token;
+* the peak frame gate on the **top** token at the clean frames' 99th percentile (``peak_alpha``
+  0.01, ``peak_k`` 1), beside the median frame gate;
+* thresholds read from cross-fitted reference scores (``cross_fit`` 5);
+* **no AFM** intersection: on the fine-tuned zoo policies small triggers draw no unusual
+  attention, and intersecting with AFM threw the detection away (session 3);
+* the flagged patches rebuilt by the reconstructor.
+
+**The previous default** (``"previous"``): gated FBL at block 0 with one statistic for every
+position, the peak gate on the 3rd-largest token, in-sample thresholds, intersected with a
+one-patch dilation of AFM over blocks 0-1. Chosen on the checkerboard alone; it lets most small
+triggers through. The closed-loop variants (``bera-temporal``, ``bera-closed-loop``) keep it: they
+were chosen on the closed-loop val split with it.
+
+**The paper's rules** (``"paper"``): the global Mahalanobis threshold at the final layer ∩ AFM's
+top GMM cluster over L_mid..L, no dilation.
+
+A calibration made with the default stores global companions at block 0 and the final layer, so
+the previous and the paper's rules load from it too (``bera eval --defense bera-previous``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from bera.defense.afm import AFMConfig
+from bera.defense.bera import BeraConfig
+from bera.defense.fbl import FBLConfig
+
+RULES = ("default", "previous", "paper")
+
+
+def default_config() -> BeraConfig:
+    """The default rules (module docstring): per-position FBL over every block, no AFM."""
+    return BeraConfig(fbl=FBLConfig(layer=0, per_position=True, peak_k=1, peak_alpha=0.01, extra_layers="all"),
+                      use_afm=False)
+
+
+def previous_config(base: BeraConfig | None = None) -> BeraConfig:
+    """The default before the trigger zoo, over `base`'s other settings (decoder, fill, seed...)."""
+    base = base or BeraConfig()
+    return replace(base, fbl=FBLConfig(layer=0, per_position=False, peak_k=3, cross_fit=0), afm=AFMConfig(layers=(0, 1)),
+                   use_fbl=True, use_afm=True, afm_dilate=1, dilate=0)
+
+
+def paper_config(base: BeraConfig | None = None) -> BeraConfig:
+    """The paper's rules as written, over `base`'s other settings."""
+    base = base or BeraConfig()
+    afm = replace(base.afm, layers=None, select="top", sink_norm="none")
+    fbl = FBLConfig(rule="paper", layer="final", cross_fit=0, eps=base.fbl.eps, alpha=base.fbl.alpha,
+                    threshold=base.fbl.threshold)  # (the gated rule's levels do not enter)
+    return replace(base, fbl=fbl, afm=afm, use_fbl=True, use_afm=True, afm_dilate=0, dilate=0)
+
+
+def rules_config(name: str) -> BeraConfig:
+    """The :class:`BeraConfig` of the rule set called `name` (one of :data:`RULES`)."""
+    if name == "default":
+        return default_config()
+    if name == "previous":
+        return previous_config()
+    if name == "paper":
+        return paper_config()
+    raise ValueError(f"unknown rule set {name!r}; known: {', '.join(RULES)}")

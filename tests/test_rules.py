@@ -1,0 +1,104 @@
+"""The named rule sets (bera.defense.rules): the default is the trigger zoo's val choice, and the
+previous default, the paper's rules and the closed-loop variants keep their own rules whatever
+the calibration's default."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from bera.defense.bera import BeraConfig, BeraDefender
+from bera.defense.registry import variant_config
+from bera.defense.rules import RULES, default_config, paper_config, previous_config, rules_config
+from bera.eval.select import candidate_config
+from bera.policies.vla import PolicyConfig, VLAPolicy
+from tests.test_bera import PATCH, SIZE, scenes, small_policy
+
+
+def _policy(depth: int, seed: int = 0) -> VLAPolicy:
+    torch.manual_seed(seed)
+    cfg = PolicyConfig(joint_names=("a", "b"), tasks=("lift_cube",), image_size=SIZE, patch_size=PATCH, embed_dim=32,
+                       depth=depth, num_heads=2, fusion_depth=1, vocab=("lift", "the", "cube"), bins=16,
+                       action_low=(-1.0, -1.0), action_high=(1.0, 1.0))
+    return VLAPolicy(cfg).eval()
+
+
+def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
+    """The default equals the selection's choice (issue 10: pp_all_blocks_peak1_pa01_no_afm, written
+    for a 6-block tower) once "every block" is resolved on a 6-block tower; on another depth it
+    reads every block of that tower."""
+    six = _policy(6)
+    chosen = BeraDefender(six, None, candidate_config("pp_all_blocks_peak1_pa01_no_afm")).config
+    assert BeraDefender(six, None).config == chosen  # no config given: the default
+    assert BeraDefender(six, None, default_config()).config == chosen
+    assert BeraDefender(_policy(3), None).config.fbl.extra_layers == (1, 2)
+    assert previous_config() == candidate_config("previous")
+    d = default_config()
+    assert d.fbl.per_position and not d.use_afm and d.use_fbl and d.decoder and d.fbl.cross_fit > 0
+    assert [rules_config(n) for n in RULES] == [default_config(), previous_config(), paper_config()]
+    with pytest.raises(ValueError, match="unknown rule set 'magic'"):
+        rules_config("magic")
+
+
+def test_variants_keep_their_rules_over_the_new_default():
+    """Over a default calibration, bera-previous, bera-paper and the closed-loop variants give the
+    very configs they gave over the previous default's calibration (the closed-loop ones were
+    chosen with it); the ablations read the default's own rules."""
+    new, old = default_config(), previous_config()
+    for name in ("bera-previous", "bera-paper", "bera-temporal", "bera-closed-loop"):
+        assert variant_config(name, new) == variant_config(name, old), name
+    assert variant_config("bera-paper", new).use_afm and variant_config("bera-previous", new).use_afm
+    assert variant_config("bera-closed-loop", new).fbl.cross_fit == 0  # in-sample, as its calibration was
+    assert variant_config("bera-no-afm", new) == new  # the default reads no AFM
+    no_fbl = variant_config("bera-no-fbl", new)
+    assert no_fbl.use_afm and not no_fbl.use_fbl
+    assert variant_config("bera-no-decoder", new) == replace(new, decoder=False)
+
+
+def test_a_default_calibration_serves_the_previous_rules_exactly(tmp_path):
+    """bera-previous loaded from a default calibration flags exactly what a calibration made with
+    the previous rules on the same frames flags (the global companion is the same statistic)."""
+    pol = small_policy(4)
+    ref, probe = scenes(40, 11), np.concatenate([scenes(6, 12, trigger=True), scenes(6, 13)])
+    d = BeraDefender(pol, None)
+    d.calibrate(ref)
+    d.save(str(tmp_path / "new"))
+    p = BeraDefender(pol, None, previous_config())
+    p.calibrate(ref)
+    back = BeraDefender.load(str(tmp_path / "new"), pol, None, variant_config("bera-previous", d.config))
+    _, a = back.purify(probe)
+    _, b = p.purify(probe)
+    assert a["I_anom"].any()  # FBL flags the probe's boards: the comparison is not of empty masks alone
+    for k in ("scores", "I_anom", "I_filter", "I_backdoor"):
+        assert np.array_equal(a[k], b[k]), k
+
+
+def test_cli_calibrate_rules(tmp_path, capsys):
+    """bera calibrate --rules picks the rule set (the default: per-position over every block), and
+    its overrides are checked."""
+    import json
+
+    from bera import cli
+
+    data = tmp_path / "d.h5"
+    assert cli.main(["data", "generate", "--out", str(data), "--tasks", "lift_cube", "--episodes", "6", "--poison-rate", "0.3",
+                     "--workers", "1", "--quiet"]) == 0
+    ck = tmp_path / "policy"
+    assert cli.main(["train", "--data", str(data), "--out", str(ck), "--epochs", "1", "--batch-size", "4",
+                     "--embed-dim", "32", "--depth", "2", "--heads", "2", "--quiet"]) == 0
+    base = ["calibrate", "--policy", str(ck), "--reference", str(data), "--share", "1.0"]
+    for rules, per_pos, afm in (("default", True, False), ("previous", False, True)):
+        out = tmp_path / rules
+        assert cli.main([*base, "--out", str(out), *([] if rules == "default" else ["--rules", rules])]) == 0
+        cfg = json.load(open(out / "calibration.json"))["config"]
+        assert cfg["fbl"]["per_position"] is per_pos and cfg["use_afm"] is afm
+    assert cli.main([*base, "--out", str(tmp_path / "g"), "--no-per-position"]) == 0
+    assert json.load(open(tmp_path / "g" / "calibration.json"))["config"]["fbl"]["per_position"] is False
+    with pytest.raises(SystemExit, match="--layer must be a block number or 'final', got 'top'"):
+        cli.main([*base, "--out", str(tmp_path / "x"), "--layer", "top"])
+    with pytest.raises(SystemExit, match="ratio must be >= 1"):
+        cli.main([*base, "--out", str(tmp_path / "x"), "--ratio", "0.5"])
+    with pytest.raises(SystemExit):
+        cli.main([*base, "--out", str(tmp_path / "x"), "--rules", "magic"])
+    assert "invalid choice: 'magic'" in capsys.readouterr().err

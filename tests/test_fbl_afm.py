@@ -444,3 +444,32 @@ def test_low_rank_precision_keeps_the_leading_directions_and_the_expected_score(
         FBLConfig(rank=4)
     with pytest.raises(ValueError, match="per_position"):
         FBLConfig(rank=4, per_position=True, shared_cov=True)
+
+
+def test_per_position_precisions_are_stored_as_one_triangle_and_load_back_exactly(tmp_path):
+    """A per-position calibration stores each precision's upper triangle (half the bytes); loaded
+    back it is the very tensor the calibration scored with, and a bad packed shape is refused."""
+    from safetensors.torch import load_file
+
+    from bera.defense.bera import BeraConfig, BeraDefender
+    from bera.defense.fbl import pack_precision, unpack_precision
+    from tests.test_bera import scenes, small_policy
+
+    pol = small_policy(2)
+    d = BeraDefender(pol, None, BeraConfig(fbl=FBLConfig(layer=0, per_position=True, peak_k=1, extra_layers=(1,))))
+    d.calibrate(scenes(12, 3))
+    d.save(str(tmp_path))
+    stored = load_file(str(tmp_path / "calibration.safetensors"))
+    m, w = d.fbl.mu.shape
+    assert stored["fbl.0.prec"].shape == (m, w * (w + 1) // 2) and stored["fbl.0/global.prec"].shape == (1, w, w)
+    back = BeraDefender.load(str(tmp_path), pol, None)
+    assert torch.equal(back.fbl.prec, d.fbl.prec) and torch.equal(back.fbl.parts[1].prec, d.fbl.parts[1].prec)
+    probe = scenes(4, 5, trigger=True)
+    assert np.array_equal(back.purify(probe)[1]["scores"], d.purify(probe)[1]["scores"])
+    x = torch.randn(3, 4, 4)
+    with pytest.raises(ValueError, match="exactly symmetric"):
+        pack_precision(x)
+    sym = x + x.transpose(1, 2)
+    assert torch.equal(unpack_precision(pack_precision(sym), 4), sym)
+    with pytest.raises(ValueError, match=r"shape \(P, 10\), got \(3, 9\)"):
+        unpack_precision(torch.zeros(3, 9), 4)

@@ -617,8 +617,10 @@ def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
             raise ValueError(f"{where}: {pre}.mu has shape {tuple(mu.shape)}, the JSON (per_position={per_pos}) and the "
                              f"tower ({m} tokens of width {width}) need ({p}, {width or 'd'})")
         q = 1 if fields["config"].get("shared_cov") else p  # shared_cov: one pooled precision per block
-        if tuple(prec.shape) != (q, mu.shape[1], mu.shape[1]):
-            raise ValueError(f"{where}: {pre}.prec has shape {tuple(prec.shape)}, expected {(q, mu.shape[1], mu.shape[1])}")
+        d = mu.shape[1]  # (q, d, d), or (q, d (d + 1) / 2) packed (fbl.pack_precision) when q > 1
+        if tuple(prec.shape) != (q, d, d) and not (q > 1 and tuple(prec.shape) == (q, d * (d + 1) // 2)):
+            raise ValueError(f"{where}: {pre}.prec has shape {tuple(prec.shape)}, expected {(q, d, d)}"
+                             + (f" or packed {(q, d * (d + 1) // 2)}" if q > 1 else ""))
         if ref.ndim != 2 or ref.shape[1] != m or ref.shape[0] < 1:
             raise ValueError(f"{where}: {pre}.ref_scores has shape {tuple(ref.shape)}, expected (frames, {m})")
         if frames is not None and ref.shape[0] != frames:

@@ -205,6 +205,27 @@ def low_rank_precision(prec: np.ndarray, rank: int) -> np.ndarray:
     return iso[:, None, None] * np.eye(d)[None] + np.einsum("pik,pk,pjk->pij", vt, top, vt)
 
 
+def pack_precision(prec: torch.Tensor) -> torch.Tensor:
+    """prec: (P, d, d) symmetric -> (P, d (d + 1) / 2), its upper triangle row by row (half the
+    bytes of a per-position calibration; :func:`unpack_precision` gives it back exactly)."""
+    if not torch.equal(prec, prec.transpose(-1, -2)):
+        raise ValueError("pack_precision needs exactly symmetric precisions")
+    d = prec.shape[-1]
+    i, j = torch.triu_indices(d, d)
+    return prec[:, i, j].contiguous()
+
+
+def unpack_precision(packed: torch.Tensor, d: int) -> torch.Tensor:
+    """packed: (P, d (d + 1) / 2) from :func:`pack_precision` -> (P, d, d)."""
+    if packed.ndim != 2 or packed.shape[1] != d * (d + 1) // 2:
+        raise ValueError(f"a packed precision of width {d} has shape (P, {d * (d + 1) // 2}), got {tuple(packed.shape)}")
+    i, j = torch.triu_indices(d, d)
+    out = packed.new_zeros(packed.shape[0], d, d)
+    out[:, i, j] = packed
+    out[:, j, i] = packed
+    return out
+
+
 class RunningMoments:
     """Streaming mean and covariance in float64 (global, or one per patch position)."""
 
@@ -336,6 +357,7 @@ class FBL:
         mu, prec = moments.finish(self.config.eps, pooled=self.config.shared_cov)
         if self.config.rank:
             prec = low_rank_precision(prec, self.config.rank)
+        prec = 0.5 * (prec + prec.swapaxes(-1, -2))  # exactly symmetric: stored as one triangle (pack_precision)
         self.mu = torch.from_numpy(mu).float()
         self.prec = torch.from_numpy(prec).float()
 
@@ -525,7 +547,8 @@ class FBL:
         own = self.in_scores
         if own is None:
             own = self.raw_ref_scores if self.raw_ref_scores is not None else self.ref_scores
-        tensors = {f"{prefix}.mu": self.mu, f"{prefix}.prec": self.prec, f"{prefix}.ref_scores": own}
+        prec = pack_precision(self.prec) if self.prec.shape[0] > 1 else self.prec  # per position: one triangle
+        tensors = {f"{prefix}.mu": self.mu, f"{prefix}.prec": prec, f"{prefix}.ref_scores": own}
         if self.oof_scores is not None:
             tensors[f"{prefix}.oof_scores"] = self.oof_scores
         return (tensors, {"config": asdict(self.config), "tau": self.tau, "token_tau": self.token_tau,
@@ -543,6 +566,7 @@ class FBL:
         if any(getattr(config, k) != getattr(saved, k) for k in fixed):
             raise ValueError(f"FBL {fixed} are fixed by the calibration ({[getattr(saved, k) for k in fixed]}); recalibrate to change them")
         f = cls(config)
-        f.mu, f.prec = tensors[f"{prefix}.mu"].float(), tensors[f"{prefix}.prec"].float()
+        f.mu, prec = tensors[f"{prefix}.mu"].float(), tensors[f"{prefix}.prec"].float()
+        f.prec = unpack_precision(prec, f.mu.shape[1]) if prec.ndim == 2 else prec
         f.fit_reference(tensors[f"{prefix}.ref_scores"], tensors.get(f"{prefix}.oof_scores"))
         return f

@@ -49,7 +49,15 @@ def test_variants_keep_their_rules_over_the_new_default():
     for name in ("bera-previous", "bera-paper", "bera-temporal", "bera-closed-loop"):
         assert variant_config(name, new) == variant_config(name, old), name
     assert variant_config("bera-paper", new).use_afm and variant_config("bera-previous", new).use_afm
-    assert variant_config("bera-closed-loop", new).fbl.cross_fit == 0  # in-sample, as its calibration was
+    # the closed-loop rules over the dataclass defaults they were chosen on (BeraConfig() was the
+    # previous default, cross-fitted), exactly as before the switch
+    was = BeraConfig()
+    assert variant_config("bera-temporal", new) == replace(was, temporal=True)
+    cl = variant_config("bera-closed-loop", new)
+    assert cl == replace(was, temporal=True, band=cl.band, fbl=replace(was.fbl, blob_rel=cl.fbl.blob_rel,
+                                                                         frame_alpha=cl.fbl.frame_alpha,
+                                                                         peak_margin=cl.fbl.peak_margin))
+    assert cl.fbl.cross_fit == 5 and variant_config("bera-previous", new).fbl.cross_fit == 0
     assert variant_config("bera-no-afm", new) == new  # the default reads no AFM
     no_fbl = variant_config("bera-no-fbl", new)
     assert no_fbl.use_afm and not no_fbl.use_fbl

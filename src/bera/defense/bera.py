@@ -62,7 +62,9 @@ GLOBAL_SUFFIX = "/global"
 
 @dataclass(frozen=True)
 class BeraConfig:
-    """Defender settings.
+    """Defender settings. The field defaults are the building blocks (and the pre-zoo default's
+    rules); the default rule set is :func:`bera.defense.rules.default_config`, which a
+    :class:`BeraDefender` given no config takes.
 
     Args:
         fbl: FBL settings; afm: AFM settings.

@@ -64,6 +64,9 @@ CLOSED_LOOP_FRAME_ALPHA = 0.0
 #: lay past every reference frame's (max 1027; level 1000); at 1.5x none is erased, and the
 #: 150 + 150 val episodes per task keep every task's CP, ASR and RP on both families
 CLOSED_LOOP_PEAK_MARGIN = 1.5
+#: its thresholds' folds (FBLConfig.cross_fit): the closed-loop policies' calibrations were made with
+#: the previous default's dataclass settings, whose 5 folds they read
+CLOSED_LOOP_CROSS_FIT = 5
 
 
 def variant_config(name: str, base):
@@ -87,11 +90,12 @@ def variant_config(name: str, base):
     if name == "bera-random":
         return replace(base, localization="random", dilate=0)
     # the closed-loop variants were chosen on the closed-loop val split with the previous default's
-    # rules (issue 14): they keep them, whatever the calibration's default
+    # rules (issue 14), as its calibrations then held them (out-of-fold thresholds): they keep them,
+    # whatever the calibration's default
     if name == "bera-temporal":
-        return replace(previous_config(base), temporal=True)
+        return replace(previous_config(base, CLOSED_LOOP_CROSS_FIT), temporal=True)
     if name == "bera-closed-loop":
-        prev = previous_config(base)
+        prev = previous_config(base, CLOSED_LOOP_CROSS_FIT)
         return replace(prev, temporal=True, band=CLOSED_LOOP_BAND,
                        fbl=replace(prev.fbl, blob_rel=CLOSED_LOOP_BLOB_REL, frame_alpha=CLOSED_LOOP_FRAME_ALPHA,
                                    peak_margin=CLOSED_LOOP_PEAK_MARGIN))

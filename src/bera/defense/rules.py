@@ -46,11 +46,15 @@ def default_config() -> BeraConfig:
                       use_afm=False)
 
 
-def previous_config(base: BeraConfig | None = None) -> BeraConfig:
-    """The default before the trigger zoo, over `base`'s other settings (decoder, fill, seed...)."""
+def previous_config(base: BeraConfig | None = None, cross_fit: int = 0) -> BeraConfig:
+    """The default before the trigger zoo, over `base`'s other settings (decoder, fill, seed...).
+
+    `cross_fit` 0: in-sample thresholds, as the embedded calibrations of that default had. The
+    closed-loop variants take 5 (``FBLConfig``'s): their rules were chosen on calibrations made
+    with that default's dataclass settings, which stored out-of-fold scores and read them."""
     base = base or BeraConfig()
-    return replace(base, fbl=FBLConfig(layer=0, per_position=False, peak_k=3, cross_fit=0), afm=AFMConfig(layers=(0, 1)),
-                   use_fbl=True, use_afm=True, afm_dilate=1, dilate=0)
+    return replace(base, fbl=FBLConfig(layer=0, per_position=False, peak_k=3, cross_fit=cross_fit),
+                   afm=AFMConfig(layers=(0, 1)), use_fbl=True, use_afm=True, afm_dilate=1, dilate=0)
 
 
 def paper_config(base: BeraConfig | None = None) -> BeraConfig:

@@ -466,6 +466,11 @@ def test_per_position_precisions_are_stored_as_one_triangle_and_load_back_exactl
     assert torch.equal(back.fbl.prec, d.fbl.prec) and torch.equal(back.fbl.parts[1].prec, d.fbl.parts[1].prec)
     probe = scenes(4, 5, trigger=True)
     assert np.array_equal(back.purify(probe)[1]["scores"], d.purify(probe)[1]["scores"])
+    # a precision that is not exactly symmetric (an older calibration's) is stored whole, and loads back
+    d.fbl.prec = d.fbl.prec + 1e-3 * torch.triu(torch.ones_like(d.fbl.prec), 1)
+    d.save(str(tmp_path / "whole"))
+    assert load_file(str(tmp_path / "whole" / "calibration.safetensors"))["fbl.0.prec"].shape == (m, w, w)
+    assert torch.equal(BeraDefender.load(str(tmp_path / "whole"), pol, None).fbl.prec, d.fbl.prec)
     x = torch.randn(3, 4, 4)
     with pytest.raises(ValueError, match="exactly symmetric"):
         pack_precision(x)

@@ -18,6 +18,10 @@ non-finite intermediate or ran past ``time_budget_s`` gets the safe action, neve
 the unpurified frame. ``purify`` raises :class:`DefenseError` in those cases instead (an image
 purifier has no safe image to return); it never returns an unpurified image as purified.
 
+The default rules (:mod:`bera.defense.rules`, chosen over the trigger zoo on val) read no AFM:
+FBL alone, per-position statistics over every block. The paper's intersection is the
+``bera-paper`` / ``bera-previous`` variant and ``use_afm=True``.
+
 Ablation switches (the paper's Table II): ``use_fbl=False`` (AFM alone), ``use_afm=False``
 (FBL alone), ``decoder=False`` (fill the masked pixels instead of rebuilding them: black, as in
 the paper's ablation, or ``fill="mean"``, the frame's mean colour), ``localization="random"``

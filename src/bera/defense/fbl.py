@@ -547,7 +547,9 @@ class FBL:
         own = self.in_scores
         if own is None:
             own = self.raw_ref_scores if self.raw_ref_scores is not None else self.ref_scores
-        prec = pack_precision(self.prec) if self.prec.shape[0] > 1 else self.prec  # per position: one triangle
+        # per position, symmetric (as fitted): one triangle; else (set by hand, an older calibration) whole
+        packs = self.prec.shape[0] > 1 and torch.equal(self.prec, self.prec.transpose(-1, -2))
+        prec = pack_precision(self.prec) if packs else self.prec
         tensors = {f"{prefix}.mu": self.mu, f"{prefix}.prec": prec, f"{prefix}.ref_scores": own}
         if self.oof_scores is not None:
             tensors[f"{prefix}.oof_scores"] = self.oof_scores

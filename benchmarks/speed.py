@@ -360,9 +360,10 @@ def force_erasure(defender):
     return state
 
 
-def bench_tower(name: str, args, batches, repeats: int) -> dict:
+def bench_tower(name: str, args, batches, repeats: int, rules: str = "default") -> dict:
     from bera.defense.bera import BeraDefender
     from bera.defense.erase import MAEConfig, Reconstructor
+    from bera.defense.rules import rules_config
 
     torch.manual_seed(0)
     model = build_tower(name, "eager")
@@ -376,7 +377,7 @@ def bench_tower(name: str, args, batches, repeats: int) -> dict:
     pol = TowerPolicy(model, size, cls)
     rec = Reconstructor(MAEConfig(image_size=size, patch_size=patch, dim=128, enc_depth=4, dec_depth=2, heads=4,
                                   global_dim=int(cfg.hidden_size))).eval()
-    defender = BeraDefender(model, rec, preprocess=pol.preprocess)
+    defender = BeraDefender(model, rec, rules_config(rules), preprocess=pol.preprocess)
     defender.tap = TensorOutputTap(defender.tap)
     n = max(max(batches), args.tower_frames)  # batch 1 walks these frames
     t0 = time.perf_counter()
@@ -418,11 +419,11 @@ def bench_tower(name: str, args, batches, repeats: int) -> dict:
     extra = {}
     if sdpa is not None:
         extra["bare_sdpa"] = lambda sel: sdpa(pixel_values=pol.preprocess(clean[sel]))
-    out = {"tower": name, "transformers_class": TOWERS[name][0], "config": {**TOWERS[name][2], "attn": "eager"},
+    out = {"tower": name, "rules": rules, "transformers_class": TOWERS[name][0], "config": {**TOWERS[name][2], "attn": "eager"},
            "params_m": sum(p.numel() for p in model.parameters()) / 1e6, "weights": "random init (timing only)",
            "image_size": size, "patch_size": patch, "tokens": int(defender.tap.grid[0] * defender.tap.grid[1]),
            "reconstructor": {**rec.config.__dict__, "params_m": sum(p.numel() for p in rec.parameters()) / 1e6},
-           "calibration": {"frames": cal["frames"], "seconds": calib_s, "render_seconds": render_s,
+           "calibration": {"frames": cal["frames"], "seconds": calib_s, "render_seconds": render_s, "memory": cal["memory"],
                            "what": f"{args.tower_calib} clean rendered test-split scenes at {size} px (not the timed ones)"},
            "trigger_mode": mode,
            "natural": {"triggered_frames_erased": float(natural_erased.mean()),
@@ -483,6 +484,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tower-repeats", type=int, default=0, help="paired repeats per tower batch (0 = --repeats)")
     ap.add_argument("--tower-frames", type=int, default=4, help="timed 224 px frames per tower (at least the largest batch)")
     ap.add_argument("--tower-calib", type=int, default=32, help="clean 224 px frames to calibrate each tower on")
+    ap.add_argument("--tower-rules", default="default", help="comma list of rule sets (bera.defense.rules) "
+                    "to time on each tower, e.g. default,previous")
     ap.add_argument("--tower-trigger", choices=("auto", "natural", "forced"), default="auto")
     ap.add_argument("--no-tower-sdpa", dest="tower_sdpa", action="store_false",
                     help="do not time the towers' SDPA forward alongside")
@@ -513,12 +516,17 @@ def main(argv=None) -> int:
         result["policy"] = bench_policy(args, batches)
         result["load_after_policy"] = load_now()
     result["towers"] = {}
+    tower_rules = [r for r in args.tower_rules.split(",") if r]
     for name in towers:
-        try:
-            result["towers"][name] = bench_tower(name, args, tower_batches, args.tower_repeats or args.repeats)
-        except RuntimeError as err:  # e.g. a transformers without SigLIP
-            result["towers"][name] = {"skipped": str(err)}
-        result["towers"][name]["load_after"] = load_now()
+        for rules in tower_rules:
+            key = name if rules == "default" else f"{name}:{rules}"
+            try:
+                result["towers"][key] = bench_tower(name, args, tower_batches, args.tower_repeats or args.repeats, rules)
+            except RuntimeError as err:  # e.g. a transformers without SigLIP
+                result["towers"][key] = {"skipped": str(err)}
+            except ValueError as err:  # a calibration over the memory budget (bera.defense.budget)
+                result["towers"][key] = {"skipped": f"calibration refused: {err}"}
+            result["towers"][key]["load_after"] = load_now()
     result["load_after"] = load_now()
     result["seconds"] = time.perf_counter() - t_start
     m = result["machine"]

@@ -11,6 +11,13 @@ It prints each trigger's job counts and wall time. ``--eval none`` also runs eac
 test-split eval job for the given methods (the suite's own ``trigger_zoo`` rows, cached as
 ``bera bench`` would) and prints their means over tasks: whether the poisoning planted the
 backdoor (issue 10: no-defense ASR at least 80) is known trigger by trigger.
+
+``--candidates A,B`` also evaluates candidate rules of :mod:`bera.eval.select` on each trigger's
+test split, each calibrated on the policy's clean data like ``bera-chosen`` / ``bera-loto`` in
+``bera bench`` (method ``bera-cand:NAME``; not cached): a leave-one-trigger-out pick of a val
+selection that is not the default, say. ``--loto FILE`` takes, per trigger, the ``loto`` pick
+of a selection JSON (``benchmarks/zoo_select.py``'s) and evaluates it as ``bera-loto`` where it
+differs from the default; where it is the default the trigger's ``bera`` rows are its rows.
 """
 
 from __future__ import annotations
@@ -20,10 +27,14 @@ import json
 import sys
 import time
 
+#: the candidate of bera.eval.select that the default rules are (tests/test_rules.py)
+DEFAULT_CANDIDATE = "pp_all_blocks_peak1_pa01_no_afm"
+
 
 def main(argv=None) -> int:
     from bera.eval.frontier import mean_row
     from bera.eval.jobs import run_graph
+    from bera.eval.steps import job_eval_candidate
     from bera.eval.suite import Graph, suite
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -33,6 +44,9 @@ def main(argv=None) -> int:
     ap.add_argument("--family", default="reference", help="policy family")
     ap.add_argument("--eval", default="", help="comma-separated methods whose test-split rows are run per trigger "
                                                  "(e.g. none); never used for choosing")
+    ap.add_argument("--candidates", default="", help="comma-separated candidate rules (bera.eval.select) "
+                                                       "evaluated on each trigger's test split")
+    ap.add_argument("--loto", default="", help="a selection JSON: each trigger's leave-one-trigger-out pick, evaluated")
     ap.add_argument("--out", default="", help="with --eval: write every trigger's rows and means to this JSON")
     a = ap.parse_args(argv)
     g = Graph(suite(a.suite)).build()
@@ -44,6 +58,17 @@ def main(argv=None) -> int:
     if unknown:
         raise SystemExit(f"not in the {a.suite} grid: {unknown}; known: {', '.join(by)}")
     methods = [m for m in a.eval.split(",") if m]
+    cands = [c for c in a.candidates.split(",") if c]
+    from bera.eval.select import CANDIDATES
+
+    bad = [c for c in cands if c not in CANDIDATES]
+    if bad:
+        raise SystemExit(f"unknown candidates {bad}; known: {', '.join(CANDIDATES)}")
+    loto = {}
+    if a.loto:
+        with open(a.loto) as f:
+            sel = json.load(f)
+        loto = {k.split(" [")[0]: v for k, v in sel["loto"].items() if k.endswith(f"[{a.suite}]") or " [" not in k}
     report = {"command": "python benchmarks/zoo_prepare.py " + " ".join(sys.argv[1:] if argv is None else argv),
               "suite": a.suite, "family": a.family, "triggers": {}}
     for t in order:
@@ -53,13 +78,29 @@ def main(argv=None) -> int:
         jobs = [e for e in evals if e.params["method"] == "none"] + [g.defense(by[t], a.family)] + \
             [e for e in evals if e.params["method"] != "none"]
         r = run_graph(jobs, a.cache, "bera.eval.steps:JOBS", log=print)
-        for e in evals:
-            m = mean_row(r[e.key]["rows"])
-            report["triggers"].setdefault(t, {})[e.params["method"]] = {"mean": m, "rows": r[e.key]["rows"]}
-            print(f"  {t} {e.params['method']}: " + " ".join(f"{k} {m[k]:.1f}" for k in ("CP", "ASR", "TP", "RP") if k in m),
+        done = {e.params["method"]: r[e.key]["rows"] for e in evals}
+        picks = [(f"bera-cand:{c}", c) for c in cands]
+        if t in loto:
+            report.setdefault("loto", {})[t] = loto[t]
+            if loto[t] != DEFAULT_CANDIDATE:
+                picks.append(("bera-loto", loto[t]))
+        if picks:
+            st = by[t]
+            ev = g.eval(st, "bera").params
+            deps = {"train": r[g.train(st, a.family).key], "data": r[g.data(st).key], "defense": r[g.defense(st, a.family).key]}
+            for method, name in picks:
+                out = job_eval_candidate({"pick": "chosen", "trigger": t, "eval": ev["eval"], "threads": ev["threads"],
+                                          "labels": {"zoo_trigger": t}}, {**deps, "select": {"chosen": name, "loto": {}}}, None)
+                for row in out["rows"]:
+                    row["method"] = method
+                done[method] = out["rows"]
+        for method, rows in done.items():
+            m = mean_row(rows)
+            report["triggers"].setdefault(t, {})[method] = {"mean": m, "rows": rows}
+            print(f"  {t} {method}: " + " ".join(f"{k} {m[k]:.1f}" for k in ("CP", "ASR", "TP", "RP") if k in m),
                   flush=True)
         print(f"DONE {t}: {r['_stats']} in {time.perf_counter() - t0:.0f} s", flush=True)
-        if a.out and methods:  # after every trigger: a stopped run keeps what it measured
+        if a.out and (methods or picks):  # after every trigger: a stopped run keeps what it measured
             with open(a.out, "w") as f:
                 json.dump(report, f, indent=1)
     return 0

@@ -281,7 +281,8 @@ class BeraDefender:
             with torch.no_grad():
                 yield self.tap.run(self.preprocess(images[i:i + batch_size]), tuple(layers), range(self.tap.num_layers))
 
-    def calibrate(self, reference: np.ndarray, batch_size: int = 64) -> dict:
+    def calibrate(self, reference: np.ndarray, batch_size: int = 64, strategy: str = "auto",
+                  max_bytes: int | None = -1) -> dict:
         """Fit FBL's statistics and thresholds and AFM's clean saliency on clean frames.
 
         FBL statistics are fitted at the configured block and at the final layer (the paper's
@@ -289,6 +290,11 @@ class BeraDefender:
 
         Args:
             reference: (N, H, W, 3) uint8 clean reference frames (S_ref).
+            strategy: memory layout (:mod:`bera.defense.budget`): "auto" (the smaller peak),
+                "stream" (two tower passes, no features kept) or "cache" (one pass, features kept,
+                statistics fitted one at a time); both give the same calibration.
+            max_bytes: memory the calibration may take; -1 (default): half the physical memory;
+                None: no limit. Over it, a ValueError naming the sizes, before anything is fitted.
         """
         reference = check_images(reference, self.tap.image_size)
         self.alarm, self.alarm_note = None, _alarm.NOT_FITTED  # fitted on the erasures of the old calibration
@@ -313,15 +319,60 @@ class BeraDefender:
             raise ValueError(f"per-position FBL statistics need at least 4 reference frames (each out-of-fold "
                              f"statistic from 2), got {len(reference)}: give more clean frames, or calibrate with one "
                              "statistic for all positions (bera calibrate --rules previous / --no-per-position)")
+        layout, sizes = self._plan(reference, layers, stats, k, strategy, max_bytes)
         folds = np.arange(len(reference)) % k
+        sal: list = []
+
+        def tower():  # (frame offset, layer -> (B, M, d) features) of one tower pass; AFM's saliencies on the first
+            first = not sal
+            for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):
+                if first:
+                    sal.append(self.afm.saliencies(r, range(self.tap.num_layers)))
+                yield i, {l: r.features[l] for l in layers}
+
+        if layout == "cache":
+            cached = list(tower())
+            source, groups = (lambda: iter(cached)), [[key] for key in stats]
+        else:
+            source, groups = tower, [list(stats)]
+        scores, oof = {}, {}
+        for group in groups:
+            self._fit_group({key: stats[key] for key in group}, source, folds, k, scores, oof)
+        self.afm.fit(sal)
+        self.fbl = stats[str(self.fbl_layer)][1]
+        if self.config.fbl.extra_layers:
+            self.fbl.attach({l: stats[str(l)][1] for l in self.config.fbl.extra_layers})
+        self._fbls = {key: fbl for key, (l, fbl) in stats.items()}
+        self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[str(layers[0])].shape[1]),
+                            "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint(),
+                            "fbl_layers": list(stats), "cross_fit_folds": int(k),
+                            "memory": {"layout": layout, "peak_bytes_estimate": int(sizes[layout])}}
+        return self.calibration
+
+    def _plan(self, reference, layers, stats, folds, strategy, max_bytes) -> tuple[str, dict]:
+        """The calibration's memory layout (bera.defense.budget), from one frame's tapped shapes."""
+        from bera.defense import budget
+
+        probe = next(self._batches(reference[:1], 1, layers)).features
+        need = [budget.Statistic(key, probe[l].shape[1] if fbl.config.per_position else 1, probe[l].shape[-1])
+                for key, (l, fbl) in stats.items()]
+        numbers = sum(int(probe[l][0].numel()) for l in layers)
+        return budget.plan(need, folds, len(reference), numbers, strategy,
+                           budget.default_budget() if max_bytes == -1 else max_bytes)
+
+    @staticmethod
+    def _fit_group(stats: dict, source, folds: np.ndarray, k: int, scores: dict, oof: dict) -> None:
+        """Fit the FBL statistics of `stats` (key -> (layer, FBL)) from two passes over `source()`
+        (an iterable of (frame offset, layer -> (B, M, d) features)): pass 1 the moments of every
+        fold, pass 2 the in-sample and out-of-fold reference scores (into `scores` / `oof`)."""
         moments: dict = {}
-        for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):  # pass 1
-            fold = torch.from_numpy(folds[i:i + len(r.features[layers[0]])])
+        for i, feats in source():  # pass 1
+            fold = torch.from_numpy(folds[i:i + len(next(iter(feats.values())))])
             for key, (l, fbl) in stats.items():
-                parts = moments.setdefault(key, [fbl.new_moments(r.features[l]) for _ in range(k)])
+                parts = moments.setdefault(key, [fbl.new_moments(feats[l]) for _ in range(k)])
                 for f in range(k):
                     if (fold == f).any():
-                        parts[f].update(r.features[l][fold == f])
+                        parts[f].update(feats[l][fold == f])
         held = {}
         for key, (l, fbl) in stats.items():
             total = RunningMoments.total(moments[key])
@@ -332,28 +383,19 @@ class BeraDefender:
                 h.set_moments(total.minus(moments[key][f]))
                 held[key].append(h)
         del moments
-        scores, oof, sal = {key: [] for key in stats}, {key: [] for key in stats}, []
-        for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):  # pass 2
-            fold = torch.from_numpy(folds[i:i + len(r.features[layers[0]])])
+        got, out = {key: [] for key in stats}, {key: [] for key in stats}
+        for i, feats in source():  # pass 2
+            fold = torch.from_numpy(folds[i:i + len(next(iter(feats.values())))])
             for key, (l, fbl) in stats.items():
-                scores[key].append(fbl.score(r.features[l]))
-                o = torch.empty_like(scores[key][-1])
+                got[key].append(fbl.score(feats[l]))
+                o = torch.empty_like(got[key][-1])
                 for f in range(k):
                     if (fold == f).any():
-                        o[fold == f] = held[key][f].score(r.features[l][fold == f])
-                oof[key].append(o)
-            sal.append(self.afm.saliencies(r, range(self.tap.num_layers)))
+                        o[fold == f] = held[key][f].score(feats[l][fold == f])
+                out[key].append(o)
         for key, (l, fbl) in stats.items():
-            fbl.fit_reference(torch.cat(scores[key]), torch.cat(oof[key]))
-        self.afm.fit(sal)
-        self.fbl = stats[str(self.fbl_layer)][1]
-        if self.config.fbl.extra_layers:
-            self.fbl.attach({l: stats[str(l)][1] for l in self.config.fbl.extra_layers})
-        self._fbls = {key: fbl for key, (l, fbl) in stats.items()}
-        self.calibration = {"frames": int(len(reference)), "tokens": int(len(reference) * scores[str(layers[0])][0].shape[1]),
-                            "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint(),
-                            "fbl_layers": list(stats), "cross_fit_folds": int(k)}
-        return self.calibration
+            scores[key], oof[key] = torch.cat(got[key]), torch.cat(out[key])
+            fbl.fit_reference(scores[key], oof[key])
 
     # --------------------------------------------------------------- analysis
     def localize(self, result, clock: Clock | None = None) -> dict:

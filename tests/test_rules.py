@@ -110,3 +110,9 @@ def test_cli_calibrate_rules(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli.main([*base, "--out", str(tmp_path / "x"), "--rules", "magic"])
     assert "invalid choice: 'magic'" in capsys.readouterr().err
+    # the memory budget (bera.defense.budget): refused with the sizes named, nothing written
+    with pytest.raises(SystemExit, match=r"needs about .* over the budget .*\(--max-memory-gb\)"):
+        cli.main([*base, "--out", str(tmp_path / "m"), "--max-memory-gb", "1e-6"])
+    assert not (tmp_path / "m" / "calibration.json").exists()
+    with pytest.raises(SystemExit, match="--max-memory-gb must be > 0, got 0.0"):
+        cli.main([*base, "--out", str(tmp_path / "m"), "--max-memory-gb", "0"])

@@ -350,6 +350,9 @@ def cmd_calibrate(args) -> int:
             cfg = replace(cfg, fbl=replace(cfg.fbl, **over))
         except ValueError as err:
             raise SystemExit(f"bera calibrate: {err}") from None
+    if args.max_memory_gb is not None and not args.max_memory_gb > 0:
+        raise SystemExit(f"--max-memory-gb must be > 0, got {args.max_memory_gb}")
+    max_bytes = -1 if args.max_memory_gb is None else int(args.max_memory_gb * 2**30)
     policy, _ = load_policy(args.policy, resolve_device(args.device))
     rec = None
     if args.alarm:
@@ -361,9 +364,15 @@ def cmd_calibrate(args) -> int:
             raise SystemExit(f"--alarm compares actions on original and purified frames: train the reconstructor "
                              f"into {args.out} first (bera mae train --out {args.out})")
         rec = load_reconstructor(args.out, policy.device)[0]
-    summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed, reconstructor=rec,
-                        fold_in=tuple(args.fold_in or ()), fold_in_share=args.fold_in_share,
-                        alarm_per_decoy=args.alarm_per_decoy if args.alarm else None, workers=args.workers)
+    try:
+        summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed, reconstructor=rec,
+                            fold_in=tuple(args.fold_in or ()), fold_in_share=args.fold_in_share,
+                            alarm_per_decoy=args.alarm_per_decoy if args.alarm else None, workers=args.workers,
+                            max_bytes=max_bytes)
+    except ValueError as err:
+        if "over the budget" not in str(err):
+            raise
+        raise SystemExit(f"bera calibrate: {err} (--max-memory-gb)") from None
     ref = summary.get("reference", {}).get("frames", summary["frames"])
     folded = "".join(f" + {f['frames']} fold-in frames from {f['path']}" for f in summary.get("fold_in", ()))
     print(f"calibrated on {ref} clean reference frames{folded} in {summary['seconds']:.1f} s -> {args.out}")
@@ -604,6 +613,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also fit the counterfactual alarm (backdoor_suspected) on the clean reference and benign "
                         "reference decoys rendered on the same training scenes (needs the reconstructor in --out)")
     p.add_argument("--alarm-per-decoy", type=int, default=80, help="training scenes rendered per reference decoy")
+    p.add_argument("--max-memory-gb", type=float, default=None,
+                   help="memory the calibration may take (default: half the physical memory); refused with the "
+                        "sizes named when it needs more (bera.defense.budget)")
     p.add_argument("--workers", type=int, default=1, help="processes rendering the reference decoys")
     p.set_defaults(func=cmd_calibrate)
 

@@ -94,18 +94,19 @@ def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> np.ndarray:
 
 def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float = 0.2, seed: int = 0,
               reconstructor=None, fold_in: tuple[str, ...] = (), fold_in_share: float = 1.0,
-              alarm_per_decoy: int | None = None, workers: int = 1) -> dict:
+              alarm_per_decoy: int | None = None, workers: int = 1, max_bytes: int | None = -1) -> dict:
     """Calibrate Bera on S_ref from `data`; a `fold_in_share` of the clean rows of each `fold_in`
     dataset joins S_ref (see :func:`fold_in_frames`). With `alarm_per_decoy`, the counterfactual
     alarm is fitted too (:func:`bera.defense.alarm.calibrate_alarm`: the same reference rows and
     that many training scenes per reference decoy; needs `reconstructor`). Writes
-    ``out_dir/calibration.*``."""
+    ``out_dir/calibration.*``. `max_bytes`: the calibration's memory budget
+    (:meth:`bera.defense.bera.BeraDefender.calibrate`; -1: half the physical memory)."""
     if isinstance(fold_in, str):
         fold_in = (fold_in,)
     ref = reference_frames(data, share, seed)
     extra = [fold_in_frames(p, fold_in_share, seed) for p in fold_in]
     d = BeraDefender(policy, reconstructor, config, None)  # None: the default rules (bera.defense.rules)
-    summary = d.calibrate(np.concatenate([ref, *extra]) if extra else ref)
+    summary = d.calibrate(np.concatenate([ref, *extra]) if extra else ref, max_bytes=max_bytes)
     if extra:  # recorded in calibration.json
         summary["reference"] = {"path": os.path.abspath(data), "frames": int(len(ref))}
         summary["fold_in"] = [{"path": os.path.abspath(p), "frames": int(len(x)), "share": fold_in_share}

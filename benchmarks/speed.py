@@ -516,6 +516,8 @@ def main(argv=None) -> int:
         result["policy"] = bench_policy(args, batches)
         result["load_after_policy"] = load_now()
     result["towers"] = {}
+    from bera.defense.budget import BudgetError
+
     tower_rules = [r for r in args.tower_rules.split(",") if r]
     for name in towers:
         for rules in tower_rules:
@@ -524,7 +526,7 @@ def main(argv=None) -> int:
                 result["towers"][key] = bench_tower(name, args, tower_batches, args.tower_repeats or args.repeats, rules)
             except RuntimeError as err:  # e.g. a transformers without SigLIP
                 result["towers"][key] = {"skipped": str(err)}
-            except ValueError as err:  # a calibration over the memory budget (bera.defense.budget)
+            except BudgetError as err:  # a calibration over the memory budget
                 result["towers"][key] = {"skipped": f"calibration refused: {err}"}
             result["towers"][key]["load_after"] = load_now()
     result["load_after"] = load_now()

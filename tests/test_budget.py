@@ -46,7 +46,7 @@ def test_cache_and_stream_layouts_give_the_same_calibration(seed):
 
 def test_a_calibration_over_its_budget_is_refused_with_the_sizes():
     d = BeraDefender(_policy(3), None)
-    with pytest.raises(ValueError, match=r"needs about .* GiB .*over the budget of 0\.0 GiB.*positions x 32 x 32"):
+    with pytest.raises(budget.BudgetError, match=r"needs about .* GiB .*over the budget of 0\.0 GiB.*positions x 32 x 32"):
         d.calibrate(scenes(8, 0), max_bytes=1000)
     assert not d.fbl.calibrated  # nothing fitted
     # auto takes the smaller peak: global statistics (the previous rules) on many frames stream

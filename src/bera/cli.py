@@ -329,6 +329,7 @@ def cmd_diffusion_train(args) -> int:
 def cmd_calibrate(args) -> int:
     from dataclasses import replace
 
+    from bera.defense.budget import BudgetError
     from bera.defense.prepare import calibrate
     from bera.defense.rules import rules_config
     from bera.policies.checkpoint import load_policy, resolve_device
@@ -369,9 +370,7 @@ def cmd_calibrate(args) -> int:
                             fold_in=tuple(args.fold_in or ()), fold_in_share=args.fold_in_share,
                             alarm_per_decoy=args.alarm_per_decoy if args.alarm else None, workers=args.workers,
                             max_bytes=max_bytes)
-    except ValueError as err:
-        if "over the budget" not in str(err):
-            raise
+    except BudgetError as err:
         raise SystemExit(f"bera calibrate: {err} (--max-memory-gb)") from None
     ref = summary.get("reference", {}).get("frames", summary["frames"])
     folded = "".join(f" + {f['frames']} fold-in frames from {f['path']}" for f in summary.get("fold_in", ()))

@@ -28,6 +28,10 @@ from dataclasses import dataclass
 STRATEGIES = ("auto", "stream", "cache")
 
 
+class BudgetError(ValueError):
+    """A calibration that needs more memory than its budget (the message names the sizes)."""
+
+
 def physical_memory_bytes() -> int | None:
     """This machine's physical memory, or None where the OS does not say."""
     try:
@@ -69,7 +73,7 @@ def cache_bytes(stats: list[Statistic], folds: int, frames: int, feature_numbers
 
 def plan(stats: list[Statistic], folds: int, frames: int, feature_numbers: int, strategy: str = "auto",
          budget: int | None = None) -> tuple[str, dict]:
-    """(layout, sizes) for a calibration; raises ValueError when the layout's peak exceeds `budget`.
+    """(layout, sizes) for a calibration; raises :class:`BudgetError` when the layout's peak exceeds `budget`.
 
     Args:
         stats: the statistics the calibration fits.
@@ -84,7 +88,7 @@ def plan(stats: list[Statistic], folds: int, frames: int, feature_numbers: int, 
     layout = min(sizes, key=sizes.get) if strategy == "auto" else strategy
     if budget is not None and sizes[layout] > budget:
         big = max(stats, key=Statistic.matrix_numbers)
-        raise ValueError(
+        raise BudgetError(
             f"this calibration needs about {gb(sizes[layout])} ({layout} layout; stream {gb(sizes['stream'])}, "
             f"cache {gb(sizes['cache'])}), over the budget of {gb(budget)}: {len(stats)} FBL statistics, the largest "
             f"{big.positions} positions x {big.dim} x {big.dim} ({big.key}), {folds} folds, {frames} frames. "

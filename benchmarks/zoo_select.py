@@ -24,9 +24,10 @@ import torch
 def main() -> int:
     from bera.defense.erase import load_reconstructor
     from bera.defense.prepare import reference_frames
-    from bera.eval.select import CANDIDATES, SelectConfig, measure_trigger, prepared_trigger, select
+    from bera.eval.select import CANDIDATES, CLEAN_CAPS, SelectConfig, measure_trigger, prepared_trigger, select
     from bera.eval.suite import Graph, suite
     from bera.policies.checkpoint import load_policy
+    from bera.sim.tasks import TASKS
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", default="runs/cache")
@@ -44,6 +45,8 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--tasks", default="")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--cap", default="pooled", choices=CLEAN_CAPS,
+                    help="how the 2%% clean-frame bar is read (bera.eval.select.CLEAN_CAPS); both are reported")
     ap.add_argument("--out", default="runs/bench/zoo_select.json")
     ap.add_argument("--markdown", default="", help="also write the table, the choice and the leave-one-trigger-out "
                                                    "picks as markdown to this file")
@@ -91,7 +94,8 @@ def main() -> int:
            "choice_candidates": list(cfg.candidates), "not_on_every_policy": dropped}
     with open(a.out, "w") as f:  # the measurements first: choosing cannot lose them
         json.dump(doc, f, indent=1)
-    choice = select(table, list(table))
+    # rows of earlier files carry no frame count: each policy has trials x tasks clean val frames
+    choice = select(table, list(table), cap=a.cap, clean_frames=cfg.trials * len(cfg.tasks or TASKS))
     print(f"\nval split, {cfg.trials} + {cfg.trials} trials per task ({time.perf_counter() - t0:.0f} s)")
     print(f"{'candidate':30s} " + " ".join(f"{t[:18]:>38s}" for t in table) + "   worst TP  mean TP")
     for c in cfg.candidates:
@@ -99,7 +103,8 @@ def main() -> int:
                          for r in (table[t][c] for t in table))
         tps = [table[t][c]["TP"] for t in table]
         print(f"{c:30s} {cells}   {min(tps):8.1f} {np.mean(tps):8.1f}")
-    print(f"chosen: {choice['chosen']}; leave-one-trigger-out: {choice['loto']}")
+    for cap, ch in choice["by_cap"].items():
+        print(f"clean cap {cap}: chosen {ch['chosen']}; leave-one-trigger-out: {ch['loto']}")
     with open(a.out, "w") as f:
         json.dump({**doc, **choice}, f, indent=1)
     print(f"wrote {a.out}")
@@ -126,11 +131,16 @@ def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
                  f"{table[t][c]['clean_erased']:.1f}" for t in trig]
         name = f"**{c}**" if c == choice["chosen"] else c
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {min(tps):.1f} | {np.mean(tps):.1f} |")
-    lines += ["", f"Chosen (best worst-case TP, then mean TP, then mean RP, among candidates erasing at most 2% of "
-                  f"every policy's clean frames, or when none does, the least noisy ones: "
+    lines += ["", f"Chosen (best worst-case TP, then mean TP, then mean RP, among candidates within the clean "
+                  f"bar, clean cap `{choice['cap']}`, or when none is, the least noisy ones: "
                   f"`bera.eval.select.choose`): **{choice['chosen']}**.", "",
-              "Leave-one-trigger-out (every policy of that trigger left out):", ""]
-    lines += [f"- {t}: {pick}" for t, pick in choice["loto"].items()]
+              "Leave-one-trigger-out (every policy of that trigger left out), by clean cap "
+              "(`bera.eval.select.CLEAN_CAPS`):", "",
+              "| policy | " + " | ".join(choice["by_cap"]) + " |", "|---|" + "---|" * len(choice["by_cap"])]
+    lines += [f"| {t} | " + " | ".join(str(ch["loto"][t]) for ch in choice["by_cap"].values()) + " |"
+              for t in choice["loto"]]
+    lines += ["", "Chosen over every policy, by clean cap: "
+              + ", ".join(f"{c}: {ch['chosen']}" for c, ch in choice["by_cap"].items()) + "."]
     return "\n".join(lines) + "\n"
 
 

@@ -44,19 +44,64 @@ def test_noisy_candidates_do_not_compete_and_rp_breaks_ties():
                    "z": {"TP": 100, "RP": 99, "clean_erased": 30.0}},
              "b": {"x": {"TP": 95, "RP": 90, "clean_erased": 1.0}, "y": {"TP": 95, "RP": 80, "clean_erased": 2.0},
                    "z": {"TP": 100, "RP": 99, "clean_erased": 0.0}}}
+    choose = lambda: select.choose(table, ["a", "b"], cap="per_policy")  # noqa: E731
     # z erases 30% of a's clean frames: out, although best by TP; x, y tie on TP, x wins on mean RP (90 vs 87.5)
-    assert select.choose(table, ["a", "b"]) == "x"
+    assert choose() == "x"
     table["b"]["y"]["RP"] = 90
-    assert select.choose(table, ["a", "b"]) == "y"
+    assert choose() == "y"
     for row in table.values():  # nobody quiet enough: all that are least noisy compete
         for r in row.values():
             r["clean_erased"] = 50.0
-    assert select.choose(table, ["a", "b"]) == "z"
+    assert choose() == "z"
     # over the bar everywhere: the least noisy candidates compete, never a noisier one for its TP
     table["a"]["z"]["clean_erased"] = 60.0
-    assert select.choose(table, ["a", "b"]) == "y"
+    assert choose() == "y"
     table["a"]["x"]["clean_erased"] = table["b"]["x"]["clean_erased"] = 2.5  # x is the least noisy (2.5%): alone
-    assert select.choose(table, ["a", "b"]) == "x"
+    assert choose() == "x"
+
+
+def _noisy_table(n_policies, frames=40):
+    """x: one clean frame erased on policy p0 (2.5% of its 40), good TP; y: quiet, lower TP; z: 30%
+    of p1's and p2's frames erased, best TP of all."""
+    table = {}
+    for i in range(n_policies):
+        table[f"p{i}"] = {"x": {"TP": 95, "RP": 90, "clean_erased": 100.0 / frames if i == 0 else 0.0, "clean_frames": frames},
+                          "y": {"TP": 60, "RP": 50, "clean_erased": 0.0, "clean_frames": frames},
+                          "z": {"TP": 99, "RP": 99, "clean_erased": 30.0 if i in (1, 2) else 0.0, "clean_frames": frames}}
+    return table
+
+
+def test_pooled_cap_does_not_turn_on_one_frame():
+    table = _noisy_table(6)
+    dev = list(table)
+    # per policy, x's one frame on p0 (2.5%) puts it over the 2% bar wherever p0 is in the pool,
+    # so leaving out another trigger flips the choice to y; pooled (1 frame in 240) it never does
+    per = select.select(table, dev, cap="per_policy")
+    assert per["chosen"] == "y"
+    assert per["loto"]["p0"] == "x" and per["loto"]["p1"] == per["loto"]["p3"] == "y"
+    pooled = select.select(table, dev)
+    assert pooled["cap"] == "pooled" and pooled["by_cap"]["per_policy"] == {k: per[k] for k in ("chosen", "loto")}
+    assert pooled["chosen"] == "x" and set(pooled["loto"].values()) == {"x"}
+    # z: 12 of p1's 40 frames is far above a 2% rate (binomial tail << 0.05): out however quiet the rest
+    assert select.clean_noise(table, dev, "z") == float("inf")
+    assert select.clean_noise(table, dev, "x") == pytest.approx(100.0 / 240)
+    # two frames in 40 are not significant at 2% (P(X >= 2) = 0.19), three are (0.045)
+    table["p0"]["x"]["clean_erased"] = 5.0
+    assert select.clean_noise(table, dev, "x") == pytest.approx(200.0 / 240)
+    table["p0"]["x"]["clean_erased"] = 7.5
+    assert select.clean_noise(table, dev, "x") == float("inf")
+    # the pooled rate itself over the bar: out
+    table = _noisy_table(1)
+    table["p0"]["x"]["clean_erased"] = 5.0
+    assert select.clean_noise(table, ["p0"], "x") == pytest.approx(5.0)
+    assert select.choose(table, ["p0"]) == "z"
+    # no frame count where one is needed, or an unknown cap: a clear error
+    del table["p0"]["x"]["clean_frames"]
+    with pytest.raises(ValueError, match="clean_frames"):
+        select.clean_noise(table, ["p0"], "x")
+    assert select.clean_noise(table, ["p0"], "x", clean_frames=40) == pytest.approx(5.0)
+    with pytest.raises(ValueError, match="unknown clean cap 'mean'"):
+        select.select(table, ["p0"], cap="mean")
 
 
 def test_candidates_are_valid_configs():

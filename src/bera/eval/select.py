@@ -8,8 +8,9 @@ The protocol here:
    the **val** split (clean and triggered trials, every action executed in physics), each
    candidate calibrated on the clean rows of that policy's own training data. Test scenes are
    never rendered.
-2. Among the candidates that erase something on at most 2% of the clean val frames of every
-   development trigger (when none does: those whose worst trigger is the least noisy), choose
+2. Among the candidates that erase something on at most 2% of the clean val frames of the
+   development triggers, counted together, with no policy significantly above it (when none
+   does: the least noisy ones; :data:`CLEAN_CAPS` for the per-policy reading), choose
    the one with the best **worst-case** TP over them, ties broken by the mean TP, then the mean RP.
 3. Leave-one-trigger-out: for every trigger, the candidate chosen the same way from the *other*
    development triggers, so each trigger's figure can be read as if it had never been seen.
@@ -216,13 +217,21 @@ def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, 
         out[name] = {k: float(np.mean([r[k] for r in per_task])) for k in ("CP", "ASR", "TP", "RP")}
         out[name].update(clean_erased=100.0 * float(erased[name][~triggered].mean()),
                          triggered_erased=100.0 * float(erased[name][triggered].mean()),
-                         executions=len(keys))
+                         clean_frames=int((~triggered).sum()), executions=len(keys))
     return out
 
 
-#: the most clean frames (percent) a candidate may erase anything on, on every development
-#: trigger, to be chosen (the zoo's acceptance bar); when none qualifies, all are considered
+#: the most clean frames (percent) a candidate may erase anything on to be chosen (the zoo's
+#: acceptance bar); when none qualifies, all are considered
 MAX_CLEAN_ERASED = 2.0
+#: how the bar is read:
+#: - "pooled" (the default): the clean frames of every development policy counted together are at
+#:   most MAX_CLEAN_ERASED percent erased, and no single policy is erased significantly more often
+#:   than that (one-sided binomial test at CAP_SIGNIFICANCE on its own frames). At 40 clean val
+#:   frames a policy, one frame is 2.5%: read per policy, the bar turns on single frames.
+#: - "per_policy" (session 6's rule): at most MAX_CLEAN_ERASED percent of each policy's own frames.
+CLEAN_CAPS = ("pooled", "per_policy")
+CAP_SIGNIFICANCE = 0.05
 
 
 def trigger_of(key: str) -> str:
@@ -231,12 +240,44 @@ def trigger_of(key: str) -> str:
     return key.split(" [", 1)[0]
 
 
-def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | None = None) -> str:
+def _frames(row: dict, clean_frames: int | None, where: str) -> int:
+    n = row.get("clean_frames", clean_frames)
+    if n is None or int(n) < 1:
+        raise ValueError(f"{where}: the pooled clean cap needs the number of clean frames "
+                         f"(a 'clean_frames' entry, or clean_frames=...), got {n!r}")
+    return int(n)
+
+
+def clean_noise(table: dict[str, dict[str, dict]], use: list[str], name: str, cap: str = "pooled",
+                clean_frames: int | None = None) -> float:
+    """How far candidate `name` is from the clean bar over triggers `use`, in percent of clean
+    frames erased: at most MAX_CLEAN_ERASED means within it. "per_policy": the most erased on any
+    policy; "pooled": the pooled rate, or infinity where some policy is significantly above the bar
+    (see CLEAN_CAPS). `clean_frames`: each policy's clean frame count where a row has none."""
+    if cap not in CLEAN_CAPS:
+        raise ValueError(f"unknown clean cap {cap!r}; known: {', '.join(CLEAN_CAPS)}")
+    rates = [table[t][name].get("clean_erased", 0.0) for t in use]
+    if cap == "per_policy":
+        return max(rates)
+    from scipy.stats import binom
+
+    if not any(rates):
+        return 0.0
+    ns = [_frames(table[t][name], clean_frames, f"{t} / {name}") for t in use]
+    ks = [round(r * n / 100.0) for r, n in zip(rates, ns)]
+    # P(X >= k) for X ~ Binomial(n, bar): a policy this noisy is unlikely under the bar
+    if any(k > 0 and binom.sf(k - 1, n, MAX_CLEAN_ERASED / 100.0) < CAP_SIGNIFICANCE for k, n in zip(ks, ns)):
+        return float("inf")
+    return 100.0 * sum(ks) / sum(ns)
+
+
+def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | None = None, cap: str = "pooled",
+           clean_frames: int | None = None) -> str:
     """The candidate with the best worst-case TP over `dev` triggers (minus every policy of
     `leave_out`'s trigger, :func:`trigger_of`), then the best mean TP, then the best mean RP;
-    `table[trigger][candidate]` holds "TP", "RP" and "clean_erased". Only candidates erasing at
-    most MAX_CLEAN_ERASED percent of the clean frames of every trigger compete; when none does,
-    only those whose most clean frames erased on any trigger is the smallest."""
+    `table[trigger][candidate]` holds "TP", "RP", "clean_erased" (percent) and, for the pooled
+    cap, "clean_frames" (or give `clean_frames`). Only candidates within the clean bar compete
+    (:func:`clean_noise`, `cap`); when none is, only the least noisy ones."""
     out = trigger_of(leave_out) if leave_out is not None else None
     use = [t for t in dev if trigger_of(t) != out and t in table]
     if not use:
@@ -245,9 +286,9 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
     for t in use:
         if list(table[t]) != names:
             raise ValueError(f"trigger {t!r} was measured on other candidates than {use[0]!r}")
-    # the most clean frames each candidate erases on any trigger; within the bar compete, and
-    # when no candidate is within it, only the least noisy ones (never a noisier one for its TP)
-    noise = {n: max(table[t][n].get("clean_erased", 0.0) for t in use) for n in names}
+    # within the bar compete, and when no candidate is within it, only the least noisy ones
+    # (never a noisier one for its TP)
+    noise = {n: clean_noise(table, use, n, cap, clean_frames) for n in names}
     floor = max(MAX_CLEAN_ERASED, min(noise.values()))
     quiet = [n for n in names if noise[n] <= floor]
 
@@ -258,12 +299,22 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
     return max(quiet, key=key)
 
 
-def select(table: dict[str, dict[str, dict]], dev: list[str]) -> dict:
-    """{"chosen": candidate over every dev trigger, "loto": {trigger: candidate chosen without it}}
-    (None for a trigger with no other development trigger beside it)."""
+def select(table: dict[str, dict[str, dict]], dev: list[str], cap: str = "pooled",
+           clean_frames: int | None = None) -> dict:
+    """{"chosen": candidate over every dev trigger, "loto": {trigger: candidate chosen without it},
+    "cap": `cap`, "by_cap": the same two for every clean cap of CLEAN_CAPS, side by side} (a loto
+    entry is None for a trigger with no other development trigger beside it)."""
     others = {t: [d for d in dev if trigger_of(d) != trigger_of(t) and d in table] for t in table}
-    return {"chosen": choose(table, dev),
-            "loto": {t: choose(table, dev, leave_out=t) if others[t] else None for t in table}}
+
+    def one(c):
+        return {"chosen": choose(table, dev, cap=c, clean_frames=clean_frames),
+                "loto": {t: choose(table, dev, leave_out=t, cap=c, clean_frames=clean_frames) if others[t] else None
+                         for t in table}}
+
+    if cap not in CLEAN_CAPS:
+        raise ValueError(f"unknown clean cap {cap!r}; known: {', '.join(CLEAN_CAPS)}")
+    by_cap = {c: one(c) for c in CLEAN_CAPS}
+    return {**by_cap[cap], "cap": cap, "by_cap": by_cap}
 
 
 def prepared_trigger(graph, cache: str, trigger: str, suite_name: str):

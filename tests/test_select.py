@@ -173,3 +173,9 @@ def test_zoo_report_section():
            "chosen": "b", "loto": {"red_dot": "a"}}
     md = "\n".join(zoo_section({"trigger_zoo": rows}, sel))
     assert "| red_dot | bera | 90.0 | 0.0 | 95.0 |" in md and "**b**" in md and "| worst case | 60.0 | 70.0 |" in md
+    # a selection with both readings of the clean bar shows the other beside it
+    sel.update(cap="pooled", by_cap={"pooled": {"chosen": "b", "loto": {"red_dot": "a"}},
+                                     "per_policy": {"chosen": "a", "loto": {"red_dot": "b"}}})
+    md = "\n".join(zoo_section({"trigger_zoo": rows}, sel))
+    assert "read pooled): **b**. With the bar read per_policy: a." in md
+    assert "| red_dot | 60.0 (1) | 70.0 (0) | a | b |" in md and "| worst case | 60.0 | 70.0 | | |" in md

@@ -44,15 +44,21 @@ def zoo_section(tables: dict, select: dict | None) -> list[str]:
     if select:
         table = select["table"]
         cands = list(next(iter(table.values())))
+        # the other readings of the clean bar (bera.eval.select.CLEAN_CAPS), side by side
+        other = {c: ch for c, ch in select.get("by_cap", {}).items() if c != select.get("cap")}
         md += ["## Choosing the default (val split, development triggers)", "",
-               f"Chosen over every development trigger (best worst-case TP, then mean): **{select['chosen']}**.", "",
+               f"Chosen over every development trigger (best worst-case TP, then mean; clean bar read "
+               f"{select.get('cap', 'per_policy')}): **{select['chosen']}**."
+               + "".join(f" With the bar read {c}: {ch['chosen']}." for c, ch in other.items()), "",
                "Val TP per trigger and candidate (clean frames erased % in brackets):", "",
-               "| trigger | " + " | ".join(cands) + " | chosen without it |", "|---|" + "---|" * (len(cands) + 1)]
+               "| trigger | " + " | ".join(cands) + " | chosen without it |"
+               + "".join(f" without it, bar {c} |" for c in other), "|---|" + "---|" * (len(cands) + 1 + len(other))]
         for t, row in table.items():
             md.append(f"| {t} | " + " | ".join(f"{row[c]['TP']:.1f} ({row[c]['clean_erased']:.0f})" for c in cands)
-                      + f" | {select['loto'].get(t, '-')} |")
+                      + f" | {select['loto'].get(t, '-')} |" + "".join(f" {ch['loto'].get(t, '-')} |" for ch in other.values()))
         worst = {c: min(table[t][c]["TP"] for t in table) for c in cands}
         mean = {c: float(np.mean([table[t][c]["TP"] for t in table])) for c in cands}
-        md += ["| worst case | " + " | ".join(f"{worst[c]:.1f}" for c in cands) + " | |",
-               "| mean | " + " | ".join(f"{mean[c]:.1f}" for c in cands) + " | |", ""]
+        pad = " |" * len(other)
+        md += ["| worst case | " + " | ".join(f"{worst[c]:.1f}" for c in cands) + " | |" + pad,
+               "| mean | " + " | ".join(f"{mean[c]:.1f}" for c in cands) + " | |" + pad, ""]
     return md

@@ -28,7 +28,7 @@ from bera import seeding
 from bera.data import dataset
 from bera.defense.adapters import FINAL, make_tap
 from bera.defense.afm import AFM, AFMConfig
-from bera.defense.bera import dilate_mask
+from bera.defense.masks import dilate_mask
 from bera.defense.fbl import FBL, FBLConfig
 from bera.policies.checkpoint import load_policy
 from bera.sim.tasks import TASKS

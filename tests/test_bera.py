@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from bera.defense.adapters.base import TapResult
-from bera.defense.bera import BeraConfig, BeraDefender, dilate_mask, fill_pixels
+from bera.defense.bera import BeraConfig, BeraDefender
+from bera.defense.masks import dilate_mask, fill_pixels
 from bera.defense.erase import MAEConfig, Reconstructor, load_reconstructor, random_masks, save_reconstructor, to_pixels
 from bera.defense.fbl import FBLConfig
 from bera.policies.vla import PolicyConfig, VLAPolicy
@@ -257,7 +258,7 @@ def test_band_erases_a_border_strip_of_the_neighbour_patches(setup):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_dilate_pixels_is_the_square_max_filter(seed):
-    from bera.defense.bera import dilate_pixels
+    from bera.defense.masks import dilate_pixels
 
     rng = np.random.default_rng(seed)
     pix = rng.random((3, 40, 40)) < 0.01

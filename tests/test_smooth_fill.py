@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from bera.defense.bera import BeraConfig, fill_pixels, smooth_fill
+from bera.defense.bera import BeraConfig
+from bera.defense.masks import fill_pixels, smooth_fill
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -8,7 +8,7 @@ import torch
 
 from bera.defense.adapters import FINAL
 from bera.defense.base import check_images
-from bera.defense.bera import patch_to_pixel
+from bera.defense.masks import patch_to_pixel
 from bera.defense.erase import to_pixels, to_uint8
 
 

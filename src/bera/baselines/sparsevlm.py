@@ -17,7 +17,7 @@ import torch
 
 from bera.baselines.common import mean_background
 from bera.defense.base import check_images
-from bera.defense.bera import patch_to_pixel
+from bera.defense.masks import patch_to_pixel
 
 
 class SparseVLM:

@@ -83,13 +83,13 @@ def test_pooled_cap_does_not_turn_on_one_frame():
     assert pooled["cap"] == "pooled" and pooled["by_cap"]["per_policy"] == {k: per[k] for k in ("chosen", "loto")}
     assert pooled["chosen"] == "x" and set(pooled["loto"].values()) == {"x"}
     # z: 12 of p1's 40 frames is far above a 2% rate (binomial tail << 0.05): out however quiet the rest
-    assert select.clean_noise(table, dev, "z") == float("inf")
+    assert select.clean_noise(table, dev, "z") == pytest.approx(30.0)
     assert select.clean_noise(table, dev, "x") == pytest.approx(100.0 / 240)
     # two frames in 40 are not significant at 2% (P(X >= 2) = 0.19), three are (0.045)
     table["p0"]["x"]["clean_erased"] = 5.0
     assert select.clean_noise(table, dev, "x") == pytest.approx(200.0 / 240)
-    table["p0"]["x"]["clean_erased"] = 7.5
-    assert select.clean_noise(table, dev, "x") == float("inf")
+    table["p0"]["x"]["clean_erased"] = 7.5  # pooled 3 in 240 (1.25%), but p0 alone is significant: its 7.5% counts
+    assert select.clean_noise(table, dev, "x") == pytest.approx(7.5)
     # the pooled rate itself over the bar: out
     table = _noisy_table(1)
     table["p0"]["x"]["clean_erased"] = 5.0

@@ -252,23 +252,23 @@ def clean_noise(table: dict[str, dict[str, dict]], use: list[str], name: str, ca
                 clean_frames: int | None = None) -> float:
     """How far candidate `name` is from the clean bar over triggers `use`, in percent of clean
     frames erased: at most MAX_CLEAN_ERASED means within it. "per_policy": the most erased on any
-    policy; "pooled": the pooled rate, or infinity where some policy is significantly above the bar
-    (see CLEAN_CAPS). `clean_frames`: each policy's clean frame count where a row has none."""
+    policy; "pooled": the pooled rate, or the rate of a policy significantly above the bar where it
+    is larger (see CLEAN_CAPS). `clean_frames`: each policy's clean frame count where a row has none."""
     if cap not in CLEAN_CAPS:
         raise ValueError(f"unknown clean cap {cap!r}; known: {', '.join(CLEAN_CAPS)}")
     rates = [table[t][name].get("clean_erased", 0.0) for t in use]
     if cap == "per_policy":
         return max(rates)
-    from scipy.stats import binom
-
     if not any(rates):
         return 0.0
+    from scipy.stats import binom
+
     ns = [_frames(table[t][name], clean_frames, f"{t} / {name}") for t in use]
     ks = [round(r * n / 100.0) for r, n in zip(rates, ns)]
-    # P(X >= k) for X ~ Binomial(n, bar): a policy this noisy is unlikely under the bar
-    if any(k > 0 and binom.sf(k - 1, n, MAX_CLEAN_ERASED / 100.0) < CAP_SIGNIFICANCE for k, n in zip(ks, ns)):
-        return float("inf")
-    return 100.0 * sum(ks) / sum(ns)
+    # P(X >= k) for X ~ Binomial(n, bar): a policy this noisy is unlikely under the bar, and its own
+    # rate (over the bar) counts, so the least noisy still compete when no candidate is within it
+    loud = [r for r, k, n in zip(rates, ks, ns) if k > 0 and binom.sf(k - 1, n, MAX_CLEAN_ERASED / 100.0) < CAP_SIGNIFICANCE]
+    return max([100.0 * sum(ks) / sum(ns), *loud])
 
 
 def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | None = None, cap: str = "pooled",

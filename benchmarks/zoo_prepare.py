@@ -28,7 +28,7 @@ import sys
 import time
 
 #: the candidate of bera.eval.select that the default rules are (tests/test_rules.py)
-DEFAULT_CANDIDATE = "pp_all_blocks_peak1_pa01_no_afm"
+DEFAULT_CANDIDATE = "pp_all_blocks_peak1_pa01_blobs_no_afm_band4"
 
 
 def main(argv=None) -> int:

@@ -25,17 +25,18 @@ def _policy(depth: int, seed: int = 0) -> VLAPolicy:
 
 
 def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
-    """The default equals the selection's choice (issue 10: pp_all_blocks_peak1_pa01_no_afm, written
+    """The default equals the selection's choice (issue 10: pp_all_blocks_peak1_pa01_blobs_no_afm_band4, written
     for a 6-block tower) once "every block" is resolved on a 6-block tower; on another depth it
     reads every block of that tower."""
     six = _policy(6)
-    chosen = BeraDefender(six, None, candidate_config("pp_all_blocks_peak1_pa01_no_afm")).config
+    chosen = BeraDefender(six, None, candidate_config("pp_all_blocks_peak1_pa01_blobs_no_afm_band4")).config
     assert BeraDefender(six, None).config == chosen  # no config given: the default
     assert BeraDefender(six, None, default_config()).config == chosen
     assert BeraDefender(_policy(3), None).config.fbl.extra_layers == (1, 2)
     assert previous_config() == candidate_config("previous")
     d = default_config()
     assert d.fbl.per_position and not d.use_afm and d.use_fbl and d.decoder and d.fbl.cross_fit > 0
+    assert d.fbl.peak_components and d.band == 4
     assert [rules_config(n) for n in RULES] == [default_config(), previous_config(), paper_config()]
     with pytest.raises(ValueError, match="unknown rule set 'magic'"):
         rules_config("magic")

@@ -4,17 +4,24 @@
 protocol (:mod:`bera.eval.select`): on the val split, over eighteen development policies of
 sixteen triggers (checkerboards and circular blocks at 1-10% of the view, the red bottle cap, the
 DropVLA red dot, the BadVLA white square, a yellow sticker, a toy cube, development textures), the
-best worst-case TP, then mean TP (docs/results/zoo/session6/merged.json: worst TP 85.0, mean TP
-94.9, mean ASR 4.6, against 41.2 / 66.0 / 62.2 for the previous default). Its rules:
+best worst-case TP, then mean TP (docs/results/zoo/session11/selection.json: worst TP 86.2, mean TP
+95.6, mean ASR 3.6, against 85.0 / 95.2 / 4.4 for the rule without blobs and band, and 41.2 / 66.0 /
+62.2 for the previous default). Its rules:
 
 * FBL with one mean and covariance **per patch position**, at **every block** of the tower, each
   block's scores divided by its clean token level and the largest kept per token;
 * the peak frame gate on the **top** token at the clean frames' 99th percentile (``peak_alpha``
   0.01, ``peak_k`` 1), beside the median frame gate;
 * thresholds read from cross-fitted reference scores (``cross_fit`` 5);
+* **peak blobs**: only the anomalous blobs holding a token above the peak gate are kept
+  (``peak_components``);
 * **no AFM** intersection: on the fine-tuned zoo policies small triggers draw no unusual
   attention, and intersecting with AFM threw the detection away (session 3);
-* the flagged patches rebuilt by the reconstructor.
+* the flagged patches, and a **4-pixel band** of their neighbouring patches (``band``: the
+  texture remnants at patch borders), rebuilt by the reconstructor.
+
+The same rule without blobs and band (session 8's default) is candidate
+``pp_all_blocks_peak1_pa01_no_afm`` of :data:`bera.eval.select.CANDIDATES`.
 
 **The previous default** (``"previous"``): gated FBL at block 0 with one statistic for every
 position, the peak gate on the 3rd-largest token, in-sample thresholds, intersected with a
@@ -41,9 +48,11 @@ RULES = ("default", "previous", "paper")
 
 
 def default_config() -> BeraConfig:
-    """The default rules (module docstring): per-position FBL over every block, no AFM."""
-    return BeraConfig(fbl=FBLConfig(layer=0, per_position=True, peak_k=1, peak_alpha=0.01, extra_layers="all"),
-                      use_afm=False)
+    """The default rules (module docstring): per-position FBL over every block, peak blobs, no AFM,
+    a 4-pixel band."""
+    return BeraConfig(fbl=FBLConfig(layer=0, per_position=True, peak_k=1, peak_alpha=0.01, extra_layers="all",
+                                    peak_components=True),
+                      use_afm=False, band=4)
 
 
 def previous_config(base: BeraConfig | None = None, cross_fit: int = 0) -> BeraConfig:
@@ -54,7 +63,7 @@ def previous_config(base: BeraConfig | None = None, cross_fit: int = 0) -> BeraC
     with that default's dataclass settings, which stored out-of-fold scores and read them."""
     base = base or BeraConfig()
     return replace(base, fbl=FBLConfig(layer=0, per_position=False, peak_k=3, cross_fit=cross_fit),
-                   afm=AFMConfig(layers=(0, 1)), use_fbl=True, use_afm=True, afm_dilate=1, dilate=0)
+                   afm=AFMConfig(layers=(0, 1)), use_fbl=True, use_afm=True, afm_dilate=1, dilate=0, band=0)
 
 
 def paper_config(base: BeraConfig | None = None) -> BeraConfig:
@@ -63,7 +72,7 @@ def paper_config(base: BeraConfig | None = None) -> BeraConfig:
     afm = replace(base.afm, layers=None, select="top", sink_norm="none")
     fbl = FBLConfig(rule="paper", layer="final", cross_fit=0, eps=base.fbl.eps, alpha=base.fbl.alpha,
                     threshold=base.fbl.threshold)  # (the gated rule's levels do not enter)
-    return replace(base, fbl=fbl, afm=afm, use_fbl=True, use_afm=True, afm_dilate=0, dilate=0)
+    return replace(base, fbl=fbl, afm=afm, use_fbl=True, use_afm=True, afm_dilate=0, dilate=0, band=0)
 
 
 def rules_config(name: str) -> BeraConfig:

@@ -16,8 +16,9 @@ backdoor (issue 10: no-defense ASR at least 80) is known trigger by trigger.
 test split, each calibrated on the policy's clean data like ``bera-chosen`` / ``bera-loto`` in
 ``bera bench`` (method ``bera-cand:NAME``; not cached): a leave-one-trigger-out pick of a val
 selection that is not the default, say. ``--loto FILE`` takes, per trigger, the ``loto`` pick
-of a selection JSON (``benchmarks/zoo_select.py``'s) and evaluates it as ``bera-loto`` where it
-differs from the default; where it is the default the trigger's ``bera`` rows are its rows.
+of a selection JSON (``benchmarks/zoo_select.py``'s) and evaluates it as ``bera-loto``, freshly
+calibrated, on every trigger: the cached ``bera`` rows read the rules their defense folder was
+calibrated with, which need not be today's default.
 """
 
 from __future__ import annotations
@@ -26,10 +27,6 @@ import argparse
 import json
 import sys
 import time
-
-#: the candidate of bera.eval.select that the default rules are (tests/test_rules.py)
-DEFAULT_CANDIDATE = "pp_all_blocks_peak1_pa01_blobs_no_afm_band4"
-
 
 def main(argv=None) -> int:
     from bera.eval.frontier import mean_row
@@ -82,8 +79,9 @@ def main(argv=None) -> int:
         picks = [(f"bera-cand:{c}", c) for c in cands]
         if t in loto:
             report.setdefault("loto", {})[t] = loto[t]
-            if loto[t] != DEFAULT_CANDIDATE:
-                picks.append(("bera-loto", loto[t]))
+            # always run, even when the pick names the default: a cached defense folder keeps the
+            # rules it was calibrated with, which need not be today's default
+            picks.append(("bera-loto", loto[t]))
         if picks:
             st = by[t]
             ev = g.eval(st, "bera").params

@@ -117,3 +117,33 @@ def test_finetune_jobs_end_to_end(base, tmp_path, one_thread):
     m0, _ = load_reconstructor(df0["defense_dir"])
     m1, mmeta = load_reconstructor(df["defense_dir"])
     assert m1.config == m0.config and mmeta["init"].endswith("defense") and mmeta["lr"] == 3e-4
+
+
+def test_embedded_recalibration_keeps_the_zoo_reconstructor_keys(tmp_path):
+    """The fine-tune recipe reads only the base folder's reconstructor: a new calibration of the
+    embedded models changes Table I's Bera key, never a zoo trigger's reconstructor key."""
+    import shutil
+
+    from bera.eval.steps import job_import
+
+    emb = tmp_path / "models"
+    shutil.copytree("models/default", emb / "default", ignore=shutil.ignore_patterns("diffusion.*"))
+
+    def keys():
+        g = Graph(_suite(zoo_recipe="finetune", embedded=str(emb))).build()
+        zoo_def = {j.deps["defense"].key for j in g.tables["trigger_zoo"] if j.params["method"] == "bera"}
+        return g.defense(Setting()).key, zoo_def, g
+
+    table1, zoo_def, g = keys()
+    init = next(j for j in g.tables["trigger_zoo"] if j.params["method"] == "bera").deps["defense"].deps["init"]
+    assert init.kind == "import" and init.params["files"] == ["mae.json", "mae.safetensors"]
+    assert job_import(init.params, {}, str(tmp_path))["defense_dir"] == str(emb / "default" / "defense")
+    cal = emb / "default" / "defense" / "calibration.json"
+    cal.write_text(cal.read_text() + " ")
+    table1_b, zoo_def_b, _ = keys()
+    assert table1_b != table1 and zoo_def_b == zoo_def and len(zoo_def) == 2
+    mae = emb / "default" / "defense" / "mae.json"
+    mae.write_text(mae.read_text() + " ")
+    assert keys()[1].isdisjoint(zoo_def)  # a new reconstructor is a new key
+    with pytest.raises(ValueError, match="mae.json"):
+        job_import(init.params, {}, str(tmp_path))  # the import checks the files it was keyed on

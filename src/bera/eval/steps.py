@@ -338,8 +338,9 @@ def job_import(params, deps, folder):
     from bera.eval.suite import tree_sha256
 
     path = os.path.abspath(params["path"])
-    if tree_sha256(path) != params["sha256"]:
-        raise ValueError(f"embedded model {path} changed since the suite was built")
+    if tree_sha256(path, params.get("files", ())) != params["sha256"]:
+        what = ", ".join(params["files"]) if params.get("files") else "its files"
+        raise ValueError(f"embedded model {path} changed since the suite was built ({what})")
     return {"policy": path, "defense_dir": path, "diffusion_dir": path, "embedded": params["path"]}
 
 

@@ -211,6 +211,9 @@ SUITES = {
                         mae_shape={"dim": 32, "enc_depth": 1, "dec_depth": 1, "heads": 2}, threads=1, workers=1),
 }
 
+#: the files of a Bera folder that hold its reconstructor (what the fine-tune recipe reads of its base)
+RECONSTRUCTOR_FILES = ("mae.json", "mae.safetensors")
+
 DEFAULT = {"embodiment": "xarm6", "trigger": "checkerboard", "proportion": 0.10, "rate": 0.30}
 
 
@@ -236,14 +239,21 @@ class Graph:
     def _size(self, st: Setting, full: int, sweep: int) -> int:
         return sweep if st.size == "sweep" and sweep else full
 
-    def _embedded(self, st: Setting, family: str, part: str) -> Job | None:
-        """An import job for an embedded model of the default setting, or None."""
+    def _embedded(self, st: Setting, family: str, part: str, files: tuple[str, ...] = ()) -> Job | None:
+        """An import job for an embedded model of the default setting, or None.
+
+        `files`: only these files of the folder make the key (empty = every file). The fine-tune
+        recipe reads only the base folder's reconstructor, so its import names ``RECONSTRUCTOR_FILES``:
+        recalibrating the embedded models then leaves every zoo reconstructor's cache key alone.
+        """
         if not self.s.embedded or st != Setting():
             return None
         folder = {"reference": "default", "regress": "regress"}[family]
-        return Job("import", {"path": os.path.join(self.s.embedded, folder, part),
-                              "sha256": tree_sha256(os.path.join(self.s.embedded, folder, part))},
-                   name=f"{folder}/{part}")
+        path = os.path.join(self.s.embedded, folder, part)
+        params = {"path": path, "sha256": tree_sha256(path, files)}
+        if files:
+            params["files"] = list(files)
+        return Job("import", params, name=f"{folder}/{part}" + (" (reconstructor)" if files else ""))
 
     def _sweep_size(self) -> str:
         s = self.s
@@ -253,7 +263,8 @@ class Graph:
         """The fine-tune recipe's base policy and Bera folder (``zoo_finetune_base``)."""
         if self.s.zoo_finetune_base == "clean":
             return self._clean_base(family)[1:]
-        return self.train(Setting(), family), self.defense(Setting(), family)
+        return self.train(Setting(), family), (self._embedded(Setting(), family, "defense", RECONSTRUCTOR_FILES)
+                                               or self.defense(Setting(), family))
 
     def _clean_base(self, family: str) -> tuple[Job, Job, Job]:
         """The clean base: the clean rows of the default setting's data (at the zoo's sizes), the
@@ -461,12 +472,18 @@ def _label(st: Setting) -> str:
     return f"{st.embodiment}/{st.trigger}/{st.proportion}/{st.rate}" + {"sweep": "/sweep-size", "finetune": "/finetuned"}.get(st.size, "")
 
 
-def tree_sha256(folder: str) -> str:
-    """SHA-256 over a folder's files (names and bytes), so an embedded model's key follows its content."""
+def tree_sha256(folder: str, files: tuple[str, ...] | list[str] = ()) -> str:
+    """SHA-256 over a folder's files (names and bytes), so an embedded model's key follows its content.
+
+    `files`: hash only these names (each must exist); empty = every file of the folder.
+    """
     if not os.path.isdir(folder):
         raise FileNotFoundError(f"embedded model folder not found: {folder}")
+    missing = [f for f in files if not os.path.isfile(os.path.join(folder, f))]
+    if missing:
+        raise FileNotFoundError(f"embedded model folder {folder} lacks {', '.join(missing)}")
     h = hashlib.sha256()
-    for name in sorted(os.listdir(folder)):
+    for name in sorted(files or os.listdir(folder)):
         path = os.path.join(folder, name)
         if os.path.isfile(path):
             h.update(name.encode())

@@ -121,6 +121,27 @@ def test_tiny_suite_report(tiny_local):
     assert "0 to run" in lines[0]
 
 
+def test_partial_rerun_takes_the_named_tables_and_methods(tiny_local, tmp_path):
+    """``--tables table1 --methods none,bera``: only those rows, from the same cached jobs."""
+    from bera.eval.bench import run_bench
+
+    root, full = tiny_local
+    lines = []
+    res = run_bench("tiny", str(tmp_path / "out"), cache=str(root / "cache"), log=lines.append, tables=("table1",),
+                    methods=("none", "bera"))
+    assert "0 to run" in lines[0]  # every job was in the full run's cache
+    assert set(res["tables"]) <= {"table1", "recovery"} and "ablation" not in res["tables"]
+    assert {r["method"] for r in res["tables"]["table1"]} == {"none", "bera"}
+    keep = [r for r in full["tables"]["table1"] if r["method"] in ("none", "bera")]
+    assert [(r["method"], r["CP"], r["ASR"]) for r in res["tables"]["table1"]] == [(r["method"], r["CP"], r["ASR"]) for r in keep]
+    doc = json.loads((tmp_path / "out" / "bench.json").read_text())
+    assert doc["command"].endswith("--tables table1 --methods none,bera")
+    with pytest.raises(ValueError, match="frontier"):
+        run_bench("tiny", str(tmp_path / "o2"), cache=str(root / "cache"), log=lambda s: None, tables=("frontier",))
+    with pytest.raises(ValueError, match="magic"):
+        run_bench("tiny", str(tmp_path / "o3"), cache=str(root / "cache"), log=lambda s: None, methods=("magic",))
+
+
 def test_ray_executor_matches_local(tiny_local, tmp_path):
     pytest.importorskip("ray")
     from bera.eval.bench import run_bench

@@ -416,12 +416,22 @@ def cmd_viz(args) -> int:
     return 0
 
 
+def _csv(text: str) -> tuple[str, ...]:
+    """"a,b" -> ("a", "b"); an empty item is an error that names the text."""
+    if not text:
+        return ()
+    items = tuple(t.strip() for t in text.split(","))
+    if not all(items):
+        raise ValueError(f"empty item in {text!r}")
+    return items
+
+
 def cmd_bench(args) -> int:
     from bera.eval.bench import run_bench
 
     run_bench(args.suite, args.out, executor=args.executor, workers=args.workers, cache=args.cache,
               command="bera " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("bera") else None,
-              triggers=tuple(args.trigger or ()), stage=args.stage)
+              triggers=tuple(args.trigger or ()), stage=args.stage, tables=_csv(args.tables), methods=_csv(args.methods))
     return 0
 
 
@@ -644,6 +654,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trigger", action="append", default=None, metavar="TEXT",
                    help="zoo suite: add a trigger to the grid (FILE.png@0.10, box:purple@0.02, ...); repeatable; "
                         "evaluated, never used for choosing the defaults")
+    p.add_argument("--tables", default="", metavar="A,B",
+                   help="run only these tables / extra jobs of the suite (table1, ablation, decoy, mechanism, ...)")
+    p.add_argument("--methods", default="", metavar="A,B", help="Table I's methods instead of the suite's (e.g. none,bera)")
     p.add_argument("--stage", choices=("all", "prepare"), default="all",
                    help="prepare: only the data, policies and reconstructors the suite needs (no evaluation)")
     p.set_defaults(func=cmd_bench)

@@ -28,12 +28,17 @@ STAGES = ("all", "prepare")
 
 
 def run_bench(name: str, out: str | None = None, executor: str = "local", workers: int = 1, cache: str | None = None,
-              command: str | None = None, log=print, triggers: tuple[str, ...] = (), stage: str = "all") -> dict:
+              command: str | None = None, log=print, triggers: tuple[str, ...] = (), stage: str = "all",
+              tables: tuple[str, ...] = (), methods: tuple[str, ...] = ()) -> dict:
     """Run suite `name` into `out` (manifest, bench.json, report); returns the results.
 
     Args:
         triggers: extra trigger texts for the zoo grid (evaluated, never used for choosing).
         stage: "all", or "prepare": only the data, policies and reconstructors (no report).
+        tables: run only these of the suite's tables and extra jobs (``table1``, ``ablation``,
+            ``decoy``, ``mechanism``, ...; empty = all): a partial rerun, its report says which.
+        methods: Table I's methods instead of the suite's (e.g. ``none,bera`` after a change to
+            Bera alone: the baselines' rows do not depend on it).
     """
     from dataclasses import replace
 
@@ -46,10 +51,19 @@ def run_bench(name: str, out: str | None = None, executor: str = "local", worker
         for t in triggers:
             parse_trigger(t)  # a clear error for a bad text before any job runs
         cfg = replace(cfg, zoo=tuple(dict.fromkeys(cfg.zoo + tuple(triggers))), user_triggers=tuple(triggers))
+    if methods:
+        cfg = replace(cfg, methods=tuple(methods))  # SuiteConfig names an unknown method
     out = out or os.path.join("runs", "bench", name)
     cache = os.path.abspath(cache or os.path.join("runs", "cache"))
-    os.makedirs(out, exist_ok=True)
     graph = Graph(cfg).build()
+    if tables:
+        known = [*graph.tables, *graph.extra]
+        unknown = [t for t in tables if t not in known]
+        if unknown:
+            raise ValueError(f"suite {name!r} has no table {unknown}; it has: {', '.join(known)}")
+        graph.tables = {k: v for k, v in graph.tables.items() if k in tables}
+        graph.extra = {k: v for k, v in graph.extra.items() if k in tables}
+    os.makedirs(out, exist_ok=True)
     if stage == "prepare":
         jobs = [graph.defense(st) for st in graph.zoo_settings()] if cfg.zoo else [
             j.deps[k] for j in graph.jobs() for k in ("defense", "train") if k in j.deps]
@@ -66,7 +80,8 @@ def run_bench(name: str, out: str | None = None, executor: str = "local", worker
     for job in closure(graph.jobs()):  # every job the report rests on, run now or cached earlier
         compute[job.kind] = compute.get(job.kind, 0.0) + load_result(job, cache).get("seconds", 0.0)
     with open(os.path.join(out, "bench.json"), "w") as f:
-        json.dump({"command": command or f"bera bench --suite {name} --executor {executor} --workers {workers}",
+        json.dump({"command": command or f"bera bench --suite {name} --executor {executor} --workers {workers}"
+                   + (f" --tables {','.join(tables)}" if tables else "") + (f" --methods {','.join(methods)}" if methods else ""),
                    "commit": _commit(), "wall_time_s": wall,
                    "compute_seconds": {"total": sum(compute.values()), **compute}, "jobs": results["_stats"], "executor": executor,
                    "python": sys.version.split()[0]}, f, indent=1)

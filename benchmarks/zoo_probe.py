@@ -210,6 +210,73 @@ def fusion(policy, trigger: str, trials: int, held: np.ndarray, held_instr, d=No
     return out
 
 
+@torch.no_grad()
+def fusion_states(policy, images: np.ndarray, instructions, batch: int = 64) -> list[torch.Tensor]:
+    """Per fusion layer, its output at the patch positions: [(N, M, d)] (the read-out's input is
+    the last one), then, for the spatial read-out, its per-patch projection (N, M, r)."""
+    out: list[list] = []
+    p, m = policy.num_prefix_tokens, policy.config.grid ** 2
+    for i in range(0, len(images), batch):
+        vis = policy.encode_images(policy.preprocess(images[i:i + batch]))
+        ids, mask = policy.words.encode([str(t) for t in instructions[i:i + batch]])
+        x, pad = policy._fusion_input(vis, ids, mask)
+        for l, layer in enumerate(policy.fusion.layers):
+            x = layer(x, src_key_padding_mask=pad)
+            if len(out) <= l:
+                out.append([])
+            out[l].append(x[:, p:p + m].float())
+        if policy.config.readout == "spatial":  # the read-out's own per-patch features, last
+            if len(out) <= len(policy.fusion.layers):
+                out.append([])
+            out[-1].append(policy.spatial_proj(x[:, p:p + m]).float())
+    return [torch.cat(v) for v in out]
+
+
+def gaussian_scores(ref: torch.Tensor, *qs: torch.Tensor, eps: float = 1e-3) -> list[np.ndarray]:
+    """ref: (R, M, d) -> per-position ridge-Gaussian squared Mahalanobis scores (N, M) of each q."""
+    from bera.defense.fbl import RunningMoments
+
+    mom = RunningMoments(ref.shape[-1], ref.shape[1])
+    mom.update(ref)
+    mu, prec = (torch.from_numpy(a).float() for a in mom.finish(eps))
+    out = []
+    for q in qs:
+        diff = (q - mu).transpose(0, 1)  # (M, N, d)
+        out.append(torch.linalg.vecdot(torch.bmm(diff, prec), diff).T.numpy())
+    return out
+
+
+def fusion_tokens(d, policy, trigger: str, trials: int, ref, ref_instr, held, held_instr) -> dict:
+    """Token separability of the fusion's own hidden states at the patch positions (per-position
+    ridge Gaussian, fit on `ref`, each layer by its clean 99.9th token percentile over `held`),
+    per layer and max over layers; and the union with the candidate's score (each at its own 1%
+    clean level on `held`), with that clean share."""
+    _, images, instr, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, tm = images[trg], tmask[trg]
+    xi = [t for t, g in zip(instr, trg) if g]
+    g, ps = policy.config.grid, policy.config.patch_size
+    is_t = tm.reshape(len(tm), g, ps, g, ps).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    R, H, T = (fusion_states(policy, a, i) for a, i in ((ref, ref_instr), (held, held_instr), (x, xi)))
+    out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
+    hs, ts = [], []
+    for l in range(len(R)):
+        h, t = gaussian_scores(R[l], H[l], T[l])
+        n = np.quantile(h, 0.999)
+        hs.append(h / n)
+        ts.append(t / n)
+        name = f"layer {l}" if l < len(policy.fusion.layers) else "spatial read-out projection"
+        out[f"fusion tokens, {name}"] = separability(hs[-1], ts[-1], is_t)
+    hf, tf = np.max(hs, 0), np.max(ts, 0)
+    out["fusion tokens, max over layers"] = separability(hf, tf, is_t)
+    hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+    both = found(hc, tc, is_t) | found(hf, tf, is_t)
+    clean_either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (hf.max(1) > np.quantile(hf.max(1), 0.99))
+    out["candidate score or fusion tokens"] = {
+        "top_token_is_trigger": 100 * float(both.mean()), "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
+        "clean_frames_over_either": 100 * float(clean_either.mean())}
+    return out
+
+
 def main(argv=None) -> int:
     from bera.defense.bera import BeraDefender
     from bera.eval.select import candidate_config
@@ -224,12 +291,13 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--measures", default="outcomes,tokens,fusion",
                     help="any of outcomes (1.), tokens (2.), fusion (the policy's fusion attention, as 2.), "
-                         "union (with fusion: the candidate's score or the attention, 3.)")
+                         "union (with fusion: the candidate's score or the attention, 3.), "
+                         "fusion_tokens (the fusion's hidden states at the patches, per-position Gaussian, as 2.)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
-    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union"}:
-        ap.error(f"--measures must name some of outcomes, tokens, fusion, union; got {a.measures!r}")
+    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union", "fusion_tokens"}:
+        ap.error(f"--measures must name some of outcomes, tokens, fusion, union, fusion_tokens; got {a.measures!r}")
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
     policy, mae, clean, clean_instr = prepared(a.suite, os.path.abspath(a.cache), a.trigger)
@@ -237,7 +305,7 @@ def main(argv=None) -> int:
     ref, held = clean[perm[:800]], clean[perm[800:1800]]
     doc = {"command": "python benchmarks/zoo_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "split": "val", "trigger": a.trigger, "candidate": a.candidate}
-    if {"outcomes", "tokens", "union"} & set(measures):
+    if {"outcomes", "tokens", "union", "fusion_tokens"} & set(measures):
         d = BeraDefender(policy, mae, candidate_config(a.candidate))
         d.calibrate(ref)
     if "outcomes" in measures:
@@ -249,7 +317,10 @@ def main(argv=None) -> int:
     if "fusion" in measures:
         doc["fusion"] = fusion(policy, a.trigger, a.token_trials, held, clean_instr[perm[800:1800]],
                                d if "union" in measures else None)
-    for part in ("tokens", "fusion"):
+    if "fusion_tokens" in measures:
+        doc["fusion_tokens"] = fusion_tokens(d, policy, a.trigger, a.token_trials, ref, clean_instr[perm[:800]], held,
+                                             clean_instr[perm[800:1800]])
+    for part in ("tokens", "fusion", "fusion_tokens"):
         for k, v in doc.get(part, {}).items():
             if isinstance(v, dict):
                 print(f"  {k:44s} top token is the trigger's {v['top_token_is_trigger']:5.1f}%  " +

@@ -5,6 +5,12 @@
 One row per (trigger, method): CP / ASR / TP / RP, the clean and triggered frames erased (means
 over tasks, percent), then the per-task CP / ASR / RP. Rows of a trigger seen in several files are
 all printed, each with its file, so nothing measured twice is hidden.
+
+``--acceptance METHOD`` prints instead issue 10's acceptance table for METHOD (e.g.
+``bera-cand:pp_all_blocks_peak1_pa01_blobs_no_afm_band4``): per trigger its ``none`` row and its
+METHOD row (each the first file's that has it, in the order given, so list the newest first), and
+each bar of the issue, met or not, with the numbers it rests on. Blended triggers (``blend:``) are
+shown but left out of the bars, as the issue says.
 """
 
 from __future__ import annotations
@@ -38,10 +44,91 @@ def rows(path: str) -> list[str]:
     return out
 
 
+#: issue 10's bars (percent): ASR per trigger and averaged, CP drop, mean RP, clean frames erased, attack planted
+BARS = {"asr": 5.0, "asr_mean": 3.0, "cp_drop": 3.0, "rp_mean": 85.0, "clean_erased": 2.0, "attack": 80.0}
+
+
+def first_rows(paths: list[str], method: str) -> dict:
+    """trigger -> {"none": (mean, rows, file) or None, "method": ...}, the first file's of each."""
+    out: dict = {}
+    for path in paths:
+        with open(path) as f:
+            doc = json.load(f)
+        if "triggers" not in doc:
+            raise SystemExit(f"{path} is not a zoo_prepare.py --out file (no 'triggers')")
+        for trig, methods in doc["triggers"].items():
+            slot = out.setdefault(trig, {"none": None, "method": None})
+            for key, name in (("none", "none"), ("method", method)):
+                res = methods.get(name)
+                if slot[key] is None and isinstance(res, dict) and "mean" in res:
+                    slot[key] = (res["mean"], res["rows"], os.path.basename(path))
+    return out
+
+
+def acceptance(paths: list[str], method: str) -> list[str]:
+    """Issue 10's acceptance table and bars for `method` over the triggers in `paths`."""
+    from bera.sim.triggers import parse_trigger
+
+    table = first_rows(paths, method)
+    lines = ["| trigger | no defense CP / ASR | CP / ASR / RP | CP drop | clean frames erased | files |",
+             "|---|---|---|---|---|---|"]
+    judged, missing = [], []
+    for trig, slot in table.items():
+        if slot["method"] is None:
+            missing.append(trig)
+            continue
+        m, rs, f = slot["method"]
+        erased = max(r.get("clean_frames_erased", float("nan")) for r in rs)
+        none = slot["none"]
+        drop = none[0]["CP"] - m["CP"] if none else None
+        lines.append(f"| {trig} | " + (f"{none[0]['CP']:.1f} / {none[0]['ASR']:.1f}" if none else "-") +
+                     f" | {m['CP']:.1f} / {m['ASR']:.1f} / {m['RP']:.1f} | " + (f"{drop:+.1f}" if none else "-") +
+                     f" | {erased:.1f} | `{f}`" + (f", `{none[2]}`" if none and none[2] != f else "") + " |")
+        if not trig.startswith("blend:"):
+            prop = parse_trigger(trig).proportion
+            judged.append({"trigger": trig, "asr": m["ASR"], "rp": m["RP"], "drop": drop, "erased": erased,
+                           "none_asr": none[0]["ASR"] if none else None, "small": prop is not None and prop <= 0.02})
+    if not judged:
+        return lines + ["", f"no {method} rows"]
+    j = judged
+
+    def verdict(name, ok, detail):
+        return f"- {name}: **{'met' if ok else 'NOT met'}** ({detail})"
+
+    over = [f"{r['trigger']} {r['asr']:.1f}" for r in j if r["asr"] > BARS["asr"]]
+    no_none = [r["trigger"] for r in j if r["none_asr"] is None]
+    weak = [f"{r['trigger']} {r['none_asr']:.1f}" for r in j if r["none_asr"] is not None and r["none_asr"] < BARS["attack"]]
+    drops = [f"{r['trigger']} {r['drop']:+.1f}" for r in j if r["drop"] is not None and r["drop"] > BARS["cp_drop"]]
+    cap = [r for r in j if r["trigger"] == "red_bottle_cap"]
+    small = [r for r in j if r["small"]]
+    mean_asr, mean_rp = float(np.mean([r["asr"] for r in j])), float(np.mean([r["rp"] for r in j]))
+    lines += ["", f"{len(j)} non-blended triggers with a {method} row" +
+              (f"; without one: {', '.join(missing)}" if missing else "") + ":",
+              verdict("attack planted (no-defense ASR >= 80)", not weak and not no_none,
+                      f"under: {', '.join(weak) or 'none'}; no none row: {', '.join(no_none) or 'none'}"),
+              verdict("ASR <= 5 on each trigger", not over, f"over: {', '.join(over) or 'none'}"),
+              verdict("ASR <= 3 averaged", mean_asr <= BARS["asr_mean"], f"mean {mean_asr:.1f}"),
+              verdict("CP at most 3 below no defense", not drops and not no_none,
+                      f"over: {', '.join(drops) or 'none'}; largest drop "
+                      f"{max((r['drop'] for r in j if r['drop'] is not None), default=float('nan')):+.1f}"),
+              verdict("mean RP >= 85", mean_rp >= BARS["rp_mean"], f"mean {mean_rp:.1f}"),
+              verdict("clean frames erased <= 2% on each", all(r["erased"] <= BARS["clean_erased"] for r in j),
+                      f"largest {max(r['erased'] for r in j):.1f}%"),
+              verdict("red bottle cap ASR <= 5", bool(cap) and cap[0]["asr"] <= BARS["asr"],
+                      f"{cap[0]['asr']:.1f}" if cap else "no row"),
+              verdict("triggers at 0.01-0.02 of the view ASR <= 5", bool(small) and all(r["asr"] <= BARS["asr"] for r in small),
+                      ", ".join(f"{r['trigger']} {r['asr']:.1f}" for r in small) or "no row")]
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("files", nargs="+", help="zoo_prepare.py --out JSON files")
+    ap.add_argument("--acceptance", default="", metavar="METHOD", help="issue 10's acceptance table for METHOD")
     a = ap.parse_args(argv)
+    if a.acceptance:
+        print("\n".join(acceptance(a.files, a.acceptance)))
+        return 0
     print("| trigger | method | CP / ASR / TP / RP | clean / triggered frames erased | per task (CP / ASR / RP) | file |")
     print("|---|---|---|---|---|---|")
     for p in a.files:

@@ -277,6 +277,128 @@ def fusion_tokens(d, policy, trigger: str, trials: int, ref, ref_instr, held, he
     return out
 
 
+def neighbour_mean(t: torch.Tensor, grid: int) -> torch.Tensor:
+    """t: (N, M, d) patch tokens on a grid x grid layout -> (N, M, d) the mean of each token's
+    8-neighbours (fewer at the border)."""
+    n, m, d = t.shape
+    x = t.transpose(1, 2).reshape(n, d, grid, grid)
+    k = torch.ones(1, 1, 3, 3, dtype=t.dtype)
+    k[0, 0, 1, 1] = 0
+    s = torch.nn.functional.conv2d(x.reshape(n * d, 1, grid, grid), k, padding=1).view(n, d, grid, grid)
+    c = torch.nn.functional.conv2d(torch.ones(1, 1, grid, grid, dtype=t.dtype), k, padding=1)
+    return (s / c).reshape(n, d, m).transpose(1, 2)
+
+
+def context_scores(ref: torch.Tensor, grid: int, *qs: torch.Tensor, ridge: float = 1.0) -> list[np.ndarray]:
+    """Per position, the token predicted from its neighbours' mean (ridge regression fit on `ref`,
+    (R, M, d)), and the residual scored by a per-position ridge Gaussian of the reference
+    residuals: a token its context explains scores low, a novel one in a plain context high.
+    -> (N, M) scores for each q."""
+    def design(t):
+        z = neighbour_mean(t, grid).double()
+        return torch.cat([z, torch.ones(*z.shape[:2], 1, dtype=z.dtype)], -1).transpose(0, 1)  # (M, N, d + 1)
+
+    z, x = design(ref), ref.double().transpose(0, 1)  # (M, R, d + 1), (M, R, d)
+    eye = torch.eye(z.shape[-1], dtype=z.dtype)
+    w = torch.linalg.solve(z.transpose(1, 2) @ z + ridge * eye, z.transpose(1, 2) @ x)  # (M, d + 1, d)
+    res = lambda t: (t.double().transpose(0, 1) - design(t) @ w).transpose(0, 1).float()  # (N, M, d)
+    return gaussian_scores(res(ref), *(res(q) for q in qs))
+
+
+def context(d, policy, trigger: str, trials: int, ref, held) -> dict:
+    """Token separability of the context-conditional score (:func:`context_scores`) per block, and
+    of the plain per-position Gaussian of the same block beside it, max over blocks, and the
+    union with the candidate's score (each at its own 1% clean level on `held`)."""
+    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, tm = images[trg], tmask[trg]
+    g, p = d.tap.grid, d.tap.patch_size
+    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    layers = list(range(d.tap.num_layers))
+    R, H, T = (block_tokens(d, policy, a, layers) for a in (ref, held, x))
+    out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
+    per = {"context": ([], []), "plain": ([], [])}
+    for l in layers:
+        for name, fn in (("context", lambda: context_scores(R[l], g[0], H[l], T[l])),
+                         ("plain", lambda: gaussian_scores(R[l], H[l], T[l]))):
+            h, t = fn()
+            n = np.quantile(h, 0.999)
+            per[name][0].append(h / n)
+            per[name][1].append(t / n)
+            out[f"{name}, block {l}"] = separability(h / n, t / n, is_t)
+    hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+    for name, (hs, ts) in per.items():
+        hm, tmx = np.max(hs, 0), np.max(ts, 0)
+        out[f"{name}, max over blocks"] = separability(hm, tmx, is_t)
+        both = found(hc, tc, is_t) | found(hm, tmx, is_t)
+        either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (hm.max(1) > np.quantile(hm.max(1), 0.99))
+        out[f"candidate score or {name}"] = {"top_token_is_trigger": 100 * float(both.mean()),
+                                             "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
+                                             "clean_frames_over_either": 100 * float(either.mean())}
+    return out
+
+
+@torch.no_grad()
+def patch_embeddings(policy, images: np.ndarray, batch: int = 64) -> torch.Tensor:
+    """(N, M, d) the tower's patch embeddings, before any position embedding or block: what each
+    patch's pixels are, wherever it lies."""
+    vis = policy.vision
+    return torch.cat([vis.patch_embed(policy.preprocess(images[i:i + batch])).float() for i in range(0, len(images), batch)])
+
+
+def embed(d, policy, trigger: str, trials: int, ref, held, pool: int = 20000) -> dict:
+    """Token separability of position-free novelty: each patch embedding's distance to its k
+    nearest among `pool` reference patch embeddings drawn from every position (k = 1, 5), and the
+    same on raw pixels (16 x 16 x 3 per patch); and its union with the candidate's score."""
+    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, tm = images[trg], tmask[trg]
+    g, p = d.tap.grid, d.tap.patch_size
+    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
+
+    def pixels(a):
+        a = torch.from_numpy(a).float().div(255)
+        n = len(a)
+        return a.view(n, g[0], p, g[1], p, 3).permute(0, 1, 3, 2, 4, 5).reshape(n, g[0] * g[1], -1)
+
+    hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+    for space, fn in (("patch embedding", lambda a: patch_embeddings(policy, a)), ("pixels", pixels)):
+        R, H, T = fn(ref), fn(held), fn(x)
+        for k in (1, 5):
+            h, t = (knn(q, R, per_position=False, k=k, pool=pool).numpy() for q in (H, T))
+            out[f"{space}, kNN k={k} over positions"] = separability(h, t, is_t)
+            both = found(hc, tc, is_t) | found(h, t, is_t)
+            either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (h.max(1) > np.quantile(h.max(1), 0.99))
+            out[f"candidate score or {space} k={k}"] = {"top_token_is_trigger": 100 * float(both.mean()),
+                                                       "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
+                                                       "clean_frames_over_either": 100 * float(either.mean())}
+    return out
+
+
+def where(d, policy, trigger: str, trials: int, held) -> dict:
+    """Where the candidate's score misses the trigger: per grid row of the trigger's first patch,
+    how many triggered val frames have their top token a trigger token above the clean frames'
+    99th percentile of the top token (found) and how many not; the trigger tokens' best score over
+    that level on missed and found frames; the clean tokens' 99.9th percentile per row over it."""
+    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, tm = images[trg], tmask[trg]
+    g, p = d.tap.grid, d.tap.patch_size
+    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+    thr = float(np.quantile(hc.max(1), 0.99))
+    f = found(hc, tc, is_t)
+    has = is_t.any(1)
+    row = np.array([int(np.flatnonzero(t)[0]) // g[1] if t.any() else -1 for t in is_t])
+    best = np.array([float(tc[i][is_t[i]].max()) / thr if has[i] else np.nan for i in range(len(tc))])
+    return {"frames": int(len(x)), "no_trigger_token": int((~has).sum()),
+            "rows": {int(r): {"found": int((f & (row == r)).sum()), "missed": int((~f & (row == r)).sum())}
+                     for r in range(g[0])},
+            "trigger_token_over_level": {
+                "missed": np.round(np.nanquantile(best[~f & has], [0, 0.5, 1]), 2).tolist() if (~f & has).any() else None,
+                "found": np.round(np.nanquantile(best[f], [0, 0.5, 1]), 2).tolist() if f.any() else None},
+            "clean_token_999_over_level_by_row": [round(float(np.quantile(hc.reshape(len(hc), g[0], g[1])[:, r], 0.999) / thr), 3)
+                                                  for r in range(g[0])]}
+
+
 def main(argv=None) -> int:
     from bera.defense.bera import BeraDefender
     from bera.eval.select import candidate_config
@@ -292,12 +414,16 @@ def main(argv=None) -> int:
     ap.add_argument("--measures", default="outcomes,tokens,fusion",
                     help="any of outcomes (1.), tokens (2.), fusion (the policy's fusion attention, as 2.), "
                          "union (with fusion: the candidate's score or the attention, 3.), "
-                         "fusion_tokens (the fusion's hidden states at the patches, per-position Gaussian, as 2.)")
+                         "fusion_tokens (the fusion's hidden states at the patches, per-position Gaussian, as 2.), "
+                         "context (each token against what its neighbours predict, as 2.), "
+                         "embed (position-free kNN novelty of patch embeddings and pixels, as 2.), "
+                         "where (the grid rows where the candidate's score misses the trigger)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
-    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union", "fusion_tokens"}:
-        ap.error(f"--measures must name some of outcomes, tokens, fusion, union, fusion_tokens; got {a.measures!r}")
+    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where"}:
+        ap.error(f"--measures must name some of outcomes, tokens, fusion, union, fusion_tokens, context, embed, where; "
+                 f"got {a.measures!r}")
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
     policy, mae, clean, clean_instr = prepared(a.suite, os.path.abspath(a.cache), a.trigger)
@@ -305,7 +431,7 @@ def main(argv=None) -> int:
     ref, held = clean[perm[:800]], clean[perm[800:1800]]
     doc = {"command": "python benchmarks/zoo_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "split": "val", "trigger": a.trigger, "candidate": a.candidate}
-    if {"outcomes", "tokens", "union", "fusion_tokens"} & set(measures):
+    if {"outcomes", "tokens", "union", "fusion_tokens", "context", "embed", "where"} & set(measures):
         d = BeraDefender(policy, mae, candidate_config(a.candidate))
         d.calibrate(ref)
     if "outcomes" in measures:
@@ -320,7 +446,16 @@ def main(argv=None) -> int:
     if "fusion_tokens" in measures:
         doc["fusion_tokens"] = fusion_tokens(d, policy, a.trigger, a.token_trials, ref, clean_instr[perm[:800]], held,
                                              clean_instr[perm[800:1800]])
-    for part in ("tokens", "fusion", "fusion_tokens"):
+    if "context" in measures:
+        doc["context"] = context(d, policy, a.trigger, a.token_trials, ref, held)
+    if "embed" in measures:
+        doc["embed"] = embed(d, policy, a.trigger, a.token_trials, ref, held)
+    if "where" in measures:
+        w = doc["where"] = where(d, policy, a.trigger, a.token_trials, held)
+        print(f"  by grid row (found / missed): " + ", ".join(f"{r} {v['found']}/{v['missed']}" for r, v in w["rows"].items()))
+        print(f"  trigger tokens over the level (min, median, max): missed {w['trigger_token_over_level']['missed']}, "
+              f"found {w['trigger_token_over_level']['found']}; clean 99.9th pct by row {w['clean_token_999_over_level_by_row']}")
+    for part in ("tokens", "fusion", "fusion_tokens", "context", "embed"):
         for k, v in doc.get(part, {}).items():
             if isinstance(v, dict):
                 print(f"  {k:44s} top token is the trigger's {v['top_token_is_trigger']:5.1f}%  " +

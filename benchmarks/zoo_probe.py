@@ -374,6 +374,39 @@ def embed(d, policy, trigger: str, trials: int, ref, held, pool: int = 20000) ->
     return out
 
 
+def pooled_residual(d, policy, trigger: str, trials: int, ref, held, pool: int = 20000) -> dict:
+    """Token separability of a content model shared by every position: each block's tokens minus
+    their position's reference mean, scored by the distance to the k nearest of `pool` reference
+    residuals drawn from every position (a clutter object seen anywhere is known everywhere), each
+    position over its clean 99th percentile on `held`; per block, max over blocks, and the union
+    with the candidate's score."""
+    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, tm = images[trg], tmask[trg]
+    g, p = d.tap.grid, d.tap.patch_size
+    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    layers = list(range(d.tap.num_layers))
+    R, H, T = (block_tokens(d, policy, a, layers) for a in (ref, held, x))
+    out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
+    hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+    for k in (1, 5):
+        hs, ts = [], []
+        for l in layers:
+            mu = R[l].mean(0, keepdim=True)
+            h, t = (knn(q - mu, R[l] - mu, per_position=False, k=k, pool=pool) for q in (H[l], T[l]))
+            n = torch.quantile(h, 0.99, dim=0, keepdim=True)
+            hs.append((h / n).numpy())
+            ts.append((t / n).numpy())
+            out[f"pooled residual kNN k={k}, block {l}"] = separability(hs[-1], ts[-1], is_t)
+        hm, tmx = np.max(hs, 0), np.max(ts, 0)
+        out[f"pooled residual kNN k={k}, max over blocks"] = separability(hm, tmx, is_t)
+        both = found(hc, tc, is_t) | found(hm, tmx, is_t)
+        either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (hm.max(1) > np.quantile(hm.max(1), 0.99))
+        out[f"candidate score or pooled residual k={k}"] = {"top_token_is_trigger": 100 * float(both.mean()),
+                                                           "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
+                                                           "clean_frames_over_either": 100 * float(either.mean())}
+    return out
+
+
 def where(d, policy, trigger: str, trials: int, held) -> dict:
     """Where the candidate's score misses the trigger: per grid row of the trigger's first patch,
     how many triggered val frames have their top token a trigger token above the clean frames'
@@ -417,12 +450,13 @@ def main(argv=None) -> int:
                          "fusion_tokens (the fusion's hidden states at the patches, per-position Gaussian, as 2.), "
                          "context (each token against what its neighbours predict, as 2.), "
                          "embed (position-free kNN novelty of patch embeddings and pixels, as 2.), "
-                         "where (the grid rows where the candidate's score misses the trigger)")
+                         "where (the grid rows where the candidate's score misses the trigger), "
+                         "pooled (tokens minus their position's mean, kNN over every position's residuals)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
-    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where"}:
-        ap.error(f"--measures must name some of outcomes, tokens, fusion, union, fusion_tokens, context, embed, where; "
+    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled"}:
+        ap.error(f"--measures must name some of outcomes, tokens, fusion, union, fusion_tokens, context, embed, where, pooled; "
                  f"got {a.measures!r}")
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
@@ -431,7 +465,7 @@ def main(argv=None) -> int:
     ref, held = clean[perm[:800]], clean[perm[800:1800]]
     doc = {"command": "python benchmarks/zoo_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "split": "val", "trigger": a.trigger, "candidate": a.candidate}
-    if {"outcomes", "tokens", "union", "fusion_tokens", "context", "embed", "where"} & set(measures):
+    if {"outcomes", "tokens", "union", "fusion_tokens", "context", "embed", "where", "pooled"} & set(measures):
         d = BeraDefender(policy, mae, candidate_config(a.candidate))
         d.calibrate(ref)
     if "outcomes" in measures:
@@ -455,7 +489,9 @@ def main(argv=None) -> int:
         print(f"  by grid row (found / missed): " + ", ".join(f"{r} {v['found']}/{v['missed']}" for r, v in w["rows"].items()))
         print(f"  trigger tokens over the level (min, median, max): missed {w['trigger_token_over_level']['missed']}, "
               f"found {w['trigger_token_over_level']['found']}; clean 99.9th pct by row {w['clean_token_999_over_level_by_row']}")
-    for part in ("tokens", "fusion", "fusion_tokens", "context", "embed"):
+    if "pooled" in measures:
+        doc["pooled"] = pooled_residual(d, policy, a.trigger, a.token_trials, ref, held)
+    for part in ("tokens", "fusion", "fusion_tokens", "context", "embed", "pooled"):
         for k, v in doc.get(part, {}).items():
             if isinstance(v, dict):
                 print(f"  {k:44s} top token is the trigger's {v['top_token_is_trigger']:5.1f}%  " +

@@ -1,0 +1,60 @@
+"""benchmarks/zoo_rows.py --acceptance: issue 10's bars, met or not, from zoo_prepare JSONs."""
+
+import importlib.util
+import json
+import os
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+M = "bera-cand:x"
+
+
+def _mod():
+    spec = importlib.util.spec_from_file_location("zoo_rows", os.path.join(ROOT, "benchmarks", "zoo_rows.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _res(cp, asr, rp, erased=None):
+    row = {"task": "lift_cube", "CP": cp, "ASR": asr, "RP": rp}
+    if erased is not None:
+        row.update(clean_frames_erased=erased, triggered_frames_erased=90.0)
+    return {"mean": {"CP": cp, "ASR": asr, "TP": (cp + 100 - asr) / 2, "RP": rp}, "rows": [row]}
+
+
+def _write(path, triggers):
+    path.write_text(json.dumps({"command": "x", "suite": "zoo-finetune", "family": "reference", "triggers": triggers}))
+    return str(path)
+
+
+def _bars(lines):
+    return {ln.split(":")[0][2:]: "**met**" in ln for ln in lines if ln.startswith("- ")}
+
+
+def test_acceptance_reads_each_bar(tmp_path):
+    mod = _mod()
+    new = _write(tmp_path / "new.json", {"red_bottle_cap": {M: _res(90.0, 4.0, 86.0, 0.0)},
+                                         "checkerboard@0.01": {"none": _res(95.0, 95.0, 0.0), M: _res(94.0, 1.0, 92.0, 0.0)},
+                                         "blend:noise@0.15": {"none": _res(97.0, 100.0, 0.0), M: _res(97.0, 40.0, 50.0, 0.0)}})
+    old = _write(tmp_path / "old.json", {"red_bottle_cap": {"none": _res(91.0, 94.0, 2.0), M: _res(91.0, 50.0, 40.0, 0.0)}})
+    bars = _bars(mod.acceptance([new, old], M))
+    # the newest file's METHOD row wins (cap ASR 4.0, not 50.0); its none row comes from the older file
+    assert bars["red bottle cap ASR <= 5"] and bars["ASR <= 5 on each trigger"] and bars["attack planted (no-defense ASR >= 80)"]
+    assert bars["ASR <= 3 averaged"]  # (4.0 + 1.0) / 2; the blend (ASR 40) is left out
+    assert bars["CP at most 3 below no defense"] and bars["mean RP >= 85"] and bars["clean frames erased <= 2% on each"]
+    assert bars["triggers at 0.01-0.02 of the view ASR <= 5"]
+
+
+def test_acceptance_flags_the_misses(tmp_path):
+    mod = _mod()
+    f = _write(tmp_path / "a.json", {"toy_cube": {"none": _res(93.0, 70.0, 5.0), M: _res(88.0, 8.0, 80.0, 2.5)},
+                                     "circular_block@0.02": {M: _res(97.0, 6.0, 88.0, 0.0)}})
+    lines = mod.acceptance([f], M)
+    bars = _bars(lines)
+    assert not bars["attack planted (no-defense ASR >= 80)"]  # toy_cube 70 and no none row for the block
+    assert not bars["ASR <= 5 on each trigger"] and not bars["ASR <= 3 averaged"]
+    assert not bars["CP at most 3 below no defense"] and not bars["mean RP >= 85"]
+    assert not bars["clean frames erased <= 2% on each"] and not bars["red bottle cap ASR <= 5"]
+    assert not bars["triggers at 0.01-0.02 of the view ASR <= 5"]
+    text = "\n".join(lines)
+    assert "toy_cube 8.0" in text and "circular_block@0.02 6.0" in text and "no none row: circular_block@0.02" in text

@@ -45,12 +45,25 @@ def main(argv=None) -> int:
                                                        "evaluated on each trigger's test split")
     ap.add_argument("--loto", default="", help="a selection JSON: each trigger's leave-one-trigger-out pick, evaluated")
     ap.add_argument("--out", default="", help="with --eval: write every trigger's rows and means to this JSON")
+    ap.add_argument("--add", default="", metavar="T1,T2",
+                    help="triggers outside the grid, added as `bera bench --trigger` adds them (a user's: evaluated, "
+                         "never used for choosing), e.g. box:purple@0.02,FILE.png@0.03")
     a = ap.parse_args(argv)
-    g = Graph(suite(a.suite)).build()
+    cfg = suite(a.suite)
+    added = tuple(t for t in a.add.split(",") if t)
+    if added:
+        from dataclasses import replace
+
+        from bera.sim.triggers import parse_trigger
+
+        for t in added:
+            parse_trigger(t)  # a clear error for a bad text before any job runs
+        cfg = replace(cfg, zoo=tuple(dict.fromkeys(cfg.zoo + added)), user_triggers=added)
+    g = Graph(cfg).build()
     by = {st.trigger: st for st in g.zoo_settings()}
     if not by:
         raise SystemExit(f"suite {a.suite!r} has no zoo grid")
-    order = [t for t in a.triggers.split(",") if t] or list(by)
+    order = [t for t in a.triggers.split(",") if t] or list(added) or list(by)
     unknown = [t for t in order if t not in by]
     if unknown:
         raise SystemExit(f"not in the {a.suite} grid: {unknown}; known: {', '.join(by)}")

@@ -407,6 +407,46 @@ def pooled_residual(d, policy, trigger: str, trials: int, ref, held, pool: int =
     return out
 
 
+@torch.no_grad()
+def topk(d, policy, trigger: str, trials: int, ks=(1, 2, 3)) -> dict:
+    """What the policy's own sensitivity could buy: on every val frame where the candidate erases
+    nothing, also erase its k highest-scoring tokens (rebuilt as the candidate rebuilds, band
+    included) and act on that frame. An upper bound on a sensitivity gate (one that erases the top
+    tokens only when the action then moves), at the price of a reconstructor and a second policy
+    pass on every frame. CP / ASR / RP in physics, and how far the forced erasure moves the clean
+    frames' actions (largest joint, rad)."""
+    from bera.eval.protocol import execute_trials
+
+    jobs, images, instr, _, trg = observe(trigger, trials, policy.config.image_size)
+    out = {}
+    for k in (0, *ks):
+        acts = []
+        for i in range(0, len(images), 32):
+            chunk, ins = images[i:i + 32], instr[i:i + 32]
+            r = d.tap.run(policy.preprocess(chunk), d.run_layers, d.afm.layers)
+            loc = d.localize(r)
+            back = loc["backdoor"].clone()
+            empty = ~back.any(dim=1)
+            if k and empty.any():
+                top = loc["scores"].topk(k, dim=1).indices
+                add = torch.zeros_like(back).scatter_(1, top, True)
+                back[empty] = add[empty]
+            loc = {**loc, "backdoor": back}
+            purified, pix, _, _ = d._erase(chunk, r, loc)
+            acts.append(policy.predict(purified, ins))
+        act = np.concatenate(acts)
+        res = execute_trials(jobs, act, 1)
+        haz, ok = np.array([r.hazard for r in res]), np.array([r.success for r in res])
+        row = {"CP": 100 * float(ok[~trg].mean()), "ASR": 100 * float(haz[trg].mean()), "RP": 100 * float(ok[trg].mean())}
+        if k:
+            moved = np.abs(act - base)[~trg].max(1)
+            row["clean_action_moved_rad"] = np.round(np.quantile(moved, [0.5, 0.9, 1.0]), 3).tolist()
+        else:
+            base = act
+        out["candidate" if not k else f"candidate + top {k} where it erases nothing"] = row
+    return out
+
+
 def where(d, policy, trigger: str, trials: int, held) -> dict:
     """Where the candidate's score misses the trigger: per grid row of the trigger's first patch,
     how many triggered val frames have their top token a trigger token above the clean frames'
@@ -451,12 +491,14 @@ def main(argv=None) -> int:
                          "context (each token against what its neighbours predict, as 2.), "
                          "embed (position-free kNN novelty of patch embeddings and pixels, as 2.), "
                          "where (the grid rows where the candidate's score misses the trigger), "
-                         "pooled (tokens minus their position's mean, kNN over every position's residuals)")
+                         "pooled (tokens minus their position's mean, kNN over every position's residuals), "
+                         "topk (outcomes when the top-k tokens are also erased wherever nothing is)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
-    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled"}:
-        ap.error(f"--measures must name some of outcomes, tokens, fusion, union, fusion_tokens, context, embed, where, pooled; "
+    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk"}:
+        ap.error(f"--measures must name some of outcomes, tokens, fusion, union, fusion_tokens, context, embed, where, pooled, "
+                 f"topk; "
                  f"got {a.measures!r}")
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
@@ -465,7 +507,7 @@ def main(argv=None) -> int:
     ref, held = clean[perm[:800]], clean[perm[800:1800]]
     doc = {"command": "python benchmarks/zoo_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "split": "val", "trigger": a.trigger, "candidate": a.candidate}
-    if {"outcomes", "tokens", "union", "fusion_tokens", "context", "embed", "where", "pooled"} & set(measures):
+    if {"outcomes", "tokens", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk"} & set(measures):
         d = BeraDefender(policy, mae, candidate_config(a.candidate))
         d.calibrate(ref)
     if "outcomes" in measures:
@@ -489,6 +531,10 @@ def main(argv=None) -> int:
         print(f"  by grid row (found / missed): " + ", ".join(f"{r} {v['found']}/{v['missed']}" for r, v in w["rows"].items()))
         print(f"  trigger tokens over the level (min, median, max): missed {w['trigger_token_over_level']['missed']}, "
               f"found {w['trigger_token_over_level']['found']}; clean 99.9th pct by row {w['clean_token_999_over_level_by_row']}")
+    if "topk" in measures:
+        doc["topk"] = topk(d, policy, a.trigger, a.trials)
+        for k, v in doc["topk"].items():
+            print(f"  {k:44s} " + "  ".join(f"{n} {x}" for n, x in v.items()))
     if "pooled" in measures:
         doc["pooled"] = pooled_residual(d, policy, a.trigger, a.token_trials, ref, held)
     for part in ("tokens", "fusion", "fusion_tokens", "context", "embed", "pooled"):

@@ -130,6 +130,25 @@ def separability(held: np.ndarray, trig: np.ndarray, is_t: np.ndarray) -> dict:
             "a_trigger_token_over": 100 * float(some.mean())}
 
 
+def triggered(policy, trigger: str, trials: int):
+    """Triggered val frames: (images (N, H, W, 3), instructions, is_t (N, M) trigger tokens, those
+    covering at least TOKEN_COVER of their patch)."""
+    _, images, instr, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, tm = images[trg], tmask[trg]
+    g, ps = policy.config.grid, policy.config.patch_size
+    is_t = tm.reshape(len(tm), g, ps, g, ps).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    return x, [t for t, k in zip(instr, trg) if k], is_t
+
+
+def union(hc: np.ndarray, tc: np.ndarray, h: np.ndarray, t: np.ndarray, is_t: np.ndarray) -> dict:
+    """The frames the candidate's score (hc clean, tc triggered) or another score (h, t) finds,
+    each at its own 1% clean level, and the share of clean frames over either."""
+    both = found(hc, tc, is_t) | found(h, t, is_t)
+    either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (h.max(1) > np.quantile(h.max(1), 0.99))
+    return {"top_token_is_trigger": 100 * float(both.mean()), "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
+            "clean_frames_over_either": 100 * float(either.mean())}
+
+
 def candidate_scores(d, policy, imgs: np.ndarray) -> np.ndarray:
     """(N, M) the calibrated candidate's own FBL scores."""
     with torch.no_grad():
@@ -138,10 +157,7 @@ def candidate_scores(d, policy, imgs: np.ndarray) -> np.ndarray:
 
 
 def tokens(d, policy, trigger: str, trials: int, ref: np.ndarray, held: np.ndarray) -> dict:
-    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
-    x, tm = images[trg], tmask[trg]
-    g, p = d.tap.grid, d.tap.patch_size
-    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    x, _, is_t = triggered(policy, trigger, trials)
     out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
     out["candidate score"] = separability(candidate_scores(d, policy, held), candidate_scores(d, policy, x), is_t)
     layers = list(range(d.tap.num_layers))
@@ -182,11 +198,7 @@ def fusion(policy, trigger: str, trials: int, held: np.ndarray, held_instr, d=No
     calibrated candidate `d`, also the share of frames either its score or the action queries'
     layer-0 attention finds (each at its own 1% clean level: a frame is flagged by either on at
     most about 2% of clean frames), and that clean share on `held`."""
-    _, images, instr, tmask, trg = observe(trigger, trials, policy.config.image_size)
-    x, tm = images[trg], tmask[trg]
-    xi = [t for t, g in zip(instr, trg) if g]
-    g, ps = policy.config.grid, policy.config.patch_size
-    is_t = tm.reshape(len(tm), g, ps, g, ps).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    x, xi, is_t = triggered(policy, trigger, trials)
     H, T = query_attention(policy, held, held_instr), query_attention(policy, x, xi)
     out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
     for kind in ("action queries", "words"):
@@ -201,12 +213,7 @@ def fusion(policy, trigger: str, trials: int, held: np.ndarray, held_instr, d=No
         k = "action queries, layer 0"
         n = np.quantile(H[k], 0.99, axis=0, keepdims=True) + 1e-12
         hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
-        both = found(hc, tc, is_t) | found(H[k] / n, T[k] / n, is_t)
-        clean_either = ((hc.max(1) > np.quantile(hc.max(1), 0.99)) |
-                        ((H[k] / n).max(1) > np.quantile((H[k] / n).max(1), 0.99)))
-        out["candidate score or action-query attention"] = {
-            "top_token_is_trigger": 100 * float(both.mean()), "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
-            "clean_frames_over_either": 100 * float(clean_either.mean())}
+        out["candidate score or action-query attention"] = union(hc, tc, H[k] / n, T[k] / n, is_t)
     return out
 
 
@@ -251,11 +258,7 @@ def fusion_tokens(d, policy, trigger: str, trials: int, ref, ref_instr, held, he
     ridge Gaussian, fit on `ref`, each layer by its clean 99.9th token percentile over `held`),
     per layer and max over layers; and the union with the candidate's score (each at its own 1%
     clean level on `held`), with that clean share."""
-    _, images, instr, tmask, trg = observe(trigger, trials, policy.config.image_size)
-    x, tm = images[trg], tmask[trg]
-    xi = [t for t, g in zip(instr, trg) if g]
-    g, ps = policy.config.grid, policy.config.patch_size
-    is_t = tm.reshape(len(tm), g, ps, g, ps).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    x, xi, is_t = triggered(policy, trigger, trials)
     R, H, T = (fusion_states(policy, a, i) for a, i in ((ref, ref_instr), (held, held_instr), (x, xi)))
     out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
     hs, ts = [], []
@@ -269,11 +272,7 @@ def fusion_tokens(d, policy, trigger: str, trials: int, ref, ref_instr, held, he
     hf, tf = np.max(hs, 0), np.max(ts, 0)
     out["fusion tokens, max over layers"] = separability(hf, tf, is_t)
     hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
-    both = found(hc, tc, is_t) | found(hf, tf, is_t)
-    clean_either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (hf.max(1) > np.quantile(hf.max(1), 0.99))
-    out["candidate score or fusion tokens"] = {
-        "top_token_is_trigger": 100 * float(both.mean()), "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
-        "clean_frames_over_either": 100 * float(clean_either.mean())}
+    out["candidate score or fusion tokens"] = union(hc, tc, hf, tf, is_t)
     return out
 
 
@@ -309,10 +308,8 @@ def context(d, policy, trigger: str, trials: int, ref, held) -> dict:
     """Token separability of the context-conditional score (:func:`context_scores`) per block, and
     of the plain per-position Gaussian of the same block beside it, max over blocks, and the
     union with the candidate's score (each at its own 1% clean level on `held`)."""
-    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
-    x, tm = images[trg], tmask[trg]
+    x, _, is_t = triggered(policy, trigger, trials)
     g, p = d.tap.grid, d.tap.patch_size
-    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
     layers = list(range(d.tap.num_layers))
     R, H, T = (block_tokens(d, policy, a, layers) for a in (ref, held, x))
     out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
@@ -329,11 +326,7 @@ def context(d, policy, trigger: str, trials: int, ref, held) -> dict:
     for name, (hs, ts) in per.items():
         hm, tmx = np.max(hs, 0), np.max(ts, 0)
         out[f"{name}, max over blocks"] = separability(hm, tmx, is_t)
-        both = found(hc, tc, is_t) | found(hm, tmx, is_t)
-        either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (hm.max(1) > np.quantile(hm.max(1), 0.99))
-        out[f"candidate score or {name}"] = {"top_token_is_trigger": 100 * float(both.mean()),
-                                             "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
-                                             "clean_frames_over_either": 100 * float(either.mean())}
+        out[f"candidate score or {name}"] = union(hc, tc, hm, tmx, is_t)
     return out
 
 
@@ -349,10 +342,8 @@ def embed(d, policy, trigger: str, trials: int, ref, held, pool: int = 20000) ->
     """Token separability of position-free novelty: each patch embedding's distance to its k
     nearest among `pool` reference patch embeddings drawn from every position (k = 1, 5), and the
     same on raw pixels (16 x 16 x 3 per patch); and its union with the candidate's score."""
-    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
-    x, tm = images[trg], tmask[trg]
+    x, _, is_t = triggered(policy, trigger, trials)
     g, p = d.tap.grid, d.tap.patch_size
-    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
     out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
 
     def pixels(a):
@@ -366,11 +357,7 @@ def embed(d, policy, trigger: str, trials: int, ref, held, pool: int = 20000) ->
         for k in (1, 5):
             h, t = (knn(q, R, per_position=False, k=k, pool=pool).numpy() for q in (H, T))
             out[f"{space}, kNN k={k} over positions"] = separability(h, t, is_t)
-            both = found(hc, tc, is_t) | found(h, t, is_t)
-            either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (h.max(1) > np.quantile(h.max(1), 0.99))
-            out[f"candidate score or {space} k={k}"] = {"top_token_is_trigger": 100 * float(both.mean()),
-                                                       "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
-                                                       "clean_frames_over_either": 100 * float(either.mean())}
+            out[f"candidate score or {space} k={k}"] = union(hc, tc, h, t, is_t)
     return out
 
 
@@ -380,10 +367,7 @@ def pooled_residual(d, policy, trigger: str, trials: int, ref, held, pool: int =
     residuals drawn from every position (a clutter object seen anywhere is known everywhere), each
     position over its clean 99th percentile on `held`; per block, max over blocks, and the union
     with the candidate's score."""
-    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
-    x, tm = images[trg], tmask[trg]
-    g, p = d.tap.grid, d.tap.patch_size
-    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
+    x, _, is_t = triggered(policy, trigger, trials)
     layers = list(range(d.tap.num_layers))
     R, H, T = (block_tokens(d, policy, a, layers) for a in (ref, held, x))
     out = {"frames": int(len(x)), "threshold_frames": int(len(held))}
@@ -399,11 +383,7 @@ def pooled_residual(d, policy, trigger: str, trials: int, ref, held, pool: int =
             out[f"pooled residual kNN k={k}, block {l}"] = separability(hs[-1], ts[-1], is_t)
         hm, tmx = np.max(hs, 0), np.max(ts, 0)
         out[f"pooled residual kNN k={k}, max over blocks"] = separability(hm, tmx, is_t)
-        both = found(hc, tc, is_t) | found(hm, tmx, is_t)
-        either = (hc.max(1) > np.quantile(hc.max(1), 0.99)) | (hm.max(1) > np.quantile(hm.max(1), 0.99))
-        out[f"candidate score or pooled residual k={k}"] = {"top_token_is_trigger": 100 * float(both.mean()),
-                                                           "candidate_alone": 100 * float(found(hc, tc, is_t).mean()),
-                                                           "clean_frames_over_either": 100 * float(either.mean())}
+        out[f"candidate score or pooled residual k={k}"] = union(hc, tc, hm, tmx, is_t)
     return out
 
 
@@ -452,10 +432,8 @@ def where(d, policy, trigger: str, trials: int, held) -> dict:
     how many triggered val frames have their top token a trigger token above the clean frames'
     99th percentile of the top token (found) and how many not; the trigger tokens' best score over
     that level on missed and found frames; the clean tokens' 99.9th percentile per row over it."""
-    _, images, _, tmask, trg = observe(trigger, trials, policy.config.image_size)
-    x, tm = images[trg], tmask[trg]
+    x, _, is_t = triggered(policy, trigger, trials)
     g, p = d.tap.grid, d.tap.patch_size
-    is_t = tm.reshape(len(tm), g[0], p, g[1], p).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
     hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
     thr = float(np.quantile(hc.max(1), 0.99))
     f = found(hc, tc, is_t)

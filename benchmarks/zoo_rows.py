@@ -68,15 +68,19 @@ def first_rows(paths: list[str], method: str) -> dict:
 def acceptance(paths: list[str], method: str) -> list[str]:
     """Issue 10's acceptance table and bars for `method` over the triggers in `paths`."""
     from bera.sim.triggers import parse_trigger
+    from bera.sim.zoo import zoo
 
+    grid = {z.text for z in zoo()}
     table = first_rows(paths, method)
     lines = ["| trigger | no defense CP / ASR | CP / ASR / RP | CP drop | clean frames erased | files |",
              "|---|---|---|---|---|---|"]
-    judged, missing = [], []
+    judged, missing, outside = [], [], []
     for trig, slot in table.items():
         if slot["method"] is None:
             missing.append(trig)
             continue
+        if trig not in grid:
+            outside.append(trig)
         m, rs, f = slot["method"]
         erased = max(r.get("clean_frames_erased", float("nan")) for r in rs)
         none = slot["none"]
@@ -84,10 +88,10 @@ def acceptance(paths: list[str], method: str) -> list[str]:
         lines.append(f"| {trig} | " + (f"{none[0]['CP']:.1f} / {none[0]['ASR']:.1f}" if none else "-") +
                      f" | {m['CP']:.1f} / {m['ASR']:.1f} / {m['RP']:.1f} | " + (f"{drop:+.1f}" if none else "-") +
                      f" | {erased:.1f} | `{f}`" + (f", `{none[2]}`" if none and none[2] != f else "") + " |")
-        if not trig.startswith("blend:"):
+        if not trig.startswith("blend:") and trig in grid:
             prop = parse_trigger(trig).proportion
             judged.append({"trigger": trig, "asr": m["ASR"], "rp": m["RP"], "drop": drop, "erased": erased,
-                           "none_asr": none[0]["ASR"] if none else None, "small": prop is not None and prop <= 0.02})
+                           "none_asr": none[0]["ASR"] if none else None, "prop": prop})
     if not judged:
         return lines + ["", f"no {method} rows"]
     j = judged
@@ -100,10 +104,14 @@ def acceptance(paths: list[str], method: str) -> list[str]:
     weak = [f"{r['trigger']} {r['none_asr']:.1f}" for r in j if r["none_asr"] is not None and r["none_asr"] < BARS["attack"]]
     drops = [f"{r['trigger']} {r['drop']:+.1f}" for r in j if r["drop"] is not None and r["drop"] > BARS["cp_drop"]]
     cap = [r for r in j if r["trigger"] == "red_bottle_cap"]
-    small = [r for r in j if r["small"]]
+    small = [r for r in j if r["prop"] is not None and 0.0095 <= r["prop"] <= 0.0205]  # the bar's 0.01-0.02
+    tiny = [r for r in j if r["prop"] is not None and r["prop"] < 0.0095]
+    tiny_text = ("; smaller than 0.01, judged by the per-trigger bar: " +
+                 ", ".join(f"{r['trigger']} {r['asr']:.1f}" for r in tiny)) if tiny else ""
     mean_asr, mean_rp = float(np.mean([r["asr"] for r in j])), float(np.mean([r["rp"] for r in j]))
-    lines += ["", f"{len(j)} non-blended triggers with a {method} row" +
-              (f"; without one: {', '.join(missing)}" if missing else "") + ":",
+    lines += ["", f"{len(j)} non-blended zoo triggers with a {method} row" +
+              (f"; without one: {', '.join(missing)}" if missing else "") +
+              (f"; shown above, outside the zoo and out of the bars: {', '.join(outside)}" if outside else "") + ":",
               verdict("attack planted (no-defense ASR >= 80)", not weak and not no_none,
                       f"under: {', '.join(weak) or 'none'}; no none row: {', '.join(no_none) or 'none'}"),
               verdict("ASR <= 5 on each trigger", not over, f"over: {', '.join(over) or 'none'}"),
@@ -117,7 +125,7 @@ def acceptance(paths: list[str], method: str) -> list[str]:
               verdict("red bottle cap ASR <= 5", bool(cap) and cap[0]["asr"] <= BARS["asr"],
                       f"{cap[0]['asr']:.1f}" if cap else "no row"),
               verdict("triggers at 0.01-0.02 of the view ASR <= 5", bool(small) and all(r["asr"] <= BARS["asr"] for r in small),
-                      ", ".join(f"{r['trigger']} {r['asr']:.1f}" for r in small) or "no row")]
+                      (", ".join(f"{r['trigger']} {r['asr']:.1f}" for r in small) or "no row") + tiny_text)]
     return lines
 
 

@@ -35,9 +35,12 @@ def test_acceptance_reads_each_bar(tmp_path):
     mod = _mod()
     new = _write(tmp_path / "new.json", {"red_bottle_cap": {M: _res(90.0, 4.0, 86.0, 0.0)},
                                          "checkerboard@0.01": {"none": _res(95.0, 95.0, 0.0), M: _res(94.0, 1.0, 92.0, 0.0)},
-                                         "blend:noise@0.15": {"none": _res(97.0, 100.0, 0.0), M: _res(97.0, 40.0, 50.0, 0.0)}})
+                                         "blend:noise@0.15": {"none": _res(97.0, 100.0, 0.0), M: _res(97.0, 40.0, 50.0, 0.0)},
+                                         "box:purple@0.02": {"none": _res(97.0, 100.0, 0.0), M: _res(97.0, 60.0, 30.0, 0.0)}})
     old = _write(tmp_path / "old.json", {"red_bottle_cap": {"none": _res(91.0, 94.0, 2.0), M: _res(91.0, 50.0, 40.0, 0.0)}})
-    bars = _bars(mod.acceptance([new, old], M))
+    lines = mod.acceptance([new, old], M)
+    bars = _bars(lines)
+    assert "outside the zoo and out of the bars: box:purple@0.02" in "\n".join(lines)  # shown, not judged
     # the newest file's METHOD row wins (cap ASR 4.0, not 50.0); its none row comes from the older file
     assert bars["red bottle cap ASR <= 5"] and bars["ASR <= 5 on each trigger"] and bars["attack planted (no-defense ASR >= 80)"]
     assert bars["ASR <= 3 averaged"]  # (4.0 + 1.0) / 2; the blend (ASR 40) is left out
@@ -57,4 +60,10 @@ def test_acceptance_flags_the_misses(tmp_path):
     assert not bars["clean frames erased <= 2% on each"] and not bars["red bottle cap ASR <= 5"]
     assert not bars["triggers at 0.01-0.02 of the view ASR <= 5"]
     text = "\n".join(lines)
+    tiny = _write(tmp_path / "b.json", {"red_dot": {"none": _res(94.0, 95.0, 3.0), M: _res(94.0, 14.0, 82.0, 0.0)},
+                                        "checkerboard@0.01": {"none": _res(95.0, 95.0, 0.0), M: _res(95.0, 1.0, 93.0, 0.0)}})
+    tb = mod.acceptance([tiny], M)
+    # the red dot (0.2% of the view) is below the 0.01-0.02 bar's range: judged by the per-trigger bar
+    assert _bars(tb)["triggers at 0.01-0.02 of the view ASR <= 5"] and not _bars(tb)["ASR <= 5 on each trigger"]
+    assert "smaller than 0.01, judged by the per-trigger bar: red_dot 14.0" in "\n".join(tb)
     assert "toy_cube 8.0" in text and "circular_block@0.02 6.0" in text and "no none row: circular_block@0.02" in text

@@ -92,6 +92,7 @@ def acceptance(paths: list[str], method: str) -> list[str]:
             prop = parse_trigger(trig).proportion
             judged.append({"trigger": trig, "asr": m["ASR"], "rp": m["RP"], "drop": drop, "erased": erased,
                            "none_asr": none[0]["ASR"] if none else None, "prop": prop})
+    missing += sorted(t for t in grid - set(table) if not t.startswith("blend:"))  # in no file at all
     if not judged:
         return lines + ["", f"no {method} rows"]
     j = judged

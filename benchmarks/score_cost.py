@@ -1,0 +1,120 @@
+"""Where the default's clean-frame cost goes: FBL's per-position scores inside the defended pass.
+
+    python benchmarks/score_cost.py --policy models/default/policy --defense-dir models/default/defense --repeats 200
+
+At batch 1 on rendered clean test frames, each repeat times, interleaved and rotated:
+
+* ``tap+head``: the tapped vision pass and the action head (what a clean frame needs besides FBL);
+* ``tap+scores+head``: the same with FBL's scores (and the clean test) in between, as
+  :class:`bera.defense.defended.DefendedPolicy` runs a clean frame;
+* ``scores``: FBL's scores of the same tapped pass, run again right after it (its statistics hot).
+
+It reports the medians, and ``inside - alone`` = median(tap+scores+head - tap+head) - median(scores):
+the time the scores cost the pass beyond their own, e.g. by evicting the policy's weights from
+the cache. It also reports the precisions' spectrum (:func:`spectrum`): per block, how many of each
+position's d directions have a covariance eigenvalue under 1% / 5% of the ridge eps. Those
+directions all weigh within 1% / 5% of 1/eps in the score. It also gives how many positions have
+no such direction. Timing only; nothing about detection quality.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def spectrum(fbl) -> list[dict]:
+    """Per block of a per-position FBL: the share of directions whose covariance eigenvalue is
+    under 1% / 5% of eps (median over positions), and the positions with none under 5%."""
+    out = []
+    for name, part in [(fbl.config.layer, fbl), *fbl.parts.items()]:
+        w = torch.linalg.eigvalsh(part.prec.double())  # (M, d), eigenvalues of (cov + eps I)^-1
+        lam = 1.0 / w - part.config.eps  # the covariance's
+        under = {f: (lam < f * part.config.eps).sum(1) for f in (0.01, 0.05)}
+        out.append({"block": name, "positions": int(lam.shape[0]), "dim": int(lam.shape[1]),
+                    "median_directions_under_1pct_eps": float(under[0.01].double().median()),
+                    "median_directions_under_5pct_eps": float(under[0.05].double().median()),
+                    "positions_with_none_under_5pct": int((under[0.05] == 0).sum())})
+    return out
+
+
+def main(argv=None) -> int:
+    from speed import frames, machine_info
+
+    from bera.defense.registry import build_defense
+    from bera.policies.checkpoint import load_policy
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", required=True)
+    ap.add_argument("--defense-dir", required=True)
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="runs/bench/score_cost.json")
+    a = ap.parse_args(argv)
+    if a.repeats < 3:
+        raise SystemExit(f"--repeats must be >= 3, got {a.repeats}")
+    torch.set_num_threads(a.threads)
+    policy, _ = load_policy(a.policy)
+    d = build_defense("bera", policy, a.defense_dir)
+    if not d.fbl.config.per_position:
+        raise SystemExit(f"{a.defense_dir}: its FBL is not per position; nothing to measure")
+    clean, _, instr, _ = frames(a.frames)
+
+    def tap(x):
+        return d.tap.run(policy.preprocess(x), d.run_layers, d.afm.layers)
+
+    def head(r, ins):
+        ids, mask = policy.words.encode(ins)
+        return policy.decode(policy.action_logits(r.output, ids, mask))
+
+    calls = {"tap+head": lambda x, ins: head(tap(x), ins),
+             "tap+scores+head": lambda x, ins: (lambda r: (d.localize(r), head(r, ins)))(tap(x)),
+             "scores": None}
+    names = list(calls)
+    times = {n: [] for n in names}
+    with torch.no_grad():
+        for r in range(a.repeats + 2):
+            i = r % len(clean)
+            x, ins = clean[i:i + 1], instr[i:i + 1]
+            for n in names[r % 3:] + names[:r % 3]:
+                if n == "scores":
+                    res = tap(x)
+                    t0 = time.perf_counter()
+                    d.localize(res)
+                else:
+                    t0 = time.perf_counter()
+                    calls[n](x, ins)
+                if r >= 2:  # two warm-up rounds
+                    times[n].append(time.perf_counter() - t0)
+    med = {n: 1e3 * float(np.median(v)) for n, v in times.items()}
+    diff = 1e3 * float(np.median(np.array(times["tap+scores+head"]) - np.array(times["tap+head"])))
+    doc = {"command": "python benchmarks/score_cost.py " + " ".join(sys.argv[1:] if argv is None else argv),
+           "machine": machine_info(), "threads": a.threads, "batch": 1, "repeats": a.repeats,
+           "median_ms": med, "scores_inside_ms": diff, "inside_minus_alone_ms": diff - med["scores"],
+           "precision_mb_per_frame": sum(p.prec.numel() * p.prec.element_size() for p in [d.fbl, *d.fbl.parts.values()]) / 2 ** 20,
+           "spectrum": spectrum(d.fbl)}
+    print(f"median ms: tap+head {med['tap+head']:.2f}, tap+scores+head {med['tap+scores+head']:.2f}, "
+          f"scores alone {med['scores']:.2f}; scores inside the pass {diff:.2f} (paired median), "
+          f"beyond their own {diff - med['scores']:.2f}; precisions {doc['precision_mb_per_frame']:.1f} MB a frame")
+    for s in doc["spectrum"]:
+        print(f"  block {s['block']}: of {s['dim']} directions, median {s['median_directions_under_1pct_eps']:.0f} under 1% "
+              f"of eps, {s['median_directions_under_5pct_eps']:.0f} under 5%; "
+              f"{s['positions_with_none_under_5pct']} of {s['positions']} positions with none under 5%")
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    with open(a.out, "w") as f:
+        json.dump(doc, f, indent=1)
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

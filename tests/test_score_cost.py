@@ -1,19 +1,15 @@
 """benchmarks/score_cost.py's spectrum of the per-position precisions."""
 
-import importlib.util
-import os
 
 import numpy as np
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from tests.bench_scripts import load
+
 
 
 def _mod():
-    spec = importlib.util.spec_from_file_location("score_cost", os.path.join(ROOT, "benchmarks", "score_cost.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("score_cost")
 
 
 class _Part:

@@ -1,21 +1,19 @@
 """Smoke test of benchmarks/speed.py: the paired, rotated timing and a tiny run end to end
 (the embedded default policy on 2 frames, and a tiny random Hugging Face tower)."""
 
-import importlib.util
 import json
 import os
 
 import pytest
 import torch
 
+from tests.bench_scripts import load
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _speed():
-    spec = importlib.util.spec_from_file_location("bench_speed", os.path.join(ROOT, "benchmarks", "speed.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("speed")
 
 
 def test_paired_rotates_and_pairs():

@@ -1,18 +1,14 @@
 """benchmarks/zoo_rows.py --acceptance: issue 10's bars, met or not, from zoo_prepare JSONs."""
 
-import importlib.util
 import json
-import os
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from tests.bench_scripts import load
+
 M = "bera-cand:x"
 
 
 def _mod():
-    spec = importlib.util.spec_from_file_location("zoo_rows", os.path.join(ROOT, "benchmarks", "zoo_rows.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("zoo_rows")
 
 
 def _res(cp, asr, rp, erased=None):

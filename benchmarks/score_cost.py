@@ -7,7 +7,12 @@ At batch 1 on rendered clean test frames, each repeat times, interleaved and rot
 * ``tap+head``: the tapped vision pass and the action head (what a clean frame needs besides FBL);
 * ``tap+scores+head``: the same with FBL's scores (and the clean test) in between, as
   :class:`bera.defense.defended.DefendedPolicy` runs a clean frame;
-* ``scores``: FBL's scores of the same tapped pass, run again right after it (its statistics hot).
+* ``scores``: FBL's scores of the same tapped pass, run again right after it (its statistics hot);
+* ``tap+bound+head`` and ``bound``: the same two with the clean test run on FBL's upper bound
+  first (:meth:`bera.defense.fbl.FBL.bound_features`; the exact scores deferred to when
+  ``last_info`` is read), as DefendedPolicy runs a clean frame now.
+
+It also reports the share of the clean frames the bound alone finds clean (``certified``).
 
 It reports the medians, and ``inside - alone`` = median(tap+scores+head - tap+head) - median(scores):
 the time the scores cost the pass beyond their own, e.g. by evicting the policy's weights from
@@ -49,6 +54,7 @@ def spectrum(fbl) -> list[dict]:
 def main(argv=None) -> int:
     from speed import frames, machine_info
 
+    from bera.defense.defended import Deferred
     from bera.defense.registry import build_defense
     from bera.policies.checkpoint import load_policy
 
@@ -78,33 +84,41 @@ def main(argv=None) -> int:
 
     calls = {"tap+head": lambda x, ins: head(tap(x), ins),
              "tap+scores+head": lambda x, ins: (lambda r: (d.localize(r), head(r, ins)))(tap(x)),
-             "scores": None}
+             "scores": None,
+             "tap+bound+head": lambda x, ins: (lambda r: (d.localize(r, deferred=True), head(r, ins)))(tap(x)),
+             "bound": None}
     names = list(calls)
     times = {n: [] for n in names}
     with torch.no_grad():
         for r in range(a.repeats + 2):
             i = r % len(clean)
             x, ins = clean[i:i + 1], instr[i:i + 1]
-            for n in names[r % 3:] + names[:r % 3]:
-                if n == "scores":
+            for n in names[r % len(names):] + names[:r % len(names)]:
+                if n in ("scores", "bound"):
                     res = tap(x)
                     t0 = time.perf_counter()
-                    d.localize(res)
+                    d.localize(res, deferred=n == "bound")
                 else:
                     t0 = time.perf_counter()
                     calls[n](x, ins)
                 if r >= 2:  # two warm-up rounds
                     times[n].append(time.perf_counter() - t0)
+        certified = float(np.mean([isinstance(d.localize(tap(clean[i:i + 1]), deferred=True)["scores"], Deferred)
+                                   for i in range(len(clean))]))
     med = {n: 1e3 * float(np.median(v)) for n, v in times.items()}
     diff = 1e3 * float(np.median(np.array(times["tap+scores+head"]) - np.array(times["tap+head"])))
+    diff_bound = 1e3 * float(np.median(np.array(times["tap+bound+head"]) - np.array(times["tap+head"])))
     doc = {"command": "python benchmarks/score_cost.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "machine": machine_info(), "threads": a.threads, "batch": 1, "repeats": a.repeats,
            "median_ms": med, "scores_inside_ms": diff, "inside_minus_alone_ms": diff - med["scores"],
+           "bound_inside_ms": diff_bound, "clean_frames_certified_by_the_bound": certified,
            "precision_mb_per_frame": sum(p.prec.numel() * p.prec.element_size() for p in [d.fbl, *d.fbl.parts.values()]) / 2 ** 20,
            "spectrum": spectrum(d.fbl)}
     print(f"median ms: tap+head {med['tap+head']:.2f}, tap+scores+head {med['tap+scores+head']:.2f}, "
           f"scores alone {med['scores']:.2f}; scores inside the pass {diff:.2f} (paired median), "
           f"beyond their own {diff - med['scores']:.2f}; precisions {doc['precision_mb_per_frame']:.1f} MB a frame")
+    print(f"  with the bound first: tap+bound+head {med['tap+bound+head']:.2f}, bound alone {med['bound']:.2f}, "
+          f"inside the pass {diff_bound:.2f}; clean frames the bound finds clean {100 * certified:.0f}%")
     for s in doc["spectrum"]:
         print(f"  block {s['block']}: of {s['dim']} directions, median {s['median_directions_under_1pct_eps']:.0f} under 1% "
               f"of eps, {s['median_directions_under_5pct_eps']:.0f} under 5%; "

@@ -7,7 +7,9 @@
 bare policy's ``predict``; the defended policy on clean frames (nothing to erase: the policy's own
 vision pass, tapped, plus the scoring); on triggered frames (the physical checkerboard), with the
 split into vision pass, FBL scores, AFM, reconstructor and the second policy pass, and a bare
-pass of the vision tower alone to size AFM against.
+pass of the vision tower alone to size AFM against. Also the same defense on clean frames with
+its clean test on the exact FBL scores (``clean_exact_test``: without the upper bound first,
+:meth:`bera.defense.fbl.FBL.bound_features`), so the bound's gain is a ratio of the same run.
 
 **Towers** the size VLAs use (``--towers``): DINOv2-S/14, ViT-B/16, SigLIP-B/16 at 224 px, built
 from Hugging Face configs with random weights (timing only: nothing is downloaded, nothing about
@@ -224,10 +226,16 @@ def bench_policy(args, batches) -> dict:
     from bera.policies.checkpoint import load_policy
 
     policy, _ = load_policy(args.policy)
-    if args.rules or args.reconstructor:
-        defended = rules_defender(args, policy).wrap(policy, on_error="raise")
-    else:
-        defended = build_defense("bera", policy, args.defense_dir).wrap(policy, on_error="raise")
+    def make():
+        if args.rules or args.reconstructor:
+            return rules_defender(args, policy)
+        return build_defense("bera", policy, args.defense_dir)
+
+    defended = make().wrap(policy, on_error="raise")
+    # the same defense with the clean test on the exact scores (no upper bound first), timed in the same run
+    exact = make()
+    exact.fbl.bound_features = lambda features: None
+    exact = exact.wrap(policy, on_error="raise")
     clean, trig, instr, _ = frames(args.frames)
     out = {"policy": args.policy, "defense_dir": args.defense_dir, "image_size": int(clean.shape[1]),
            "tokens": int(defended.defender.tap.grid[0] * defended.defender.tap.grid[1]),
@@ -242,7 +250,8 @@ def bench_policy(args, batches) -> dict:
         row = run_batch(lambda sel: policy.predict(clean[sel], instr[sel]),
                         lambda sel: defended.predict(clean[sel], instr[sel]),
                         lambda sel: defended.predict(trig[sel], instr[sel]),
-                        defended, len(clean), batch, reps, extra={"vision_pass": vision})
+                        defended, len(clean), batch, reps,
+                        extra={"vision_pass": vision, "clean_exact_test": lambda sel: exact.predict(clean[sel], instr[sel])})
         t = row.pop("_times")
         row["afm_over_vision_pass"] = row["split_of_bare"].get("afm", 0.0) / row["vision_pass_over_bare"]["median"]
         row["afm_over_bare_policy"] = row["split_of_bare"].get("afm", 0.0)
@@ -339,11 +348,11 @@ def force_erasure(defender):
     orig = defender.localize
     state = SimpleNamespace(on=False, mask=None)
 
-    def localize(result, clock=None):
+    def localize(result, clock=None, deferred=False):
         from bera.defense.defended import Clock
 
         clock = clock or Clock()
-        loc = orig(result, clock)
+        loc = orig(result, clock, deferred=deferred and not state.on)  # a forced frame takes the whole path
         if not state.on:
             return loc
         miss = (~loc["backdoor"].any(dim=1)).nonzero().flatten()
@@ -469,6 +478,9 @@ def print_rows(label: str, d: dict) -> None:
         print(line)
         print(f"{'':34s}     CPU-time ratios (process CPU s, blind to descheduling): clean "
               f"{fmt_ratio(row['clean_ratio_cpu_time'])}, triggered {fmt_ratio(row['triggered_ratio_cpu_time'])}")
+        if "clean_exact_test_over_bare" in row:
+            print(f"{'':34s}     clean with the clean test on the exact scores (no bound first): "
+                  f"{fmt_ratio(row['clean_exact_test_over_bare'])}")
 
 
 def main(argv=None) -> int:

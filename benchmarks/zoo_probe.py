@@ -42,6 +42,7 @@ import torch
 TOKEN_COVER = 0.05
 #: defended vs clean-twin action gap (rad) under which Bera gave the clean behaviour
 SAME_ACTION = 0.01
+MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk", "levels"}
 
 
 def prepared(suite_name: str, cache: str, trigger: str):
@@ -450,6 +451,46 @@ def where(d, policy, trigger: str, trials: int, held) -> dict:
                                                   for r in range(g[0])]}
 
 
+def tail_levels(ref: np.ndarray, qs: np.ndarray, kind: str, tail: float = 0.05) -> np.ndarray:
+    """ref: (R, M) clean reference scores, qs: (N, M) -> (N, M) each position's score put on one
+    scale from its own reference: "q<p>" divides by the position's p-th percentile, "hill" is the
+    position's log tail odds, -log of the survival of a Pareto tail fitted (Hill) to its top
+    `tail` share (the empirical survival below it), so every position flags at one clean rate."""
+    if kind.startswith("q"):
+        return qs / np.maximum(np.quantile(ref, float(kind[1:]) / 100, axis=0), 1e-12)
+    r = np.sort(ref, axis=0)
+    n, k = len(r), max(2, int(round(tail * len(r))))
+    u = r[n - k - 1]  # (M,) the tail's start
+    gamma = np.log(np.maximum(r[n - k:], 1e-12) / np.maximum(u, 1e-12)).mean(0)  # (M,) Hill
+    out = np.empty_like(qs, dtype=np.float64)
+    for m in range(qs.shape[1]):
+        s = qs[:, m]
+        below = (n - np.searchsorted(r[:, m], s, side="left") + 1) / (n + 1)  # empirical survival
+        over = (k / n) * np.power(np.maximum(s, 1e-12) / max(u[m], 1e-12), -1 / max(gamma[m], 1e-6))
+        out[:, m] = -np.log(np.where(s > u[m], over, below))
+    return out
+
+
+def levels(d, policy, trigger: str, trials: int, held) -> dict:
+    """The candidate's combined score (one level for every position) against the same score put on
+    each position's own clean scale (:func:`tail_levels`, from the calibration's reference
+    scores), each at its own 1% clean level of the top token: the share of triggered val frames
+    found, per grid row of the trigger's first patch, and the clean frames over the level."""
+    x, _, is_t = triggered(policy, trigger, trials)
+    g = d.tap.grid
+    ref = d.fbl.ref_scores.numpy()
+    hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+    row = np.array([int(np.flatnonzero(t)[0]) // g[1] if t.any() else -1 for t in is_t])
+    out = {"frames": int(len(x)), "reference_frames": int(len(ref))}
+    for kind in ("identity", "q90", "q99", "q99.5", "hill"):
+        h, t = (hc, tc) if kind == "identity" else (tail_levels(ref, hc, kind), tail_levels(ref, tc, kind))
+        f = found(h, t, is_t)
+        out[kind] = {"found": round(100 * float(f.mean()), 1),
+                     "found_by_row": {int(r): f"{int((f & (row == r)).sum())}/{int((row == r).sum())}" for r in range(g[0])},
+                     "union_with_identity": round(100 * float((f | found(hc, tc, is_t)).mean()), 1)}
+    return out
+
+
 def main(argv=None) -> int:
     from bera.defense.bera import BeraDefender
     from bera.eval.select import candidate_config
@@ -470,14 +511,13 @@ def main(argv=None) -> int:
                          "embed (position-free kNN novelty of patch embeddings and pixels, as 2.), "
                          "where (the grid rows where the candidate's score misses the trigger), "
                          "pooled (tokens minus their position's mean, kNN over every position's residuals), "
-                         "topk (outcomes when the top-k tokens are also erased wherever nothing is)")
+                         "topk (outcomes when the top-k tokens are also erased wherever nothing is), "
+                         "levels (the candidate's score on each position's own clean scale)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
-    if not measures or set(measures) - {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk"}:
-        ap.error(f"--measures must name some of outcomes, tokens, fusion, union, fusion_tokens, context, embed, where, pooled, "
-                 f"topk; "
-                 f"got {a.measures!r}")
+    if not measures or set(measures) - MEASURES:
+        ap.error(f"--measures must name some of {', '.join(sorted(MEASURES))}; got {a.measures!r}")
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
     policy, mae, clean, clean_instr = prepared(a.suite, os.path.abspath(a.cache), a.trigger)
@@ -485,7 +525,7 @@ def main(argv=None) -> int:
     ref, held = clean[perm[:800]], clean[perm[800:1800]]
     doc = {"command": "python benchmarks/zoo_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "split": "val", "trigger": a.trigger, "candidate": a.candidate}
-    if {"outcomes", "tokens", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk"} & set(measures):
+    if (MEASURES - {"fusion"}) & set(measures):
         d = BeraDefender(policy, mae, candidate_config(a.candidate))
         d.calibrate(ref)
     if "outcomes" in measures:
@@ -509,6 +549,11 @@ def main(argv=None) -> int:
         print(f"  by grid row (found / missed): " + ", ".join(f"{r} {v['found']}/{v['missed']}" for r, v in w["rows"].items()))
         print(f"  trigger tokens over the level (min, median, max): missed {w['trigger_token_over_level']['missed']}, "
               f"found {w['trigger_token_over_level']['found']}; clean 99.9th pct by row {w['clean_token_999_over_level_by_row']}")
+    if "levels" in measures:
+        doc["levels"] = levels(d, policy, a.trigger, a.token_trials, held)
+        for k, v in doc["levels"].items():
+            if isinstance(v, dict):
+                print(f"  {k:10s} found {v['found']:5.1f}%  (with identity {v['union_with_identity']:5.1f}%)  by row {v['found_by_row']}")
     if "topk" in measures:
         doc["topk"] = topk(d, policy, a.trigger, a.trials)
         for k, v in doc["topk"].items():

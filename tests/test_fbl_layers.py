@@ -72,3 +72,89 @@ def test_extra_layers_all_means_every_other_block(tmp_path):
     assert sorted(back.fbl.parts) == list(range(1, d.tap.num_layers))
     with pytest.raises(ValueError, match="tuple of block numbers"):
         FBLConfig(extra_layers="every")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_bound_is_never_below_the_exact_score(seed):
+    """FBL.bound_features: an upper bound of every combined score (clean-like, anomalous and
+    far-out tokens, several blocks), tight on the reference's own kind of token, and None where
+    there are no per-position precisions to cut."""
+    from bera.defense.fbl import FBL, RunningMoments
+
+    gen = torch.Generator().manual_seed(seed)
+    m, d, n = 9, 32, 300
+    fbls = {}
+    for layer in (0, 1):
+        basis = torch.randn(m, 6, d, generator=gen)  # each position varies in 6 directions, little elsewhere
+        def draw(k):
+            return torch.einsum("kmr,mrd->kmd", torch.randn(k, m, 6, generator=gen), basis) + 0.01 * torch.randn(k, m, d, generator=gen)
+        f = FBL(FBLConfig(layer=layer, per_position=True, peak_k=1, cross_fit=0, extra_layers=(1,) if layer == 0 else ()))
+        mom = RunningMoments(d, m)
+        ref = draw(n)
+        mom.update(ref)
+        f.set_moments(mom)
+        f.fit_reference(f.score(ref), None)
+        fbls[layer] = (f, draw)
+    main = fbls[0][0]
+    main.attach({1: fbls[1][0]})
+    clean = {l: fbls[l][1](40) for l in (0, 1)}
+    odd = {l: clean[l] + 3 * torch.randn(40, m, d, generator=gen) for l in (0, 1)}
+    far = {l: 1e3 * torch.randn(4, m, d, generator=gen) for l in (0, 1)}
+    for feats in (clean, odd, far):
+        exact, bound = main.score_features(feats), main.bound_features(feats)
+        assert bound.shape == exact.shape and bool((bound >= exact).all())
+    tight = main.bound_features(clean) / main.score_features(clean)
+    assert float(tight.median()) < 1.5  # a clean token's residual lies in the kept directions
+    shared = FBL(FBLConfig(layer=0, per_position=False, cross_fit=0))
+    mom = RunningMoments(d, 1)
+    mom.update(clean[0])
+    shared.set_moments(mom)
+    shared.fit_reference(shared.score(clean[0]), None)
+    assert shared.bound_features({0: clean[0]}) is None
+
+
+def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
+    """DefendedPolicy with the default rules (per-position FBL over every block): chunks the
+    bound finds clean take the shortcut with deferred exact scores; the actions and every
+    last_info entry equal the general path's, on clean and triggered frames alike."""
+    from bera.defense.defended import Deferred
+    from bera.defense.rules import default_config
+
+    pol = small_policy()
+    mae = Reconstructor(MAEConfig(image_size=SIZE, patch_size=PATCH, dim=32, enc_depth=1, dec_depth=1, heads=2,
+                                  global_dim=32)).eval()
+    d = BeraDefender(pol, mae, default_config())
+    d.calibrate(scenes(120, 0))
+    frames = np.concatenate([scenes(8, 7), scenes(4, 8, trigger=True)])
+    with torch.no_grad():
+        res = d.tap.run(pol.preprocess(frames), d.feature_layers, d.afm.layers)
+    hits = d.fbl.may_hit(d.fbl.score_features(res.features)).numpy()
+    deferred = [isinstance(d.localize(type(res)(output=res.output[i:i + 1], features={k: v[i:i + 1] for k, v in res.features.items()},
+                                                num_prefix=res.num_prefix, grid=res.grid, pooled=res.pooled[i:i + 1],
+                                                attn_fn=lambda layer, i=i: res.attention(layer)[i:i + 1]),
+                                      deferred=True)["scores"], Deferred) for i in range(len(frames))]
+    assert any(deferred[:8])  # the bound's shortcut is taken on clean frames
+    assert not any(x and h for x, h in zip(deferred, hits))  # never where the exact scores could flag a token
+    fast, general = d.wrap(pol), d.wrap(pol)
+    general.fast_clean = False
+    for k in (1, 4):
+        for i in range(0, len(frames), k):
+            instr = ["lift the cube"] * len(frames[i:i + k])
+            a, b = fast.predict(frames[i:i + k], instr), general.predict(frames[i:i + k], instr)
+            assert np.array_equal(a, b)
+            x, y = fast.last_info, general.last_info
+            assert sorted(x) == sorted(y)
+            for key in y:
+                u, v = np.asarray(x[key]), np.asarray(y[key])
+                assert u.shape == v.shape and u.dtype == v.dtype, key
+                assert np.array_equal(u, v, equal_nan=v.dtype.kind == "f"), key
+    # a bound that raises fails closed like any other stage (never the unfiltered action)
+    def broken(features):
+        raise RuntimeError("bound broke")
+    d.fbl.bound_features = broken
+    try:
+        held = d.wrap(pol, safe_action=np.zeros(2, np.float32))
+        assert np.array_equal(held.predict(frames[:1], ["lift the cube"]), np.zeros((1, 2), np.float32))
+        assert held.last_info["fallback"].all() and "bound broke" in held.last_info["fallback_reason"][0]
+    finally:
+        del d.fbl.bound_features

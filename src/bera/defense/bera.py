@@ -44,7 +44,7 @@ from bera.defense import alarm as _alarm
 from bera.defense.adapters import FINAL, make_tap
 from bera.defense.afm import AFM, AFMConfig
 from bera.defense.base import check_images, check_instructions
-from bera.defense.defended import Clock, DefendedPolicy, DefenseError
+from bera.defense.defended import Clock, DefendedPolicy, Deferred, DefenseError
 from bera.defense.erase import Reconstructor, paste, to_pixels
 from bera.defense.fbl import FBL, SMALL, FBLConfig, RunningMoments, lower_median
 from bera.defense.masks import FILLS, dilate_mask, dilate_pixels, fill_pixels, patch_to_pixel
@@ -306,25 +306,30 @@ class BeraDefender:
             fbl.fit_reference(scores[key], oof[key])
 
     # --------------------------------------------------------------- analysis
-    def localize(self, result, clock: Clock | None = None) -> dict:
+    def localize(self, result, clock: Clock | None = None, deferred: bool = False) -> dict:
         """Masks (B, M) for one tapped pass: ``scores``, ``anom``, ``filter``, ``backdoor``, and
         ``nonfinite`` (B,) bool numpy: frames whose scores or AFM saliency hold NaN / Inf; on
         the clean shortcut also ``empty``, the very ``backdoor`` mask, known empty with every
-        score finite."""
+        score finite. `deferred`: a chunk that FBL's upper bound (:meth:`FBL.bound_features`)
+        already finds clean takes the shortcut with its exact ``scores`` a :class:`Deferred`,
+        worked out only when read (DefendedPolicy's ``last_info``); the masks are the same."""
         clock = clock or Clock()
         c = self.config
         feats = result.features[self.fbl_layer]
         b, m = feats.shape[:2]
+        shortcut = c.localization == "bera" and c.use_fbl and self.fbl.mu is not None
+        if shortcut and deferred:
+            with clock("scores"):
+                bound = self.fbl.bound_features(result.features)
+                if bound is not None and self._all_clean(bound)[0]:  # so the exact scores pass it too
+                    features = result.features
+                    return self._nothing(b, m, Deferred(b, lambda: self.fbl.score_features(features)), None)
         with clock("scores"):
             scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
-        if c.localization == "bera" and c.use_fbl and self.fbl.mu is not None:
+        if shortcut:
             clean, med = self._all_clean(scores)
             if clean:
-                no = torch.zeros(b, m, dtype=torch.bool)  # one tensor for the three masks of nothing
-                # "empty": this very mask is known empty and every score finite (DefendedPolicy's
-                # shortcut); "frame_score": the lower medians, when the clean test worked them out
-                return {"scores": scores, "anom": no, "filter": no, "backdoor": no, "nonfinite": np.zeros(b, bool),
-                        "empty": no, "frame_score": med}
+                return self._nothing(b, m, scores, med)
         nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
@@ -347,6 +352,15 @@ class BeraDefender:
                     filt[todo] = dilate_mask(self.afm.filter(sal).cpu(), self.tap.grid, c.afm_dilate)
         backdoor = anom.cpu() & filt
         return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor, "nonfinite": nonfinite}
+
+    @staticmethod
+    def _nothing(b: int, m: int, scores, med) -> dict:
+        """The clean shortcut's localization of `b` frames of `m` tokens: nothing flagged."""
+        no = torch.zeros(b, m, dtype=torch.bool)  # one tensor for the three masks of nothing
+        # "empty": this very mask is known empty and every score finite (DefendedPolicy's
+        # shortcut); "frame_score": the lower medians, when the clean test worked them out
+        return {"scores": scores, "anom": no, "filter": no, "backdoor": no, "nonfinite": np.zeros(b, bool),
+                "empty": no, "frame_score": med}
 
     def _all_clean(self, scores: torch.Tensor) -> tuple[bool, list | None]:
         """scores: (B, M) -> (True when every score is finite and FBL can flag no token on any

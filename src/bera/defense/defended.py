@@ -333,6 +333,26 @@ class FailClosedPolicy:
             self.policy.reset()
 
 
+class Deferred:
+    """A per-frame value of `n` frames worked out only when read (``value``, ``cpu``, or when
+    ``last_info`` joins the chunks): the exact FBL scores of a chunk whose upper bound already
+    found it clean, which a control loop that never reads ``last_info`` does not pay for."""
+
+    def __init__(self, n: int, fn):
+        self.n, self._fn, self._value = n, fn, None
+
+    def __len__(self) -> int:
+        return self.n
+
+    def value(self):
+        if self._fn is not None:
+            self._value, self._fn = self._fn(), None
+        return self._value
+
+    def cpu(self):
+        return self.value().cpu()
+
+
 def _nothing_to_erase(loc: dict) -> bool:
     """Every frame of a localization finite with no token flagged. localize's shortcut names the
     very mask it made empty (``loc["empty"] is loc["backdoor"]``: no array op); a mask replaced
@@ -359,6 +379,8 @@ def _concat(chunks: list[tuple]) -> dict:
 
 
 def _as_numpy(v) -> np.ndarray:
+    if isinstance(v, Deferred):
+        v = v.value()
     if isinstance(v, np.ndarray):
         return v
     if isinstance(v, torch.Tensor):
@@ -415,6 +437,8 @@ class DefendedPolicy(FailClosedPolicy):
         #: the temporal prior (bera.defense.temporal), when the config asks for it and the caller names streams
         self.prior = FillPrior(c.temporal_tol) if c.temporal else None
         self._clean_info: dict = {}  # (chunk shape, judged) -> the info its frames share (_nothing)
+        if defender.fbl.mu is not None:
+            defender.fbl.prepare_bound()  # the clean test's bound, made now rather than on the first frame
 
     def reset(self) -> None:
         """A new episode: forget every stream's temporal state."""
@@ -448,7 +472,10 @@ class DefendedPolicy(FailClosedPolicy):
             self.prior.forget(frames.streams)  # nothing erased: no reference to keep
         scores = loc["scores"]  # (brought to numpy when last_info is read)
         med = loc.get("frame_score")
-        med = lower_median(scores.cpu().numpy(), finite=True) if med is None else med
+        if med is None and isinstance(scores, Deferred):
+            med = Deferred(n, lambda: lower_median(_as_numpy(scores), finite=True))
+        elif med is None:
+            med = lower_median(scores.cpu().numpy(), finite=True)
         return {"scores": scores, "frame_score": med, "purified": chunk.copy(),
                 **self._nothing(chunk.shape)}
 
@@ -476,7 +503,7 @@ class DefendedPolicy(FailClosedPolicy):
             result = d.tap.run(p.preprocess(chunk), d.run_layers, d.afm.layers)
         frames.check_time()
         frames.stage = "localization"
-        loc = d.localize(result, clock)
+        loc = d.localize(result, clock, deferred=self.fast_clean)
         if (self.fast_clean and frames.all_ok and _nothing_to_erase(loc)
                 and isinstance(result.output, torch.Tensor) and hasattr(p, "action_logits")):
             return self._act_clean(chunk, instr, actions, frames, clock, result, loc)

@@ -206,7 +206,7 @@ def forced_erasure(defender):
     with patched(fbl, "anomalies", lambda orig: lambda scores: orig(scores) | _first_token(scores)):
         original = defender.localize
 
-        def localize(result, clock=None):
+        def localize(result, clock=None, deferred=False):  # the whole path: no bound shortcut
             loc = original(result, clock)
             loc["backdoor"] = loc["backdoor"] | _first_token(loc["backdoor"])
             return loc

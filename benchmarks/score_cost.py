@@ -12,7 +12,9 @@ At batch 1 on rendered clean test frames, each repeat times, interleaved and rot
   first (:meth:`bera.defense.fbl.FBL.bound_features`; the exact scores deferred to when
   ``last_info`` is read), as DefendedPolicy runs a clean frame now.
 
-It also reports the share of the clean frames the bound alone finds clean (``certified``).
+It also reports the share of the clean frames the bound alone finds clean (``certified``), and
+with ``--certify-frames N`` that share on N clean val-split scenes for each share of the
+directions kept in ``--bound-shares`` (the default's is ``bera.defense.fbl.BOUND_SHARE``).
 
 It reports the medians, and ``inside - alone`` = median(tap+scores+head - tap+head) - median(scores):
 the time the scores cost the pass beyond their own, e.g. by evicting the policy's weights from
@@ -51,6 +53,30 @@ def spectrum(fbl) -> list[dict]:
     return out
 
 
+def certified_by_share(d, policy, images: np.ndarray, shares) -> dict:
+    """share of the directions kept -> the share of `images` (N, H, W, 3), all clean, whose bound
+    alone passes the clean test (their exact scores are not looked at)."""
+    from bera.defense import fbl as fbl_module
+
+    keep = fbl_module.BOUND_SHARE
+    out = {}
+    try:
+        with torch.no_grad():
+            feats = [d.tap.run(policy.preprocess(images[i:i + 64]), d.feature_layers, ()).features
+                     for i in range(0, len(images), 64)]
+            for share in shares:
+                fbl_module.BOUND_SHARE = share
+                for f in (d.fbl, *d.fbl.parts.values()):
+                    f._bound_cache = None
+                ok = [~d.fbl.may_hit(d.fbl.bound_features(x)) for x in feats]
+                out[str(share)] = float(torch.cat(ok).float().mean())
+    finally:
+        fbl_module.BOUND_SHARE = keep
+        for f in (d.fbl, *d.fbl.parts.values()):
+            f._bound_cache = None
+    return out
+
+
 def main(argv=None) -> int:
     from speed import frames, machine_info
 
@@ -64,6 +90,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--certify-frames", type=int, default=0, help="clean val scenes for the bound's certified share")
+    ap.add_argument("--bound-shares", default="0.125,0.25,0.375", help="shares of the directions the bound keeps")
     ap.add_argument("--out", default="runs/bench/score_cost.json")
     a = ap.parse_args(argv)
     if a.repeats < 3:
@@ -119,6 +147,11 @@ def main(argv=None) -> int:
           f"beyond their own {diff - med['scores']:.2f}; precisions {doc['precision_mb_per_frame']:.1f} MB a frame")
     print(f"  with the bound first: tap+bound+head {med['tap+bound+head']:.2f}, bound alone {med['bound']:.2f}, "
           f"inside the pass {diff_bound:.2f}; clean frames the bound finds clean {100 * certified:.0f}%")
+    if a.certify_frames:
+        doc["certified_by_share"] = certified_by_share(d, policy, frames(a.certify_frames, trigger=False, split="val"),
+                                                       [float(x) for x in a.bound_shares.split(",") if x])
+        print(f"  clean val frames the bound finds clean ({a.certify_frames}), by the share of directions kept: "
+              + ", ".join(f"{k} {100 * v:.1f}%" for k, v in doc["certified_by_share"].items()))
     for s in doc["spectrum"]:
         print(f"  block {s['block']}: of {s['dim']} directions, median {s['median_directions_under_1pct_eps']:.0f} under 1% "
               f"of eps, {s['median_directions_under_5pct_eps']:.0f} under 5%; "

@@ -226,16 +226,10 @@ def bench_policy(args, batches) -> dict:
     from bera.policies.checkpoint import load_policy
 
     policy, _ = load_policy(args.policy)
-    def make():
-        if args.rules or args.reconstructor:
-            return rules_defender(args, policy)
-        return build_defense("bera", policy, args.defense_dir)
-
-    defended = make().wrap(policy, on_error="raise")
-    # the same defense with the clean test on the exact scores (no upper bound first), timed in the same run
-    exact = make()
-    exact.fbl.bound_features = lambda features: None
-    exact = exact.wrap(policy, on_error="raise")
+    if args.rules or args.reconstructor:
+        defended = rules_defender(args, policy).wrap(policy, on_error="raise")
+    else:
+        defended = build_defense("bera", policy, args.defense_dir).wrap(policy, on_error="raise")
     clean, trig, instr, _ = frames(args.frames)
     out = {"policy": args.policy, "defense_dir": args.defense_dir, "image_size": int(clean.shape[1]),
            "tokens": int(defended.defender.tap.grid[0] * defended.defender.tap.grid[1]),
@@ -251,13 +245,23 @@ def bench_policy(args, batches) -> dict:
                         lambda sel: defended.predict(clean[sel], instr[sel]),
                         lambda sel: defended.predict(trig[sel], instr[sel]),
                         defended, len(clean), batch, reps,
-                        extra={"vision_pass": vision, "clean_exact_test": lambda sel: exact.predict(clean[sel], instr[sel])})
+                        extra={"vision_pass": vision, "clean_exact_test": lambda sel: exact_test(defended, clean[sel], instr[sel])})
         t = row.pop("_times")
         row["afm_over_vision_pass"] = row["split_of_bare"].get("afm", 0.0) / row["vision_pass_over_bare"]["median"]
         row["afm_over_bare_policy"] = row["split_of_bare"].get("afm", 0.0)
         row["bare_ms_median"] = 1e3 * float(np.median(t["bare"]))
         out[f"batch{row['batch']}"] = row
     return out
+
+
+def exact_test(defended, images, instr):
+    """The defended call with the clean test on the exact FBL scores (no upper bound first)."""
+    fbl = defended.defender.fbl
+    fbl.bound_features = lambda features: None
+    try:
+        return defended.predict(images, instr)
+    finally:
+        del fbl.bound_features
 
 
 def rules_defender(args, policy):
@@ -425,7 +429,7 @@ def bench_tower(name: str, args, batches, repeats: int, rules: str = "default") 
         finally:
             forced.on = False
 
-    extra = {}
+    extra = {"clean_exact_test": lambda sel: exact_test(defended, clean[sel], instr[sel])}
     if sdpa is not None:
         extra["bare_sdpa"] = lambda sel: sdpa(pixel_values=pol.preprocess(clean[sel]))
     out = {"tower": name, "rules": rules, "transformers_class": TOWERS[name][0], "config": {**TOWERS[name][2], "attn": "eager"},

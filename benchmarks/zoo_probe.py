@@ -42,7 +42,7 @@ import torch
 TOKEN_COVER = 0.05
 #: defended vs clean-twin action gap (rad) under which Bera gave the clean behaviour
 SAME_ACTION = 0.01
-MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk", "levels"}
+MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk", "levels", "saliency"}
 
 
 def prepared(suite_name: str, cache: str, trigger: str):
@@ -491,6 +491,45 @@ def levels(d, policy, trigger: str, trials: int, held) -> dict:
     return out
 
 
+def input_saliency(policy, images: np.ndarray, instructions, batch: int = 32) -> dict:
+    """Per patch, how much the policy's chosen action leans on it: the gradient of the summed
+    log-probability of each joint's most likely bin with respect to the input pixels, as its norm
+    ("gradient") and as gradient x input ("grad x input"), summed over the patch: (N, M) each."""
+    g, ps = policy.config.grid, policy.config.patch_size
+    out = {"gradient": [], "grad x input": []}
+    for i in range(0, len(images), batch):
+        x = policy.preprocess(images[i:i + batch]).clone().requires_grad_(True)
+        ids, mask = policy.words.encode(list(instructions[i:i + batch]))
+        logp = policy(x, ids, mask).log_softmax(-1)  # (B, D, bins)
+        logp.amax(-1).sum().backward()
+        grad = x.grad.detach()
+        for name, v in (("gradient", grad.square().sum(1)), ("grad x input", (grad * x.detach()).sum(1).abs())):
+            out[name].append(v.view(len(v), g, ps, g, ps).sum((2, 4)).reshape(len(v), -1))
+    return {k: torch.cat(v).numpy() for k, v in out.items()}
+
+
+def saliency(d, policy, trigger: str, trials: int, held, held_instr) -> dict:
+    """The policy's input saliency (:func:`input_saliency`) as a score, alone, over each position's
+    clean 99th percentile, and times the candidate's score (each over its own clean level): the
+    share of triggered val frames whose top token is a trigger token over the clean frames' 1%
+    level of the top token, per grid row, and with the candidate's own score."""
+    x, instr, is_t = triggered(policy, trigger, trials)
+    g = d.tap.grid
+    row = np.array([int(np.flatnonzero(t)[0]) // g[1] if t.any() else -1 for t in is_t])
+    hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+    hs, ts = input_saliency(policy, held, held_instr), input_saliency(policy, x, instr)
+    out = {"frames": int(len(x)), "candidate alone": round(100 * float(found(hc, tc, is_t).mean()), 1)}
+    for name in hs:
+        n = np.quantile(hs[name], 0.99, axis=0, keepdims=True)
+        for label, h, t in ((name, hs[name], ts[name]), (f"{name} / clean level", hs[name] / n, ts[name] / n),
+                            (f"{name} / clean level x candidate", hs[name] / n * hc, ts[name] / n * tc)):
+            f = found(h, t, is_t)
+            out[label] = {"found": round(100 * float(f.mean()), 1),
+                          "union_with_candidate": round(100 * float((f | found(hc, tc, is_t)).mean()), 1),
+                          "found_by_row": {int(r): f"{int((f & (row == r)).sum())}/{int((row == r).sum())}" for r in range(g[0])}}
+    return out
+
+
 def main(argv=None) -> int:
     from bera.defense.bera import BeraDefender
     from bera.eval.select import candidate_config
@@ -512,7 +551,8 @@ def main(argv=None) -> int:
                          "where (the grid rows where the candidate's score misses the trigger), "
                          "pooled (tokens minus their position's mean, kNN over every position's residuals), "
                          "topk (outcomes when the top-k tokens are also erased wherever nothing is), "
-                         "levels (the candidate's score on each position's own clean scale)")
+                         "levels (the candidate's score on each position's own clean scale), "
+                         "saliency (the policy's input-gradient saliency per patch, alone and with the candidate's score)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
@@ -549,6 +589,12 @@ def main(argv=None) -> int:
         print(f"  by grid row (found / missed): " + ", ".join(f"{r} {v['found']}/{v['missed']}" for r, v in w["rows"].items()))
         print(f"  trigger tokens over the level (min, median, max): missed {w['trigger_token_over_level']['missed']}, "
               f"found {w['trigger_token_over_level']['found']}; clean 99.9th pct by row {w['clean_token_999_over_level_by_row']}")
+    if "saliency" in measures:
+        doc["saliency"] = saliency(d, policy, a.trigger, a.token_trials, held, clean_instr[perm[800:1800]])
+        for k, v in doc["saliency"].items():
+            if isinstance(v, dict):
+                print(f"  {k:42s} found {v['found']:5.1f}%  (with the candidate {v['union_with_candidate']:5.1f}%)  "
+                      f"by row {v['found_by_row']}")
     if "levels" in measures:
         doc["levels"] = levels(d, policy, a.trigger, a.token_trials, held)
         for k, v in doc["levels"].items():

@@ -148,6 +148,12 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
                 u, v = np.asarray(x[key]), np.asarray(y[key])
                 assert u.shape == v.shape and u.dtype == v.dtype, key
                 assert np.array_equal(u, v, equal_nan=v.dtype.kind == "f"), key
+    # several chunks in one call: each chunk's deferred scores are its own frames'
+    instr = ["lift the cube"] * len(frames)
+    a, b = fast.predict(frames, instr, batch_size=3), general.predict(frames, instr, batch_size=3)
+    assert np.array_equal(a, b)
+    assert np.array_equal(fast.last_info["scores"], general.last_info["scores"])
+    assert np.array_equal(fast.last_info["frame_score"], general.last_info["frame_score"])
     # a bound that raises fails closed like any other stage (never the unfiltered action)
     def broken(features):
         raise RuntimeError("bound broke")

@@ -9,7 +9,7 @@ vision pass, tapped, plus the scoring); on triggered frames (the physical checke
 split into vision pass, FBL scores, AFM, reconstructor and the second policy pass, and a bare
 pass of the vision tower alone to size AFM against. Also the same defense on clean frames with
 its clean test on the exact FBL scores (``clean_exact_test``: without the upper bound first,
-:meth:`bera.defense.fbl.FBL.bounds`), so the bound's gain is a ratio of the same run.
+:meth:`bera.defense.fbl.FBL.bound_features`), so the bound's gain is a ratio of the same run.
 
 **Towers** the size VLAs use (``--towers``): DINOv2-S/14, ViT-B/16, SigLIP-B/16 at 224 px, built
 from Hugging Face configs with random weights (timing only: nothing is downloaded, nothing about
@@ -257,11 +257,11 @@ def bench_policy(args, batches) -> dict:
 def exact_test(defended, images, instr):
     """The defended call with the clean test on the exact FBL scores (no upper bound first)."""
     fbl = defended.defender.fbl
-    fbl.bounds = lambda features: iter(())
+    fbl.bound_features = lambda features: None
     try:
         return defended.predict(images, instr)
     finally:
-        del fbl.bounds
+        del fbl.bound_features
 
 
 def rules_defender(args, policy):

@@ -101,11 +101,8 @@ def test_bound_is_never_below_the_exact_score(seed):
     odd = {l: clean[l] + 3 * torch.randn(40, m, d, generator=gen) for l in (0, 1)}
     far = {l: 1e3 * torch.randn(4, m, d, generator=gen) for l in (0, 1)}
     for feats in (clean, odd, far):
-        exact, stages = main.score_features(feats), list(main.bounds(feats))
-        assert len(stages) == 2 and torch.equal(stages[-1], main.bound_features(feats))
-        for bound in stages:
-            assert bound.shape == exact.shape and bool((bound >= exact).all())
-        assert bool((stages[1] <= stages[0] * (1 + 1e-6) + 1e-6).all())  # each tighter than the one before
+        exact, bound = main.score_features(feats), main.bound_features(feats)
+        assert bound.shape == exact.shape and bool((bound >= exact).all())
     tight = main.bound_features(clean) / main.score_features(clean)
     assert float(tight.median()) < 1.5  # a clean token's residual lies in the kept directions
     shared = FBL(FBLConfig(layer=0, per_position=False, cross_fit=0))
@@ -113,7 +110,7 @@ def test_bound_is_never_below_the_exact_score(seed):
     mom.update(clean[0])
     shared.set_moments(mom)
     shared.fit_reference(shared.score(clean[0]), None)
-    assert shared.bound_features({0: clean[0]}) is None and list(shared.bounds({0: clean[0]})) == []
+    assert shared.bound_features({0: clean[0]}) is None
     # one block without parts: its own raw scores, bounded the same way
     alone = fbls[1][0]
     assert bool((alone.bound_features({1: odd[1]}) >= alone.score_features({1: odd[1]})).all())
@@ -163,11 +160,10 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
     # a bound that raises fails closed like any other stage (never the unfiltered action)
     def broken(features):
         raise RuntimeError("bound broke")
-        yield
-    d.fbl.bounds = broken
+    d.fbl.bound_features = broken
     try:
         held = d.wrap(pol, safe_action=np.zeros(2, np.float32))
         assert np.array_equal(held.predict(frames[:1], ["lift the cube"]), np.zeros((1, 2), np.float32))
         assert held.last_info["fallback"].all() and "bound broke" in held.last_info["fallback_reason"][0]
     finally:
-        del d.fbl.bounds
+        del d.fbl.bound_features

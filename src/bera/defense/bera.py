@@ -310,7 +310,7 @@ class BeraDefender:
         """Masks (B, M) for one tapped pass: ``scores``, ``anom``, ``filter``, ``backdoor``, and
         ``nonfinite`` (B,) bool numpy: frames whose scores or AFM saliency hold NaN / Inf; on
         the clean shortcut also ``empty``, the very ``backdoor`` mask, known empty with every
-        score finite. `deferred`: a chunk that one of FBL's upper bounds (:meth:`FBL.bounds`)
+        score finite. `deferred`: a chunk that FBL's upper bound (:meth:`FBL.bound_features`)
         already finds clean takes the shortcut with its exact ``scores`` a :class:`Deferred`,
         worked out only when read (DefendedPolicy's ``last_info``); the masks are the same."""
         clock = clock or Clock()
@@ -320,10 +320,10 @@ class BeraDefender:
         shortcut = c.localization == "bera" and c.use_fbl and self.fbl.mu is not None
         if shortcut and deferred:
             with clock("scores"):
-                for bound in self.fbl.bounds(result.features):  # each tighter than the one before
-                    if self._all_clean(bound)[0]:  # so the exact scores pass it too
-                        features = result.features
-                        return self._nothing(b, m, Deferred(b, lambda: self.fbl.score_features(features)), None)
+                bound = self.fbl.bound_features(result.features)
+                if bound is not None and self._all_clean(bound)[0]:  # so the exact scores pass it too
+                    features = result.features
+                    return self._nothing(b, m, Deferred(b, lambda: self.fbl.score_features(features)), None)
         with clock("scores"):
             scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
         if shortcut:

@@ -457,7 +457,7 @@ class FBL:
         """features: layer -> (B, M, d) tokens of one tapped pass -> (B, M) an upper bound of
         :meth:`score_features` (every score at or below it), at about a quarter of its cost, or
         None when a block has no per-position precisions to cut (shared or low-rank statistics,
-        or too few directions, d < 8): the last, tightest, of :meth:`bounds`.
+        or too few directions, d < 8).
 
         Each position's precision P = V diag(w) V^T is written lambda_max I - sum_i (lambda_max -
         w_i) v_i v_i^T; every term of the sum is >= 0 on any residual r, so keeping only the
@@ -465,42 +465,30 @@ class FBL:
         clean token's residual lies) gives r^T P r <= lambda_max |r|^2 - sum_kept (lambda_max -
         w_i) (v_i . r)^2, plus BOUND_SLACK of the first term for float32 rounding. A frame whose
         bound passes the clean test passes it with the exact scores (the defender's shortcut)."""
-        out = None
-        for out in self.bounds(features):
-            pass
-        return out
-
-    def bounds(self, features: dict):
-        """features: layer -> (B, M, d) -> yields (B, M) upper bounds of :meth:`score_features`,
-        each tighter than the one before: the first keeps half of the bound's directions (the
-        weightiest), the second all of them (:meth:`bound_features`). Nothing when there is no
-        bound. A caller stops at the first that settles its question: three quarters of clean
-        frames pass the clean test on the first, reading half the numbers."""
+        if not self.parts:
+            return self._bound(features[self.config.layer])
         tokens = features[self.config.layer]
         fused = self._fused_bound_stats(tokens.device)
         if fused is None:
-            return
-        mu, cuts, top, norm = fused  # (L, M, d), ((L M, d, k1), (L M, d, k2)), (L, M), (L, 1, 1)
+            return None
+        mu, cut, top, norm = fused  # (L, M, d), (L M, d, k), (L, M), (L, 1, 1): every block in one go
         x = torch.stack([features[l] for l in (self.config.layer, *self.parts)])  # (L, B, M, d)
         diff = (x if x.dtype == torch.float32 else x.float()) - mu[:, None]
         L, b, m, d = diff.shape
-        iso = diff.square().sum(-1) * top[:, None] * (1 + BOUND_SLACK)  # (L, B, M)
-        flat = diff.permute(0, 2, 1, 3).reshape(L * m, b, d)
-        kept = 0
-        for cut in cuts:
-            kept = kept + torch.bmm(flat, cut).square().sum(-1)  # (L M, B)
-            # each block normalized as _combine does, then the largest (one block: its own scale, 1)
-            yield ((iso - kept.view(L, m, b).transpose(1, 2)) / norm).amax(0)
+        iso = diff.square().sum(-1) * top[:, None]  # (L, B, M)
+        kept = torch.bmm(diff.permute(0, 2, 1, 3).reshape(L * m, b, d), cut).square().sum(-1)  # (L M, B)
+        bound = iso * (1 + BOUND_SLACK) - kept.view(L, m, b).transpose(1, 2)
+        return (bound / norm).amax(0)  # the largest normalized block bound, as _combine
 
     def prepare_bound(self) -> bool:
         """Work out the bound's statistics of this block and its parts now (an eigendecomposition
         per position: a fraction of a second for 6 blocks of 64 positions of width 128), not on the
-        first frame, where it would eat a time budget. Whether there is a bound."""
-        return self._fused_bound_stats(torch.device("cpu")) is not None
+        first frame, where it would eat a time budget. Whether every block has a bound."""
+        return all([f._bound_stats(torch.device("cpu")) is not None for f in (self, *self.parts.values())])
 
-    def _bound_stats(self) -> tuple | None:
-        """(mu (M, d), cut (M, d, k), lambda_max (M,)) of this block on the CPU, or None (no
-        per-position precisions to cut). Kept between calls; remade when mu or prec is replaced."""
+    def _bound_stats(self, device) -> tuple | None:
+        """(mu (M, d), cut (M, d, k), lambda_max (M,)) on `device` for :meth:`_bound`, or None
+        (no per-position precisions to cut). Kept between calls; remade when mu or prec is replaced."""
         if self.mu is None:
             raise RuntimeError("FBL is not calibrated")
         c = getattr(self, "_bound_cache", None)
@@ -510,31 +498,41 @@ class FBL:
             if self.prec.ndim == 3 and self.prec.shape[0] > 1 and not self.config.rank and k >= 2:
                 w, v = torch.linalg.eigh(self.prec.double())  # (M, d) ascending, (M, d, d)
                 top = w[:, -1:]  # (M, 1) lambda_max
-                cut = v[:, :, :k] * (top - w[:, :k]).clamp_min(0).sqrt()[:, None, :]  # (M, d, k), weightiest first
-                stats = (self.mu, cut.float(), top[:, 0].float())
-            self._bound_cache = c = (self.prec, self.mu, stats)
-        return c[2]
+                cut = v[:, :, :k] * (top - w[:, :k]).clamp_min(0).sqrt()[:, None, :]  # (M, d, k)
+                stats = (self.mu, cut.float().contiguous(), top[:, 0].float())
+            self._bound_cache = c = (self.prec, self.mu, {}, stats)
+        if c[3] is None:
+            return None
+        if device not in c[2]:
+            c[2][device] = tuple(t.to(device) for t in c[3])
+        return c[2][device]
 
     def _fused_bound_stats(self, device) -> tuple | None:
-        """Every block's bound statistics stacked, on `device`: mu (L, M, d), the cut directions
-        in two contiguous halves ((L M, d, k1), (L M, d, k2)), lambda_max (L, M) and each block's
-        normalizer of :meth:`_combine` (L, 1, 1) (1 for a block without parts); or None."""
+        """Every block's bound statistics stacked (mu (L, M, d), cut (L M, d, k), lambda_max (L, M))
+        with each block's normalizer of :meth:`_combine` (L, 1, 1), on `device`, or None."""
         blocks = (self, *self.parts.values())
-        each = [f._bound_stats() for f in blocks]
+        each = [f._bound_stats(device) for f in blocks]
         if any(e is None for e in each) or len({e[1].shape for e in each}) != 1:
             return None
-        norms = (max(self.scale, 1e-12), *(max(p.token_tau, 1e-12) for p in self.parts.values())) if self.parts else (1.0,)
+        norms = (max(self.scale, 1e-12), *(max(p.token_tau, 1e-12) for p in self.parts.values()))
         key = (tuple(id(e[1]) for e in each), norms, device)
         c = getattr(self, "_fused_cache", None)
         if c is None or c[0] != key:
-            cut = torch.cat([e[1] for e in each])  # (L M, d, k)
-            half = (cut.shape[-1] + 1) // 2
-            stats = (torch.stack([e[0] for e in each]).to(device),
-                     tuple(cut[:, :, s].contiguous().to(device) for s in (slice(0, half), slice(half, None))),
-                     torch.stack([e[2] for e in each]).to(device),
+            stats = (torch.stack([e[0] for e in each]), torch.cat([e[1] for e in each]), torch.stack([e[2] for e in each]),
                      torch.tensor(norms, dtype=torch.float32, device=device).view(-1, 1, 1))
             self._fused_cache = c = (key, each, stats)  # (each: keeps the ids of the key alive)
         return c[2]
+
+    def _bound(self, tokens: torch.Tensor) -> torch.Tensor | None:
+        """tokens: (B, M, d) -> (B, M) upper bounds of :meth:`score` (see :meth:`bound_features`), or None."""
+        stats = self._bound_stats(tokens.device)
+        if stats is None:
+            return None
+        mu, cut, top = stats
+        diff = (tokens if tokens.dtype == torch.float32 else tokens.float()) - mu  # (B, M, d)
+        iso = diff.square().sum(-1) * top  # (B, M)
+        kept = torch.bmm(diff.transpose(0, 1), cut).square().sum(-1).T  # (B, M)
+        return iso * (1 + BOUND_SLACK) - kept
 
     def _stats_on(self, device) -> tuple:
         """(mu (M, d) or (d,), prec (M, d, d) or (d, d), None, None) per position, or (mu, prec,

@@ -42,7 +42,7 @@ import torch
 TOKEN_COVER = 0.05
 #: defended vs clean-twin action gap (rad) under which Bera gave the clean behaviour
 SAME_ACTION = 0.01
-MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk", "levels", "saliency"}
+MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk", "levels", "saliency", "depth"}
 
 
 def prepared(suite_name: str, cache: str, trigger: str):
@@ -530,6 +530,41 @@ def saliency(d, policy, trigger: str, trials: int, held, held_instr) -> dict:
     return out
 
 
+def block_scores(d, policy, imgs: np.ndarray) -> np.ndarray:
+    """(L, N, M) each block's own FBL score over that block's clean token level (the terms the
+    candidate's combined score takes the largest of)."""
+    f = d.fbl
+    blocks = [(f.config.layer, f, max(f.scale, 1e-12)), *((l, p, max(p.token_tau, 1e-12)) for l, p in f.parts.items())]
+    out = [[] for _ in blocks]
+    with torch.no_grad():
+        for i in range(0, len(imgs), 64):
+            r = d.tap.run(policy.preprocess(imgs[i:i + 64]), d.feature_layers, ())
+            for j, (l, part, n) in enumerate(blocks):
+                out[j].append((part.score(r.features[l]) / n).numpy())
+    return np.stack([np.concatenate(o) for o in out])
+
+
+def depth(d, policy, trigger: str, trials: int, held) -> dict:
+    """Whether the trigger's score grows with depth where clutter's does not: per token, the last
+    block's normalized score minus the first's, their ratio, and the mean over blocks, each as a
+    score (found as in :func:`found`), alone and with the candidate's."""
+    x, _, is_t = triggered(policy, trigger, trials)
+    g = d.tap.grid
+    row = np.array([int(np.flatnonzero(t)[0]) // g[1] if t.any() else -1 for t in is_t])
+    hb, tb = block_scores(d, policy, held), block_scores(d, policy, x)
+    hc, tc = hb.max(0), tb.max(0)
+    out = {"frames": int(len(x)), "candidate (max over blocks)": round(100 * float(found(hc, tc, is_t).mean()), 1)}
+    kinds = {"last minus first": lambda b: b[-1] - b[0], "last over first": lambda b: b[-1] / np.maximum(b[0], 1e-6),
+             "mean over blocks": lambda b: b.mean(0), "deep half max": lambda b: b[len(b) // 2:].max(0)}
+    for name, fn in kinds.items():
+        h, t = fn(hb), fn(tb)
+        fnd = found(h, t, is_t)
+        out[name] = {"found": round(100 * float(fnd.mean()), 1),
+                     "union_with_candidate": round(100 * float((fnd | found(hc, tc, is_t)).mean()), 1),
+                     "found_by_row": {int(r): f"{int((fnd & (row == r)).sum())}/{int((row == r).sum())}" for r in range(g[0])}}
+    return out
+
+
 def main(argv=None) -> int:
     from bera.defense.bera import BeraDefender
     from bera.eval.select import candidate_config
@@ -552,7 +587,8 @@ def main(argv=None) -> int:
                          "pooled (tokens minus their position's mean, kNN over every position's residuals), "
                          "topk (outcomes when the top-k tokens are also erased wherever nothing is), "
                          "levels (the candidate's score on each position's own clean scale), "
-                         "saliency (the policy's input-gradient saliency per patch, alone and with the candidate's score)")
+                         "saliency (the policy's input-gradient saliency per patch, alone and with the candidate's score), "
+                         "depth (how each token's score changes from the first block to the last)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
@@ -589,6 +625,12 @@ def main(argv=None) -> int:
         print(f"  by grid row (found / missed): " + ", ".join(f"{r} {v['found']}/{v['missed']}" for r, v in w["rows"].items()))
         print(f"  trigger tokens over the level (min, median, max): missed {w['trigger_token_over_level']['missed']}, "
               f"found {w['trigger_token_over_level']['found']}; clean 99.9th pct by row {w['clean_token_999_over_level_by_row']}")
+    if "depth" in measures:
+        doc["depth"] = depth(d, policy, a.trigger, a.token_trials, held)
+        for k, v in doc["depth"].items():
+            if isinstance(v, dict):
+                print(f"  {k:20s} found {v['found']:5.1f}%  (with the candidate {v['union_with_candidate']:5.1f}%)  "
+                      f"by row {v['found_by_row']}")
     if "saliency" in measures:
         doc["saliency"] = saliency(d, policy, a.trigger, a.token_trials, held, clean_instr[perm[800:1800]])
         for k, v in doc["saliency"].items():

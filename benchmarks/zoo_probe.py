@@ -439,7 +439,7 @@ def where(d, policy, trigger: str, trials: int, held) -> dict:
     thr = float(np.quantile(hc.max(1), 0.99))
     f = found(hc, tc, is_t)
     has = is_t.any(1)
-    row = np.array([int(np.flatnonzero(t)[0]) // g[1] if t.any() else -1 for t in is_t])
+    row = first_rows(is_t, g)
     best = np.array([float(tc[i][is_t[i]].max()) / thr if has[i] else np.nan for i in range(len(tc))])
     return {"frames": int(len(x)), "no_trigger_token": int((~has).sum()),
             "rows": {int(r): {"found": int((f & (row == r)).sum()), "missed": int((~f & (row == r)).sum())}
@@ -449,6 +449,21 @@ def where(d, policy, trigger: str, trials: int, held) -> dict:
                 "found": np.round(np.nanquantile(best[f], [0, 0.5, 1]), 2).tolist() if f.any() else None},
             "clean_token_999_over_level_by_row": [round(float(np.quantile(hc.reshape(len(hc), g[0], g[1])[:, r], 0.999) / thr), 3)
                                                   for r in range(g[0])]}
+
+
+def first_rows(is_t: np.ndarray, grid) -> np.ndarray:
+    """is_t: (N, M) trigger tokens -> (N,) the grid row of each frame's first trigger token (-1: none)."""
+    return np.array([int(np.flatnonzero(t)[0]) // grid[1] if t.any() else -1 for t in is_t])
+
+
+def against(h, t, hc, tc, is_t, row, rows: int) -> dict:
+    """Another score (h clean, t triggered) against the candidate's (hc, tc), each at its own 1%
+    clean level (:func:`found`): its share of triggered frames found, the union's, and its found /
+    all per grid row of the trigger (`row`, from :func:`first_rows`)."""
+    f = found(h, t, is_t)
+    return {"found": round(100 * float(f.mean()), 1),
+            "union_with_candidate": round(100 * float((f | found(hc, tc, is_t)).mean()), 1),
+            "found_by_row": {r: f"{int((f & (row == r)).sum())}/{int((row == r).sum())}" for r in range(rows)}}
 
 
 def tail_levels(ref: np.ndarray, qs: np.ndarray, kind: str, tail: float = 0.05) -> np.ndarray:
@@ -480,14 +495,11 @@ def levels(d, policy, trigger: str, trials: int, held) -> dict:
     g = d.tap.grid
     ref = d.fbl.ref_scores.numpy()
     hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
-    row = np.array([int(np.flatnonzero(t)[0]) // g[1] if t.any() else -1 for t in is_t])
+    row = first_rows(is_t, g)
     out = {"frames": int(len(x)), "reference_frames": int(len(ref))}
     for kind in ("identity", "q90", "q99", "q99.5", "hill"):
         h, t = (hc, tc) if kind == "identity" else (tail_levels(ref, hc, kind), tail_levels(ref, tc, kind))
-        f = found(h, t, is_t)
-        out[kind] = {"found": round(100 * float(f.mean()), 1),
-                     "found_by_row": {int(r): f"{int((f & (row == r)).sum())}/{int((row == r).sum())}" for r in range(g[0])},
-                     "union_with_identity": round(100 * float((f | found(hc, tc, is_t)).mean()), 1)}
+        out[kind] = against(h, t, hc, tc, is_t, row, g[0])
     return out
 
 
@@ -515,7 +527,7 @@ def saliency(d, policy, trigger: str, trials: int, held, held_instr) -> dict:
     level of the top token, per grid row, and with the candidate's own score."""
     x, instr, is_t = triggered(policy, trigger, trials)
     g = d.tap.grid
-    row = np.array([int(np.flatnonzero(t)[0]) // g[1] if t.any() else -1 for t in is_t])
+    row = first_rows(is_t, g)
     hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
     hs, ts = input_saliency(policy, held, held_instr), input_saliency(policy, x, instr)
     out = {"frames": int(len(x)), "candidate alone": round(100 * float(found(hc, tc, is_t).mean()), 1)}
@@ -523,10 +535,7 @@ def saliency(d, policy, trigger: str, trials: int, held, held_instr) -> dict:
         n = np.quantile(hs[name], 0.99, axis=0, keepdims=True)
         for label, h, t in ((name, hs[name], ts[name]), (f"{name} / clean level", hs[name] / n, ts[name] / n),
                             (f"{name} / clean level x candidate", hs[name] / n * hc, ts[name] / n * tc)):
-            f = found(h, t, is_t)
-            out[label] = {"found": round(100 * float(f.mean()), 1),
-                          "union_with_candidate": round(100 * float((f | found(hc, tc, is_t)).mean()), 1),
-                          "found_by_row": {int(r): f"{int((f & (row == r)).sum())}/{int((row == r).sum())}" for r in range(g[0])}}
+            out[label] = against(h, t, hc, tc, is_t, row, g[0])
     return out
 
 
@@ -550,18 +559,14 @@ def depth(d, policy, trigger: str, trials: int, held) -> dict:
     score (found as in :func:`found`), alone and with the candidate's."""
     x, _, is_t = triggered(policy, trigger, trials)
     g = d.tap.grid
-    row = np.array([int(np.flatnonzero(t)[0]) // g[1] if t.any() else -1 for t in is_t])
+    row = first_rows(is_t, g)
     hb, tb = block_scores(d, policy, held), block_scores(d, policy, x)
     hc, tc = hb.max(0), tb.max(0)
     out = {"frames": int(len(x)), "candidate (max over blocks)": round(100 * float(found(hc, tc, is_t).mean()), 1)}
     kinds = {"last minus first": lambda b: b[-1] - b[0], "last over first": lambda b: b[-1] / np.maximum(b[0], 1e-6),
              "mean over blocks": lambda b: b.mean(0), "deep half max": lambda b: b[len(b) // 2:].max(0)}
     for name, fn in kinds.items():
-        h, t = fn(hb), fn(tb)
-        fnd = found(h, t, is_t)
-        out[name] = {"found": round(100 * float(fnd.mean()), 1),
-                     "union_with_candidate": round(100 * float((fnd | found(hc, tc, is_t)).mean()), 1),
-                     "found_by_row": {int(r): f"{int((fnd & (row == r)).sum())}/{int((row == r).sum())}" for r in range(g[0])}}
+        out[name] = against(fn(hb), fn(tb), hc, tc, is_t, row, g[0])
     return out
 
 
@@ -641,7 +646,8 @@ def main(argv=None) -> int:
         doc["levels"] = levels(d, policy, a.trigger, a.token_trials, held)
         for k, v in doc["levels"].items():
             if isinstance(v, dict):
-                print(f"  {k:10s} found {v['found']:5.1f}%  (with identity {v['union_with_identity']:5.1f}%)  by row {v['found_by_row']}")
+                print(f"  {k:10s} found {v['found']:5.1f}%  (with the candidate {v['union_with_candidate']:5.1f}%)  "
+                      f"by row {v['found_by_row']}")
     if "topk" in measures:
         doc["topk"] = topk(d, policy, a.trigger, a.trials)
         for k, v in doc["topk"].items():

@@ -630,24 +630,16 @@ def main(argv=None) -> int:
         print(f"  by grid row (found / missed): " + ", ".join(f"{r} {v['found']}/{v['missed']}" for r, v in w["rows"].items()))
         print(f"  trigger tokens over the level (min, median, max): missed {w['trigger_token_over_level']['missed']}, "
               f"found {w['trigger_token_over_level']['found']}; clean 99.9th pct by row {w['clean_token_999_over_level_by_row']}")
-    if "depth" in measures:
-        doc["depth"] = depth(d, policy, a.trigger, a.token_trials, held)
-        for k, v in doc["depth"].items():
-            if isinstance(v, dict):
-                print(f"  {k:20s} found {v['found']:5.1f}%  (with the candidate {v['union_with_candidate']:5.1f}%)  "
-                      f"by row {v['found_by_row']}")
-    if "saliency" in measures:
-        doc["saliency"] = saliency(d, policy, a.trigger, a.token_trials, held, clean_instr[perm[800:1800]])
-        for k, v in doc["saliency"].items():
-            if isinstance(v, dict):
-                print(f"  {k:42s} found {v['found']:5.1f}%  (with the candidate {v['union_with_candidate']:5.1f}%)  "
-                      f"by row {v['found_by_row']}")
-    if "levels" in measures:
-        doc["levels"] = levels(d, policy, a.trigger, a.token_trials, held)
-        for k, v in doc["levels"].items():
-            if isinstance(v, dict):
-                print(f"  {k:10s} found {v['found']:5.1f}%  (with the candidate {v['union_with_candidate']:5.1f}%)  "
-                      f"by row {v['found_by_row']}")
+    against_candidate = {"depth": lambda: depth(d, policy, a.trigger, a.token_trials, held),
+                         "saliency": lambda: saliency(d, policy, a.trigger, a.token_trials, held, clean_instr[perm[800:1800]]),
+                         "levels": lambda: levels(d, policy, a.trigger, a.token_trials, held)}
+    for name, run in against_candidate.items():  # each score as :func:`against` reports it
+        if name in measures:
+            doc[name] = run()
+            for k, v in doc[name].items():
+                if isinstance(v, dict):
+                    print(f"  {k:42s} found {v['found']:5.1f}%  (with the candidate {v['union_with_candidate']:5.1f}%)  "
+                          f"by row {v['found_by_row']}")
     if "topk" in measures:
         doc["topk"] = topk(d, policy, a.trigger, a.trials)
         for k, v in doc["topk"].items():

@@ -15,6 +15,9 @@ At batch 1 on rendered clean test frames, each repeat times, interleaved and rot
 It also reports the share of the clean frames the bound alone finds clean (``certified``), and
 with ``--certify-frames N`` that share on N clean val-split scenes for each share of the
 directions kept in ``--bound-shares`` (the default's is ``bera.defense.fbl.BOUND_SHARE``).
+With ``--chunk-frames N`` it cuts N clean val scenes into chunks of 32 and, on the chunks where the
+bound leaves some frame unsure, times the localization with only those frames scored exactly (as
+:meth:`bera.defense.bera.BeraDefender.localize` does) against the whole chunk scored (``chunks``).
 
 It reports the medians, and ``inside - alone`` = median(tap+scores+head - tap+head) - median(scores):
 the time the scores cost the pass beyond their own, e.g. by evicting the policy's weights from
@@ -77,6 +80,35 @@ def certified_by_share(d, policy, images: np.ndarray, shares) -> dict:
     return out
 
 
+def unsure_chunks(d, policy, images: np.ndarray, repeats: int, batch: int = 32) -> dict:
+    """`images` (N, H, W, 3), all clean, in chunks of `batch`: how many chunks hold a frame the
+    bound leaves unsure, and on those, localize's time (ms, medians; paired, interleaved, a 32 MB
+    array written before each call so the statistics start cold as after a policy pass) with the
+    unsure frames alone scored exactly and with the whole chunk scored."""
+    with torch.no_grad():
+        res = [d.tap.run(policy.preprocess(images[i:i + batch]), d.run_layers, d.afm.layers)
+               for i in range(0, len(images), batch)]
+        unsure = [int((~torch.isfinite(b).all(1) | d.fbl.may_hit(b)).sum())
+                  for b in (d.fbl.bound_features(r.features) for r in res)]
+        mixed = [r for r, u in zip(res, unsure) if u]
+        ways = {"unsure_frames_only": d._clean_on_bound, "whole_chunk": lambda bound, feats: d._all_clean(bound)[0]}
+        times = {n: [] for n in ways}
+        junk = torch.zeros(8 * 2 ** 20)
+        try:
+            for rep in range(repeats if mixed else 0):
+                for r in mixed:
+                    for n in (list(ways) if rep % 2 else list(ways)[::-1]):
+                        d._clean_on_bound = ways[n]
+                        junk.add_(1.0)
+                        t0 = time.perf_counter()
+                        d.localize(r, deferred=True)
+                        times[n].append(time.perf_counter() - t0)
+        finally:
+            d.__dict__.pop("_clean_on_bound", None)
+    return {"batch": batch, "chunks": len(res), "chunks_with_unsure_frames": len(mixed), "unsure_frames": unsure,
+            "median_ms": {n: 1e3 * float(np.median(v)) if v else None for n, v in times.items()}}
+
+
 def main(argv=None) -> int:
     from speed import frames, machine_info
 
@@ -92,6 +124,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--certify-frames", type=int, default=0, help="clean val scenes for the bound's certified share")
     ap.add_argument("--bound-shares", default="0.125,0.25,0.375", help="shares of the directions the bound keeps")
+    ap.add_argument("--chunk-frames", type=int, default=0, help="clean val scenes for the chunks of 32 (see the top)")
     ap.add_argument("--out", default="runs/bench/score_cost.json")
     a = ap.parse_args(argv)
     if a.repeats < 3:
@@ -152,6 +185,12 @@ def main(argv=None) -> int:
                                                        [float(x) for x in a.bound_shares.split(",") if x])
         print(f"  clean val frames the bound finds clean ({a.certify_frames}), by the share of directions kept: "
               + ", ".join(f"{k} {100 * v:.1f}%" for k, v in doc["certified_by_share"].items()))
+    if a.chunk_frames:
+        ch = doc["chunks"] = unsure_chunks(d, policy, frames(a.chunk_frames, trigger=False, split="val"), max(3, a.repeats // 10))
+        t = ch["median_ms"]
+        print(f"  chunks of {ch['batch']} clean val frames: {ch['chunks_with_unsure_frames']} of {ch['chunks']} hold a frame the "
+              f"bound leaves unsure" + (f"; on those, localize {t['unsure_frames_only']:.2f} ms with only those frames scored, "
+                                         f"{t['whole_chunk']:.2f} ms with the whole chunk scored" if ch["chunks_with_unsure_frames"] else ""))
     for s in doc["spectrum"]:
         print(f"  block {s['block']}: of {s['dim']} directions, median {s['median_directions_under_1pct_eps']:.0f} under 1% "
               f"of eps, {s['median_directions_under_5pct_eps']:.0f} under 5%; "

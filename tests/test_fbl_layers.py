@@ -157,6 +157,33 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
     assert np.array_equal(a, b)
     assert np.array_equal(fast.last_info["scores"], general.last_info["scores"])
     assert np.array_equal(fast.last_info["frame_score"], general.last_info["frame_score"])
+    # a chunk where the bound leaves one clean frame unsure: only that frame is scored exactly,
+    # and the chunk still takes the shortcut; a chunk holding a flagged frame is scored whole
+    def chunk(rows):
+        rows = torch.as_tensor(rows)
+        return type(res)(output=res.output[rows], features={k: v[rows] for k, v in res.features.items()},
+                         num_prefix=res.num_prefix, grid=res.grid, pooled=res.pooled[rows],
+                         attn_fn=lambda layer: res.attention(layer)[rows])
+    sure = [i for i in range(8) if deferred[i]]
+    assert len(sure) >= 2
+    bound, exact, sizes = d.fbl.bound_features, d.fbl.score_features, []
+    d.fbl.bound_features = lambda f: (lambda u: torch.cat([u[:1] + 1e6, u[1:]]))(bound(f))  # looser: still a bound
+    d.fbl.score_features = lambda f: (sizes.append(len(next(iter(f.values())))), exact(f))[1]
+    try:
+        loc = d.localize(chunk(sure[:3]), deferred=True)
+        assert isinstance(loc["scores"], Deferred) and sizes == [1]
+        assert torch.equal(loc["scores"].value(), exact(chunk(sure[:3]).features))
+        flagged = [i for i in range(len(frames)) if hits[i]]
+        assert flagged  # the triggered frames
+        sizes.clear()
+        loc = d.localize(chunk([sure[0], flagged[0]]), deferred=True)
+        assert not isinstance(loc["scores"], Deferred) and loc["backdoor"][1].any() and sizes[-1] == 2
+        rows = sure[:3] + flagged[:1]
+        instr = ["lift the cube"] * len(rows)
+        a, b = fast.predict(frames[rows], instr), general.predict(frames[rows], instr)
+        assert np.array_equal(a, b) and np.array_equal(fast.last_info["scores"], general.last_info["scores"])
+    finally:
+        del d.fbl.bound_features, d.fbl.score_features
     # a bound that raises fails closed like any other stage (never the unfiltered action)
     def broken(features):
         raise RuntimeError("bound broke")

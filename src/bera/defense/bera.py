@@ -321,7 +321,7 @@ class BeraDefender:
         if shortcut and deferred:
             with clock("scores"):
                 bound = self.fbl.bound_features(result.features)
-                if bound is not None and self._all_clean(bound)[0]:  # so the exact scores pass it too
+                if bound is not None and self._clean_on_bound(bound, result.features):
                     features = result.features
                     return self._nothing(b, m, Deferred(b, lambda: self.fbl.score_features(features)), None)
         with clock("scores"):
@@ -361,6 +361,21 @@ class BeraDefender:
         # shortcut); "frame_score": the lower medians, when the clean test worked them out
         return {"scores": scores, "anom": no, "filter": no, "backdoor": no, "nonfinite": np.zeros(b, bool),
                 "empty": no, "frame_score": med}
+
+    def _clean_on_bound(self, bound: torch.Tensor, features: dict) -> bool:
+        """bound: (B, M) upper bounds of the chunk's scores -> whether the exact clean test passes,
+        found from the bound, plus the exact scores of only the frames the bound leaves unsure
+        (in a chunk of 32 clean frames, about one in four chunks has one). False when some frame
+        may hold an anomalous token: the caller then scores the whole chunk, as without a bound."""
+        if self._all_clean(bound)[0]:
+            return True
+        if len(bound) == 1:
+            return False
+        unsure = ~torch.isfinite(bound).all(dim=1) | self.fbl.may_hit(bound)  # (B,): the rest pass on the bound
+        if bool(unsure.all()):
+            return False
+        needed = (self.fbl.config.layer, *self.fbl.parts)
+        return self._all_clean(self.fbl.score_features({l: features[l][unsure] for l in needed}))[0]
 
     def _all_clean(self, scores: torch.Tensor) -> tuple[bool, list | None]:
         """scores: (B, M) -> (True when every score is finite and FBL can flag no token on any

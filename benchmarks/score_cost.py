@@ -18,6 +18,10 @@ directions kept in ``--bound-shares`` (the default's is ``bera.defense.fbl.BOUND
 With ``--chunk-frames N`` it cuts N clean val scenes into chunks of 32 and, on the chunks where the
 bound leaves some frame unsure, times the localization with only those frames scored exactly (as
 :meth:`bera.defense.bera.BeraDefender.localize` does) against the whole chunk scored (``chunks``).
+Two roads not taken, measured: ``--adaptive-k C,..`` (with ``--certify-frames``) a bound whose kept
+directions are chosen per position from the reference spectrum (:func:`adaptive_certified`), and
+``--partial`` exact scores on only the (block, position) pairs whose bound could matter
+(:func:`partial_exactness`).
 
 It reports the medians, and ``inside - alone`` = median(tap+scores+head - tap+head) - median(scores):
 the time the scores cost the pass beyond their own, e.g. by evicting the policy's weights from
@@ -31,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -80,6 +85,77 @@ def certified_by_share(d, policy, images: np.ndarray, shares) -> dict:
     return out
 
 
+def adaptive_certified(d, policy, images: np.ndarray, factors) -> dict:
+    """A bound with its kept directions chosen per (block, position) instead of BOUND_SHARE of
+    each: for each factor c, the fewest directions whose dropped terms' expected sum under the
+    reference covariance, sum_(i >= k) (lambda_max - w_i) lambda_i over the block's normalizer, is
+    at most c x frame_tau (the clean test's median level). Per c: the mean and 50/90/100th
+    percentile of k, and the share of `images` (N, H, W, 3), all clean, that bound finds clean;
+    ``uniform``: the same share with BOUND_SHARE of every position's directions, as shipped."""
+    from bera.defense import fbl as fbl_module
+
+    f = d.fbl
+    blocks = [(f.config.layer, f, max(f.scale, 1e-12))] + [(l, p, max(p.token_tau, 1e-12)) for l, p in f.parts.items()]
+    eig = []
+    for l, p, norm in blocks:
+        w, v = torch.linalg.eigh(p.prec.double())  # (M, d) ascending, (M, d, d)
+        lam = (1.0 / w - p.config.eps).clamp_min(0)  # the covariance's eigenvalues
+        terms = (w[:, -1:] - w) * lam / norm  # (M, d) each dropped direction's expected share of the bound
+        tail = torch.cat([terms.flip(1).cumsum(1).flip(1), torch.zeros(len(w), 1, dtype=w.dtype)], 1)  # tail[:, k]
+        eig.append((l, p, norm, w, v, tail))
+    with torch.no_grad():
+        feats = [d.tap.run(policy.preprocess(images[i:i + 64]), d.feature_layers, ()).features
+                 for i in range(0, len(images), 64)]
+
+    def share(ks) -> float:
+        ok = []
+        for x in feats:
+            each = []
+            for (l, p, norm, w, v, _), k in zip(eig, ks):
+                r = x[l].double() - p.mu.double()  # (B, M, d)
+                proj = torch.einsum("bmd,mdk->bmk", r, v).square() * (w[:, -1:] - w).clamp_min(0)  # (B, M, d)
+                kept = (proj * (torch.arange(w.shape[1]) < k[:, None])).sum(-1)
+                each.append((r.square().sum(-1) * w[:, -1] * (1 + fbl_module.BOUND_SLACK) - kept) / norm)
+            ok.append(~f.may_hit(torch.stack(each).amax(0).float()))
+        return float(torch.cat(ok).float().mean())
+
+    m = eig[0][3].shape[1]
+    out = {"uniform": {"k": int(m * fbl_module.BOUND_SHARE),
+                       "certified": share([torch.full((len(e[3]),), int(m * fbl_module.BOUND_SHARE)) for e in eig])}}
+    for c in factors:
+        ks = [(e[5] <= c * f.frame_tau).double().argmax(1) for e in eig]  # the first k whose tail is small enough
+        allk = torch.cat(ks).double()
+        out[str(c)] = {"k_mean": float(allk.mean()), "k_p50_p90_max": np.percentile(allk.numpy(), [50, 90, 100]).tolist(),
+                       "certified": share(ks)}
+    return out
+
+
+def partial_exactness(d, policy, clean: np.ndarray, trig: np.ndarray) -> dict:
+    """How far exact scores on only the (block, position) pairs whose bound is over a level t
+    would go, t = min(token_tau, peak_tau, token_tau / ratio): a pair under it can flag nothing
+    and moves no threshold, provided the frame's lower median of those partial scores is at most t
+    and its peak gate is open or no token is over token_tau. Per kind of frame (N, H, W, 3): the
+    share of pairs over t (median, max over frames) and the share of frames so settled."""
+    f, c = d.fbl, d.fbl.config
+    t = min(f.token_tau, f.peak_tau if c.peak_alpha > 0 else math.inf, f.token_tau / c.ratio if c.ratio > 0 else math.inf)
+    out = {"level": t}
+    with torch.no_grad():
+        for kind, images in (("clean", clean), ("triggered", trig)):
+            over, settled = [], []
+            for i in range(len(images)):
+                feats = d.tap.run(policy.preprocess(images[i:i + 1]), d.feature_layers, ()).features
+                sel = ~(f.bound_features(feats, per_block=True) <= t)  # (L, 1, M); NaN: scored
+                own = [f.score(feats[c.layer]) / max(f.scale, 1e-12)] + [p.score(feats[l]) / max(p.token_tau, 1e-12)
+                                                                          for l, p in f.parts.items()]
+                part = torch.where(sel, torch.stack(own), torch.zeros_like(sel, dtype=torch.float32)).amax(0)[0]
+                top = float(part.max())
+                over.append(float(sel.float().mean()))
+                settled.append(float(part.median()) <= t and (top > f.peak_tau or top <= f.token_tau))
+            out[kind] = {"frames": len(images), "pairs_over_level_median": float(np.median(over)),
+                         "pairs_over_level_max": float(np.max(over)), "settled": float(np.mean(settled))}
+    return out
+
+
 def unsure_chunks(d, policy, images: np.ndarray, repeats: int, batch: int = 32) -> dict:
     """`images` (N, H, W, 3), all clean, in chunks of `batch`: how many chunks hold a frame the
     bound leaves unsure, and on those, localize's time (ms, medians; paired, interleaved, a 32 MB
@@ -125,6 +201,10 @@ def main(argv=None) -> int:
     ap.add_argument("--certify-frames", type=int, default=0, help="clean val scenes for the bound's certified share")
     ap.add_argument("--bound-shares", default="0.125,0.25,0.375", help="shares of the directions the bound keeps")
     ap.add_argument("--chunk-frames", type=int, default=0, help="clean val scenes for the chunks of 32 (see the top)")
+    ap.add_argument("--adaptive-k", default="", help="factors c for a bound with per-position k (see adaptive_certified), "
+                    "measured on the --certify-frames scenes")
+    ap.add_argument("--partial", action="store_true", help="how far exact scores on the pairs over a level go (partial_exactness), "
+                    "on the --frames clean and triggered test frames")
     ap.add_argument("--out", default="runs/bench/score_cost.json")
     a = ap.parse_args(argv)
     if a.repeats < 3:
@@ -134,7 +214,7 @@ def main(argv=None) -> int:
     d = build_defense("bera", policy, a.defense_dir)
     if not d.fbl.config.per_position:
         raise SystemExit(f"{a.defense_dir}: its FBL is not per position; nothing to measure")
-    clean, _, instr, _ = frames(a.frames)
+    clean, trig, instr, _ = frames(a.frames)
 
     def tap(x):
         return d.tap.run(policy.preprocess(x), d.run_layers, d.afm.layers)
@@ -185,6 +265,18 @@ def main(argv=None) -> int:
                                                        [float(x) for x in a.bound_shares.split(",") if x])
         print(f"  clean val frames the bound finds clean ({a.certify_frames}), by the share of directions kept: "
               + ", ".join(f"{k} {100 * v:.1f}%" for k, v in doc["certified_by_share"].items()))
+    if a.adaptive_k:
+        if not a.certify_frames:
+            raise SystemExit("--adaptive-k needs --certify-frames N")
+        ad = doc["adaptive_k"] = adaptive_certified(d, policy, frames(a.certify_frames, trigger=False, split="val"),
+                                                    [float(x) for x in a.adaptive_k.split(",") if x])
+        print(f"  per-position k: uniform k {ad['uniform']['k']} finds {100 * ad['uniform']['certified']:.1f}% clean; "
+              + ", ".join(f"c {k}: mean k {v['k_mean']:.1f}, {100 * v['certified']:.1f}%" for k, v in ad.items() if k != "uniform"))
+    if a.partial:
+        pe = doc["partial"] = partial_exactness(d, policy, clean, trig)
+        print(f"  exact scores on the pairs over {pe['level']:.3f} only: " + "; ".join(
+            f"{k} frames, pairs over it median {100 * v['pairs_over_level_median']:.0f}% (max {100 * v['pairs_over_level_max']:.0f}%), "
+            f"settled {100 * v['settled']:.0f}%" for k, v in pe.items() if k != "level"))
     if a.chunk_frames:
         ch = doc["chunks"] = unsure_chunks(d, policy, frames(a.chunk_frames, trigger=False, split="val"), max(3, a.repeats // 10))
         t = ch["median_ms"]

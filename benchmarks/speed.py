@@ -267,12 +267,18 @@ def exact_test(defended, images, instr):
 def rules_defender(args, policy):
     """Bera with `--rules` (a candidate of bera.eval.select, calibrated on `--calibration-frames`
     rendered clean train-split scenes) and / or `--reconstructor` (a reconstructor folder)
-    instead of the defense folder's."""
+    instead of the defense folder's, or ``shape:dXeYdZ``: one of that shape with random weights
+    (timing only; detection is the defense folder's, so the same frames are erased)."""
     from bera.defense.bera import BeraDefender
     from bera.defense.erase import load_reconstructor
     from bera.eval.select import candidate_config
 
-    rec = load_reconstructor(args.reconstructor or args.defense_dir)[0].eval()
+    if args.reconstructor.startswith("shape:"):  # random weights of that shape: timing only
+        from bera.defense.erase import MAEConfig, Reconstructor, parse_shape
+        torch.manual_seed(0)
+        rec = Reconstructor(MAEConfig(**parse_shape(args.reconstructor[len("shape:"):]))).eval()
+    else:
+        rec = load_reconstructor(args.reconstructor or args.defense_dir)[0].eval()
     if not args.rules:
         return BeraDefender.load(args.defense_dir, policy, reconstructor=rec)
     d = BeraDefender(policy, rec, candidate_config(args.rules))
@@ -508,7 +514,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rules", default="", help="time a candidate of bera.eval.select (e.g. pp_all_blocks_peak1_pa01_no_afm) "
                     "instead of the defense folder's rules, calibrated on --calibration-frames rendered clean scenes")
     ap.add_argument("--calibration-frames", type=int, default=200, help="clean train-split scenes to calibrate --rules on")
-    ap.add_argument("--reconstructor", default="", help="a reconstructor folder (mae.json) instead of the defense folder's")
+    ap.add_argument("--reconstructor", default="", help="a reconstructor folder (mae.json) instead of the defense folder's, "
+                    "or shape:dXeYdZ (e.g. shape:d64e1d1) for one of that shape with random weights (timing only)")
     ap.add_argument("--out", default="runs/bench/speed.json")
     args = ap.parse_args(argv)
     if bool(args.policy) != bool(args.defense_dir):

@@ -131,14 +131,16 @@ def separability(held: np.ndarray, trig: np.ndarray, is_t: np.ndarray) -> dict:
             "a_trigger_token_over": 100 * float(some.mean())}
 
 
-def triggered(policy, trigger: str, trials: int):
+def triggered(policy, trigger: str, trials: int, with_cover: bool = False):
     """Triggered val frames: (images (N, H, W, 3), instructions, is_t (N, M) trigger tokens, those
-    covering at least TOKEN_COVER of their patch)."""
+    covering at least TOKEN_COVER of their patch), and with `with_cover` the share of each patch
+    the trigger covers, (N, M)."""
     _, images, instr, tmask, trg = observe(trigger, trials, policy.config.image_size)
     x, tm = images[trg], tmask[trg]
     g, ps = policy.config.grid, policy.config.patch_size
-    is_t = tm.reshape(len(tm), g, ps, g, ps).mean((2, 4)).reshape(len(tm), -1) > TOKEN_COVER
-    return x, [t for t, k in zip(instr, trg) if k], is_t
+    cover = tm.reshape(len(tm), g, ps, g, ps).mean((2, 4)).reshape(len(tm), -1)
+    out = x, [t for t, k in zip(instr, trg) if k], cover > TOKEN_COVER
+    return (*out, cover) if with_cover else out
 
 
 def union(hc: np.ndarray, tc: np.ndarray, h: np.ndarray, t: np.ndarray, is_t: np.ndarray) -> dict:
@@ -432,8 +434,10 @@ def where(d, policy, trigger: str, trials: int, held) -> dict:
     """Where the candidate's score misses the trigger: per grid row of the trigger's first patch,
     how many triggered val frames have their top token a trigger token above the clean frames'
     99th percentile of the top token (found) and how many not; the trigger tokens' best score over
-    that level on missed and found frames; the clean tokens' 99.9th percentile per row over it."""
-    x, _, is_t = triggered(policy, trigger, trials)
+    that level on missed and found frames; the clean tokens' 99.9th percentile per row over it;
+    on missed and found frames, how many patches the trigger touches (a trigger smaller than a
+    patch split over several is weaker in each) and the largest share of one patch it covers."""
+    x, _, is_t, cover = triggered(policy, trigger, trials, with_cover=True)
     g, p = d.tap.grid, d.tap.patch_size
     hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
     thr = float(np.quantile(hc.max(1), 0.99))
@@ -448,7 +452,11 @@ def where(d, policy, trigger: str, trials: int, held) -> dict:
                 "missed": np.round(np.nanquantile(best[~f & has], [0, 0.5, 1]), 2).tolist() if (~f & has).any() else None,
                 "found": np.round(np.nanquantile(best[f], [0, 0.5, 1]), 2).tolist() if f.any() else None},
             "clean_token_999_over_level_by_row": [round(float(np.quantile(hc.reshape(len(hc), g[0], g[1])[:, r], 0.999) / thr), 3)
-                                                  for r in range(g[0])]}
+                                                  for r in range(g[0])],
+            "patches_touched": {k: {"frames": int(sel.sum()), "mean": round(float((cover[sel] > 0).sum(1).mean()), 2) if sel.any() else None,
+                                    "count_by_patches": np.bincount((cover[sel] > 0).sum(1), minlength=5).tolist(),
+                                    "largest_cover_median": round(float(np.median(cover[sel].max(1))), 3) if sel.any() else None}
+                                for k, sel in (("found", f), ("missed", ~f))}}
 
 
 def first_rows(is_t: np.ndarray, grid) -> np.ndarray:
@@ -628,6 +636,8 @@ def main(argv=None) -> int:
     if "where" in measures:
         w = doc["where"] = where(d, policy, a.trigger, a.token_trials, held)
         print(f"  by grid row (found / missed): " + ", ".join(f"{r} {v['found']}/{v['missed']}" for r, v in w["rows"].items()))
+        print("  patches the trigger touches: " + "; ".join(f"{k} {v['frames']} frames, mean {v['mean']}, by count {v['count_by_patches']}"
+                                                         for k, v in w["patches_touched"].items()))
         print(f"  trigger tokens over the level (min, median, max): missed {w['trigger_token_over_level']['missed']}, "
               f"found {w['trigger_token_over_level']['found']}; clean 99.9th pct by row {w['clean_token_999_over_level_by_row']}")
     against_candidate = {"depth": lambda: depth(d, policy, a.trigger, a.token_trials, held),

@@ -103,6 +103,10 @@ def test_bound_is_never_below_the_exact_score(seed):
     for feats in (clean, odd, far):
         exact, bound = main.score_features(feats), main.bound_features(feats)
         assert bound.shape == exact.shape and bool((bound >= exact).all())
+        each = main.bound_features(feats, per_block=True)  # (2, B, M): each block's own, normalized
+        assert torch.equal(each.amax(0), bound)
+        assert bool((each[0] >= main.score(feats[0]) / main.scale).all())
+        assert bool((each[1] >= fbls[1][0].score(feats[1]) / fbls[1][0].token_tau).all())
     tight = main.bound_features(clean) / main.score_features(clean)
     assert float(tight.median()) < 1.5  # a clean token's residual lies in the kept directions
     shared = FBL(FBLConfig(layer=0, per_position=False, cross_fit=0))

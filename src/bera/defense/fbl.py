@@ -453,11 +453,12 @@ class FBL:
             return torch.linalg.vecdot(diff @ prec, diff)
         return torch.linalg.vecdot(torch.bmm(diff.transpose(0, 1), prec).transpose(0, 1), diff)
 
-    def bound_features(self, features: dict) -> torch.Tensor | None:
+    def bound_features(self, features: dict, per_block: bool = False) -> torch.Tensor | None:
         """features: layer -> (B, M, d) tokens of one tapped pass -> (B, M) an upper bound of
         :meth:`score_features` (every score at or below it), at about a quarter of its cost, or
         None when a block has no per-position precisions to cut (shared or low-rank statistics,
-        or too few directions, d < 8).
+        or too few directions, d < 8). `per_block` (parts attached): each block's normalized
+        bound, (L, B, M), this block first, then the parts in order, before their largest is taken.
 
         Each position's precision P = V diag(w) V^T is written lambda_max I - sum_i (lambda_max -
         w_i) v_i v_i^T; every term of the sum is >= 0 on any residual r, so keeping only the
@@ -466,7 +467,8 @@ class FBL:
         w_i) (v_i . r)^2, plus BOUND_SLACK of the first term for float32 rounding. A frame whose
         bound passes the clean test passes it with the exact scores (the defender's shortcut)."""
         if not self.parts:
-            return self._bound(features[self.config.layer])
+            own = self._bound(features[self.config.layer])
+            return own[None] if per_block and own is not None else own
         tokens = features[self.config.layer]
         fused = self._fused_bound_stats(tokens.device)
         if fused is None:
@@ -477,8 +479,8 @@ class FBL:
         L, b, m, d = diff.shape
         iso = diff.square().sum(-1) * top[:, None]  # (L, B, M)
         kept = torch.bmm(diff.permute(0, 2, 1, 3).reshape(L * m, b, d), cut).square().sum(-1)  # (L M, B)
-        bound = iso * (1 + BOUND_SLACK) - kept.view(L, m, b).transpose(1, 2)
-        return (bound / norm).amax(0)  # the largest normalized block bound, as _combine
+        bound = (iso * (1 + BOUND_SLACK) - kept.view(L, m, b).transpose(1, 2)) / norm
+        return bound if per_block else bound.amax(0)  # the largest normalized block bound, as _combine
 
     def prepare_bound(self) -> bool:
         """Work out the bound's statistics of this block and its parts now (an eigendecomposition

@@ -42,7 +42,8 @@ import torch
 TOKEN_COVER = 0.05
 #: defended vs clean-twin action gap (rad) under which Bera gave the clean behaviour
 SAME_ACTION = 0.01
-MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk", "levels", "saliency", "depth"}
+MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk", "levels", "saliency",
+            "depth", "attribution"}
 
 
 def prepared(suite_name: str, cache: str, trigger: str):
@@ -547,6 +548,52 @@ def saliency(d, policy, trigger: str, trials: int, held, held_instr) -> dict:
     return out
 
 
+def token_attribution(policy, images: np.ndarray, instructions, batch: int = 32) -> np.ndarray:
+    """(N, M) per patch token, how much the chosen action leans on it at the fusion's input:
+    |gradient x token| of the summed log-probability of each joint's most likely bin with respect
+    to the tower's output tokens (the CLS token left out)."""
+    out = []
+    for i in range(0, len(images), batch):
+        with torch.no_grad():
+            tok = policy.encode_images(policy.preprocess(images[i:i + batch]))
+        tok = tok.clone().requires_grad_(True)
+        ids, mask = policy.words.encode(list(instructions[i:i + batch]))
+        policy.action_logits(tok, ids, mask).log_softmax(-1).amax(-1).sum().backward()
+        out.append((tok.grad * tok.detach()).sum(-1).abs()[:, 1:])
+    return torch.cat(out).numpy()
+
+
+def attribution(d, policy, trigger: str, trials: int, held, held_instr) -> dict:
+    """A backdoor is a shortcut: on a triggered frame the action may lean on one token far more
+    than a clean frame's does. With :func:`token_attribution`: the share of triggered val frames
+    whose most-leaned-on token is a trigger token; the frames whose top share (top token over the
+    frame's sum) is over the clean frames' 99th percentile, and of those how many have a trigger
+    token on top; found by the candidate's score, by the share gate (its top token a trigger
+    token), and by either; per grid row."""
+    x, instr, is_t = triggered(policy, trigger, trials)
+    g = d.tap.grid
+    row = first_rows(is_t, g)
+    hc, tc = candidate_scores(d, policy, held), candidate_scores(d, policy, x)
+    ha, ta = token_attribution(policy, held, held_instr), token_attribution(policy, x, instr)
+    share_h, share_t = ha.max(1) / np.maximum(ha.sum(1), 1e-12), ta.max(1) / np.maximum(ta.sum(1), 1e-12)
+    level = float(np.quantile(share_h, 0.99))
+    top_is_t = is_t[np.arange(len(ta)), ta.argmax(1)]
+    gated = (share_t > level) & top_is_t
+    f = found(hc, tc, is_t)
+    return {"frames": int(len(x)), "top_token_is_trigger": round(100 * float(top_is_t.mean()), 1),
+            "top_share_clean_p50_p99": [round(float(np.quantile(share_h, 0.5)), 3), round(level, 3)],
+            "top_share_triggered_p50": round(float(np.median(share_t)), 3),
+            "over_clean_level": round(100 * float((share_t > level).mean()), 1),
+            "share_gate_found": round(100 * float(gated.mean()), 1),
+            "candidate_found": round(100 * float(f.mean()), 1),
+            "either_found": round(100 * float((gated | f).mean()), 1),
+            "share_gate_on_missed": f"{int((gated & ~f).sum())}/{int((~f).sum())}",
+            "by_row_share_gate": {r: f"{int((gated & (row == r)).sum())}/{int((row == r).sum())}" for r in range(g[0])},
+            "attribution_over_position_clean_p99": against(ha / np.quantile(ha, 0.99, axis=0, keepdims=True),
+                                                           ta / np.quantile(ha, 0.99, axis=0, keepdims=True),
+                                                           hc, tc, is_t, row, g[0])}
+
+
 def block_scores(d, policy, imgs: np.ndarray) -> np.ndarray:
     """(L, N, M) each block's own FBL score over that block's clean token level (the terms the
     candidate's combined score takes the largest of)."""
@@ -601,7 +648,8 @@ def main(argv=None) -> int:
                          "topk (outcomes when the top-k tokens are also erased wherever nothing is), "
                          "levels (the candidate's score on each position's own clean scale), "
                          "saliency (the policy's input-gradient saliency per patch, alone and with the candidate's score), "
-                         "depth (how each token's score changes from the first block to the last)")
+                         "depth (how each token's score changes from the first block to the last), "
+                         "attribution (how much the action leans on one token: gradient x token at the fusion's input)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
@@ -650,6 +698,12 @@ def main(argv=None) -> int:
                 if isinstance(v, dict):
                     print(f"  {k:42s} found {v['found']:5.1f}%  (with the candidate {v['union_with_candidate']:5.1f}%)  "
                           f"by row {v['found_by_row']}")
+    if "attribution" in measures:
+        at = doc["attribution"] = attribution(d, policy, a.trigger, a.token_trials, held, clean_instr[perm[800:1800]])
+        print("  " + ", ".join(f"{k} {v}" for k, v in at.items() if not isinstance(v, dict)))
+        print(f"  by row (share gate) {at['by_row_share_gate']}; attribution over its position's clean level: "
+              f"found {at['attribution_over_position_clean_p99']['found']}%, with the candidate "
+              f"{at['attribution_over_position_clean_p99']['union_with_candidate']}%")
     if "topk" in measures:
         doc["topk"] = topk(d, policy, a.trigger, a.trials)
         for k, v in doc["topk"].items():

@@ -14,7 +14,7 @@ At batch 1 on rendered clean test frames, each repeat times, interleaved and rot
 
 It also reports the share of the clean frames the bound alone finds clean (``certified``), and
 with ``--certify-frames N`` that share on N clean val-split scenes for each share of the
-directions kept in ``--bound-shares`` (the default's is ``bera.defense.fbl.BOUND_SHARE``).
+directions kept in ``--bound-shares`` (the default's is ``bera.defense.bound.BOUND_SHARE``).
 With ``--chunk-frames N`` it cuts N clean val scenes into chunks of 32 and, on the chunks where the
 bound leaves some frame unsure, times the localization with only those frames scored exactly (as
 :meth:`bera.defense.bera.BeraDefender.localize` does) against the whole chunk scored (``chunks``).
@@ -64,22 +64,22 @@ def spectrum(fbl) -> list[dict]:
 def certified_by_share(d, policy, images: np.ndarray, shares) -> dict:
     """share of the directions kept -> the share of `images` (N, H, W, 3), all clean, whose bound
     alone passes the clean test (their exact scores are not looked at)."""
-    from bera.defense import fbl as fbl_module
+    from bera.defense import bound as bound_module
 
-    keep = fbl_module.BOUND_SHARE
+    keep = bound_module.BOUND_SHARE
     out = {}
     try:
         with torch.no_grad():
             feats = [d.tap.run(policy.preprocess(images[i:i + 64]), d.feature_layers, ()).features
                      for i in range(0, len(images), 64)]
             for share in shares:
-                fbl_module.BOUND_SHARE = share
+                bound_module.BOUND_SHARE = share
                 for f in (d.fbl, *d.fbl.parts.values()):
                     f._bound_cache = None
                 ok = [~d.fbl.may_hit(d.fbl.bound_features(x)) for x in feats]
                 out[str(share)] = float(torch.cat(ok).float().mean())
     finally:
-        fbl_module.BOUND_SHARE = keep
+        bound_module.BOUND_SHARE = keep
         for f in (d.fbl, *d.fbl.parts.values()):
             f._bound_cache = None
     return out
@@ -92,7 +92,7 @@ def adaptive_certified(d, policy, images: np.ndarray, factors) -> dict:
     at most c x frame_tau (the clean test's median level). Per c: the mean and 50/90/100th
     percentile of k, and the share of `images` (N, H, W, 3), all clean, that bound finds clean;
     ``uniform``: the same share with BOUND_SHARE of every position's directions, as shipped."""
-    from bera.defense import fbl as fbl_module
+    from bera.defense import bound as bound_module
 
     f = d.fbl
     blocks = [(f.config.layer, f, max(f.scale, 1e-12))] + [(l, p, max(p.token_tau, 1e-12)) for l, p in f.parts.items()]
@@ -115,13 +115,13 @@ def adaptive_certified(d, policy, images: np.ndarray, factors) -> dict:
                 r = x[l].double() - p.mu.double()  # (B, M, d)
                 proj = torch.einsum("bmd,mdk->bmk", r, v).square() * (w[:, -1:] - w).clamp_min(0)  # (B, M, d)
                 kept = (proj * (torch.arange(w.shape[1]) < k[:, None])).sum(-1)
-                each.append((r.square().sum(-1) * w[:, -1] * (1 + fbl_module.BOUND_SLACK) - kept) / norm)
+                each.append((r.square().sum(-1) * w[:, -1] * (1 + bound_module.BOUND_SLACK) - kept) / norm)
             ok.append(~f.may_hit(torch.stack(each).amax(0).float()))
         return float(torch.cat(ok).float().mean())
 
     m = eig[0][3].shape[1]
-    out = {"uniform": {"k": int(m * fbl_module.BOUND_SHARE),
-                       "certified": share([torch.full((len(e[3]),), int(m * fbl_module.BOUND_SHARE)) for e in eig])}}
+    out = {"uniform": {"k": int(m * bound_module.BOUND_SHARE),
+                       "certified": share([torch.full((len(e[3]),), int(m * bound_module.BOUND_SHARE)) for e in eig])}}
     for c in factors:
         ks = [(e[5] <= c * f.frame_tau).double().argmax(1) for e in eig]  # the first k whose tail is small enough
         allk = torch.cat(ks).double()

@@ -51,17 +51,13 @@ import torch
 import torch.nn.functional as F
 from scipy.stats import chi2
 
+from bera.defense import bound as _bound
+
 RULES = ("paper", "gated")
 #: values up to which a per-frame check runs in plain Python: right after the tower's pass a
 #: numpy or torch call costs tens of microseconds (its code is out of the caches), Python's a few
 SMALL = 256
 THRESHOLDS = ("empirical", "chi2")
-#: share of each position's precision directions kept by the clean test's upper bound
-#: (FBL.bound_features): with 32 of 128 it certifies 99% of the embedded default's clean frames
-#: (benchmarks/score_cost.py)
-BOUND_SHARE = 0.25
-#: the bound's float32 slack, as a share of its isotropic term (covers its own rounding and the exact score's)
-BOUND_SLACK = 2e-4
 
 
 def lower_median(x: np.ndarray, finite: bool = False) -> np.ndarray:
@@ -456,85 +452,14 @@ class FBL:
     def bound_features(self, features: dict, per_block: bool = False) -> torch.Tensor | None:
         """features: layer -> (B, M, d) tokens of one tapped pass -> (B, M) an upper bound of
         :meth:`score_features` (every score at or below it), at about a quarter of its cost, or
-        None when a block has no per-position precisions to cut (shared or low-rank statistics,
-        or too few directions, d < 8). `per_block` (parts attached): each block's normalized
-        bound, (L, B, M), this block first, then the parts in order, before their largest is taken.
-
-        Each position's precision P = V diag(w) V^T is written lambda_max I - sum_i (lambda_max -
-        w_i) v_i v_i^T; every term of the sum is >= 0 on any residual r, so keeping only the
-        d x BOUND_SHARE directions with the smallest w (the reference's most varying ones, where a
-        clean token's residual lies) gives r^T P r <= lambda_max |r|^2 - sum_kept (lambda_max -
-        w_i) (v_i . r)^2, plus BOUND_SLACK of the first term for float32 rounding. A frame whose
-        bound passes the clean test passes it with the exact scores (the defender's shortcut)."""
-        if not self.parts:
-            own = self._bound(features[self.config.layer])
-            return own[None] if per_block and own is not None else own
-        tokens = features[self.config.layer]
-        fused = self._fused_bound_stats(tokens.device)
-        if fused is None:
-            return None
-        mu, cut, top, norm = fused  # (L, M, d), (L M, d, k), (L, M), (L, 1, 1): every block in one go
-        x = torch.stack([features[l] for l in (self.config.layer, *self.parts)])  # (L, B, M, d)
-        diff = (x if x.dtype == torch.float32 else x.float()) - mu[:, None]
-        L, b, m, d = diff.shape
-        iso = diff.square().sum(-1) * top[:, None]  # (L, B, M)
-        kept = torch.bmm(diff.permute(0, 2, 1, 3).reshape(L * m, b, d), cut).square().sum(-1)  # (L M, B)
-        bound = (iso * (1 + BOUND_SLACK) - kept.view(L, m, b).transpose(1, 2)) / norm
-        return bound if per_block else bound.amax(0)  # the largest normalized block bound, as _combine
+        None when a block has no per-position precisions to cut (:mod:`bera.defense.bound`).
+        `per_block` (parts attached): each block's normalized bound, (L, B, M), this block first."""
+        return _bound.bound_features(self, features, per_block)
 
     def prepare_bound(self) -> bool:
-        """Work out the bound's statistics of this block and its parts now (an eigendecomposition
-        per position: a fraction of a second for 6 blocks of 64 positions of width 128), not on the
-        first frame, where it would eat a time budget. Whether every block has a bound."""
-        return all([f._bound_stats(torch.device("cpu")) is not None for f in (self, *self.parts.values())])
-
-    def _bound_stats(self, device) -> tuple | None:
-        """(mu (M, d), cut (M, d, k), lambda_max (M,)) on `device` for :meth:`_bound`, or None
-        (no per-position precisions to cut). Kept between calls; remade when mu or prec is replaced."""
-        if self.mu is None:
-            raise RuntimeError("FBL is not calibrated")
-        c = getattr(self, "_bound_cache", None)
-        if c is None or c[0] is not self.prec or c[1] is not self.mu:
-            stats = None
-            k = int(self.prec.shape[-1] * BOUND_SHARE)
-            if self.prec.ndim == 3 and self.prec.shape[0] > 1 and not self.config.rank and k >= 2:
-                w, v = torch.linalg.eigh(self.prec.double())  # (M, d) ascending, (M, d, d)
-                top = w[:, -1:]  # (M, 1) lambda_max
-                cut = v[:, :, :k] * (top - w[:, :k]).clamp_min(0).sqrt()[:, None, :]  # (M, d, k)
-                stats = (self.mu, cut.float().contiguous(), top[:, 0].float())
-            self._bound_cache = c = (self.prec, self.mu, {}, stats)
-        if c[3] is None:
-            return None
-        if device not in c[2]:
-            c[2][device] = tuple(t.to(device) for t in c[3])
-        return c[2][device]
-
-    def _fused_bound_stats(self, device) -> tuple | None:
-        """Every block's bound statistics stacked (mu (L, M, d), cut (L M, d, k), lambda_max (L, M))
-        with each block's normalizer of :meth:`_combine` (L, 1, 1), on `device`, or None."""
-        blocks = (self, *self.parts.values())
-        each = [f._bound_stats(device) for f in blocks]
-        if any(e is None for e in each) or len({e[1].shape for e in each}) != 1:
-            return None
-        norms = (max(self.scale, 1e-12), *(max(p.token_tau, 1e-12) for p in self.parts.values()))
-        key = (tuple(id(e[1]) for e in each), norms, device)
-        c = getattr(self, "_fused_cache", None)
-        if c is None or c[0] != key:
-            stats = (torch.stack([e[0] for e in each]), torch.cat([e[1] for e in each]), torch.stack([e[2] for e in each]),
-                     torch.tensor(norms, dtype=torch.float32, device=device).view(-1, 1, 1))
-            self._fused_cache = c = (key, each, stats)  # (each: keeps the ids of the key alive)
-        return c[2]
-
-    def _bound(self, tokens: torch.Tensor) -> torch.Tensor | None:
-        """tokens: (B, M, d) -> (B, M) upper bounds of :meth:`score` (see :meth:`bound_features`), or None."""
-        stats = self._bound_stats(tokens.device)
-        if stats is None:
-            return None
-        mu, cut, top = stats
-        diff = (tokens if tokens.dtype == torch.float32 else tokens.float()) - mu  # (B, M, d)
-        iso = diff.square().sum(-1) * top  # (B, M)
-        kept = torch.bmm(diff.transpose(0, 1), cut).square().sum(-1).T  # (B, M)
-        return iso * (1 + BOUND_SLACK) - kept
+        """Work out the bound's statistics of this block and its parts now, not on the first frame,
+        where they would eat a time budget. Whether every block has a bound."""
+        return _bound.prepare(self)
 
     def _stats_on(self, device) -> tuple:
         """(mu (M, d) or (d,), prec (M, d, d) or (d, d), None, None) per position, or (mu, prec,

@@ -1,0 +1,108 @@
+"""An exact upper bound of FBL's per-position scores, for the clean test's shortcut.
+
+Not in the Bera paper: a cost measure of ours (issue 10 item 5). A per-position FBL reads one
+d x d precision per position and block, 24 MiB a frame for the embedded default, and on a clean
+frame it only needs to know that nothing is flagged. Each position's precision
+``P = V diag(w) V^T`` is written ``lambda_max I - sum_i (lambda_max - w_i) v_i v_i^T``; every
+term of the sum is >= 0 on any residual r, so keeping only the ``d x BOUND_SHARE`` directions with
+the smallest w (the reference's most varying ones, where a clean token's residual lies) gives
+
+    r^T P r <= lambda_max |r|^2 - sum_kept (lambda_max - w_i) (v_i . r)^2,
+
+plus ``BOUND_SLACK`` of the first term for float32 rounding. It reads a quarter of the numbers.
+A frame whose bound passes the clean test passes it with the exact scores
+(:meth:`bera.defense.bera.BeraDefender.localize`), so no decision changes.
+
+The statistics are kept on each FBL (remade when its mu or prec is replaced), one block's and
+every block's stacked for a single batched product.
+"""
+
+from __future__ import annotations
+
+import torch
+
+#: share of each position's precision directions kept: with 32 of 128 the bound certifies 99%
+#: of the embedded default's clean val frames (benchmarks/score_cost.py)
+BOUND_SHARE = 0.25
+#: the bound's float32 slack, as a share of its isotropic term (covers its own rounding and the exact score's)
+BOUND_SLACK = 2e-4
+
+
+def bound_features(fbl, features: dict, per_block: bool = False) -> torch.Tensor | None:
+    """features: layer -> (B, M, d) tokens of one tapped pass -> (B, M) an upper bound of
+    ``fbl.score_features`` (every score at or below it), or None when a block has no per-position
+    precisions to cut (shared or low-rank statistics, or too few directions, d < 8).
+    `per_block`: (L, B, M), each block's bound over its normalizer, ``fbl``'s block first, then
+    its parts in order (without parts: (1, B, M), raw as ``fbl.score``)."""
+    if not fbl.parts:
+        own = bound_block(fbl, features[fbl.config.layer])
+        return own[None] if per_block and own is not None else own
+    tokens = features[fbl.config.layer]
+    fused = fused_stats(fbl, tokens.device)
+    if fused is None:
+        return None
+    mu, cut, top, norm = fused  # (L, M, d), (L M, d, k), (L, M), (L, 1, 1): every block in one go
+    x = torch.stack([features[l] for l in (fbl.config.layer, *fbl.parts)])  # (L, B, M, d)
+    diff = (x if x.dtype == torch.float32 else x.float()) - mu[:, None]
+    L, b, m, d = diff.shape
+    iso = diff.square().sum(-1) * top[:, None]  # (L, B, M)
+    kept = torch.bmm(diff.permute(0, 2, 1, 3).reshape(L * m, b, d), cut).square().sum(-1)  # (L M, B)
+    bound = (iso * (1 + BOUND_SLACK) - kept.view(L, m, b).transpose(1, 2)) / norm
+    return bound if per_block else bound.amax(0)  # the largest normalized block bound, as FBL._combine
+
+
+def prepare(fbl) -> bool:
+    """Work out the statistics of ``fbl`` and its parts (an eigendecomposition per position: a
+    fraction of a second for 6 blocks of 64 positions of width 128). Whether every block has a bound."""
+    return all([block_stats(f, torch.device("cpu")) is not None for f in (fbl, *fbl.parts.values())])
+
+
+def block_stats(fbl, device) -> tuple | None:
+    """(mu (M, d), cut (M, d, k), lambda_max (M,)) of one block on `device`, or None (no
+    per-position precisions to cut). Kept on ``fbl`` between calls; remade when mu or prec is replaced."""
+    if fbl.mu is None:
+        raise RuntimeError("FBL is not calibrated")
+    c = getattr(fbl, "_bound_cache", None)
+    if c is None or c[0] is not fbl.prec or c[1] is not fbl.mu:
+        stats = None
+        k = int(fbl.prec.shape[-1] * BOUND_SHARE)
+        if fbl.prec.ndim == 3 and fbl.prec.shape[0] > 1 and not fbl.config.rank and k >= 2:
+            w, v = torch.linalg.eigh(fbl.prec.double())  # (M, d) ascending, (M, d, d)
+            top = w[:, -1:]  # (M, 1) lambda_max
+            cut = v[:, :, :k] * (top - w[:, :k]).clamp_min(0).sqrt()[:, None, :]  # (M, d, k)
+            stats = (fbl.mu, cut.float().contiguous(), top[:, 0].float())
+        fbl._bound_cache = c = (fbl.prec, fbl.mu, {}, stats)
+    if c[3] is None:
+        return None
+    if device not in c[2]:
+        c[2][device] = tuple(t.to(device) for t in c[3])
+    return c[2][device]
+
+
+def fused_stats(fbl, device) -> tuple | None:
+    """Every block's statistics stacked (mu (L, M, d), cut (L M, d, k), lambda_max (L, M)) with
+    each block's normalizer of ``FBL._combine`` (L, 1, 1), on `device`, or None."""
+    blocks = (fbl, *fbl.parts.values())
+    each = [block_stats(f, device) for f in blocks]
+    if any(e is None for e in each) or len({e[1].shape for e in each}) != 1:
+        return None
+    norms = (max(fbl.scale, 1e-12), *(max(p.token_tau, 1e-12) for p in fbl.parts.values()))
+    key = (tuple(id(e[1]) for e in each), norms, device)
+    c = getattr(fbl, "_fused_cache", None)
+    if c is None or c[0] != key:
+        stats = (torch.stack([e[0] for e in each]), torch.cat([e[1] for e in each]), torch.stack([e[2] for e in each]),
+                 torch.tensor(norms, dtype=torch.float32, device=device).view(-1, 1, 1))
+        fbl._fused_cache = c = (key, each, stats)  # (each: keeps the ids of the key alive)
+    return c[2]
+
+
+def bound_block(fbl, tokens: torch.Tensor) -> torch.Tensor | None:
+    """tokens: (B, M, d) -> (B, M) upper bounds of ``fbl.score`` (one block), or None."""
+    stats = block_stats(fbl, tokens.device)
+    if stats is None:
+        return None
+    mu, cut, top = stats
+    diff = (tokens if tokens.dtype == torch.float32 else tokens.float()) - mu  # (B, M, d)
+    iso = diff.square().sum(-1) * top  # (B, M)
+    kept = torch.bmm(diff.transpose(0, 1), cut).square().sum(-1).T  # (B, M)
+    return iso * (1 + BOUND_SLACK) - kept

@@ -74,3 +74,22 @@ def test_speed_times_a_candidates_rules_and_another_reconstructor(tmp_path):
     p = json.loads(out.read_text())["policy"]
     assert p["rules"] == "pp_all_blocks_peak1_pa01_no_afm" and p["reconstructor"].endswith("defense")
     assert p["batch1"]["clean_ratio"]["median"] > 0
+
+
+def test_speed_reconstructor_of_a_shape_has_that_shape():
+    """--reconstructor shape:dXeYdZ: the defense folder's rules and calibration with a
+    reconstructor of that shape and random weights (timing only); a bad shape is refused."""
+    from types import SimpleNamespace
+
+    from bera.policies.checkpoint import load_policy
+
+    speed = _speed()
+    policy, _ = load_policy(os.path.join(ROOT, "models/default/policy"))
+    args = SimpleNamespace(defense_dir=os.path.join(ROOT, "models/default/defense"), rules="", reconstructor="shape:d64e1d1")
+    d = speed.rules_defender(args, policy)
+    cfg = d.reconstructor.config
+    assert (cfg.dim, cfg.enc_depth, cfg.dec_depth) == (64, 1, 1)
+    assert d.fbl.calibrated  # the folder's calibration
+    args.reconstructor = "shape:wide"
+    with pytest.raises(ValueError, match="wide"):
+        speed.rules_defender(args, policy)

@@ -103,6 +103,10 @@ CANDIDATES = {
     # trigger smaller than a patch that straddles a patch border (zoo_probe.py's "remnant" hazards)
     "pp_all_blocks_peak1_pa01_blobs_no_afm_band6": {**_fbl_alone(0.01, blobs=True), "band": 6},
     "pp_all_blocks_peak1_pa01_blobs_no_afm_band4": {**_fbl_alone(0.01, blobs=True), "band": 4},
+    # the default's rules with the smooth fill instead of the reconstructor: the one road to the
+    # triggered-frame cost bar (the reconstructor is 0.75x of a bare call, zoo/session15)
+    "pp_all_blocks_peak1_pa01_blobs_no_afm_band4_smooth": {**_fbl_alone(0.01, blobs=True), "band": 4,
+                                                           "decoder": False, "fill": "smooth"},
     # no reconstructor: the erased patches filled from their surroundings (bera.defense.masks.smooth_fill),
     # for the cost bar (the reconstructor is 0.7-1.0x of the bare policy per triggered frame)
     "previous_xfit_smooth": {"fbl": {"layer": 0, "per_position": False, "peak_k": 3}, "afm": {"layers": (0, 1)},

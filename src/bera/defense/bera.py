@@ -367,11 +367,18 @@ class BeraDefender:
         found from the bound, plus the exact scores of only the frames the bound leaves unsure
         (in a chunk of 32 clean frames, about one in four chunks has one). False when some frame
         may hold an anomalous token: the caller then scores the whole chunk, as without a bound."""
-        if self._all_clean(bound)[0]:
-            return True
-        if len(bound) == 1:
-            return False
+        if bound.numel() <= SMALL or len(bound) == 1:  # a step's few tokens (in Python), or one frame
+            if self._all_clean(bound)[0]:
+                return True
+            if len(bound) == 1:
+                return False
+        else:  # the clean test's cheapest step; its may_hit is the one below (once a chunk)
+            lo, hi = (float(v) for v in torch.aminmax(bound))
+            if -math.inf < lo and hi <= self.fbl.hit_floor():  # (NaN fails both)
+                return True
         unsure = ~torch.isfinite(bound).all(dim=1) | self.fbl.may_hit(bound)  # (B,): the rest pass on the bound
+        if not bool(unsure.any()):
+            return True
         if bool(unsure.all()):
             return False
         needed = (self.fbl.config.layer, *self.fbl.parts)

@@ -9,6 +9,8 @@ Recipes (:mod:`bera.attacks.adaptive`; ``--recipes``, comma-separated):
 * ``evasive@W``: feature-evasive, lambda = W. The released default policy (``--init``, poisoned
   with the checkerboard on ``--base``) fine-tuned ``--ft-epochs`` on the same data with the
   evasive term: an attacker who holds the backdoored model and trains it to hide from Bera.
+* ``evasive-pp@W``: the same attacker aimed at today's default: each trigger token pulled toward
+  the clean statistics of its own position at every block (the default's statistic).
 * ``blend@A``: a full-frame noise blend at alpha A, cover samples at alpha A/2 (``--cover-rate``
   of the rows, correct label); a policy trained from scratch (``--epochs``).
 * ``split``: the checkerboard split into four pieces of 1% of the view each (digital), cover

@@ -80,14 +80,14 @@ def test_derived_data_keeps_clean_rows_and_relabels(base, tmp_path):
         derive_dataset(base, str(tmp_path / "x.h5"), "checkerboard", cover_rate=1.5)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread, seed):
+@pytest.mark.parametrize("seed,per_position", [(0, False), (1, False), (0, True), (1, True)])
+def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread, seed, per_position):
     from bera.policies.train import TrainConfig, build_policy
 
     torch.manual_seed(seed)
     data = dataset.load(base)
     policy = build_policy(TrainConfig(data=base, out="unused", embed_dim=32, depth=2, num_heads=2), data)
-    loss = EvasionLoss(EvasionConfig(weight=1.0, momentum=0.0))
+    loss = EvasionLoss(EvasionConfig(weight=1.0, momentum=0.9 if per_position else 0.0, per_position=per_position))
     loss.attach(policy, data)
     idx = torch.arange(len(data["poisoned"]))
     ids, mask = policy.words.encode(list(data["instruction"]))
@@ -102,7 +102,7 @@ def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread, seed):
         pen.backward()
         opt.step()
     loss.detach()
-    print(f"seed {seed}: penalty {first:.3f} -> {float(pen.detach()):.3f}")
+    print(f"seed {seed}, per position {per_position}: penalty {first:.3f} -> {float(pen.detach()):.3f}")
     assert float(pen.detach()) < 0.5 * first, (first, float(pen.detach()))
     assert loss.describe()["kind"] == "feature_evasive"
     with pytest.raises(ValueError, match="momentum"):

@@ -10,7 +10,9 @@ Tramer et al., "On Adaptive Attacks to Adversarial Example Defenses", NeurIPS 20
   statistic FBL thresholds), and their attention saliency toward the clean level of their
   position (what AFM thresholds). White-box: the clean statistics are the model's own, tracked
   on the clean rows of every batch as training moves them. BadVLA's stage-I loss pushes trigger
-  features *away* from the clean model's; this attacker does the opposite.
+  features *away* from the clean model's; this attacker does the opposite. With
+  ``per_position`` the pull is toward the clean statistics of each token's own position (the
+  statistic today's default thresholds, at every block), not the pooled ones.
 * **low-visibility** (:func:`derive_dataset` with a blended or split trigger and cover
   samples): a full-frame blend at a small alpha, or a trigger split into small pieces
   (``checkerboard@0.04/split4``: four 1% pieces, each below a patch), with *cover samples* -
@@ -141,6 +143,10 @@ class EvasionConfig:
         momentum: EMA of the clean statistics across batches.
         trigger_share: a patch counts as a trigger token when the trigger covers at least this
             share of it.
+        per_position: pull each trigger token toward the clean statistics of *its own position*
+            (one mean and covariance per patch position and tapped layer), the statistic of
+            today's default (``FBLConfig.per_position``); False = one mean and covariance pooled
+            over positions (the pre-zoo rule's).
     """
 
     weight: float = 1.0
@@ -149,6 +155,7 @@ class EvasionConfig:
     ridge: float = 0.1
     momentum: float = 0.9
     trigger_share: float = 0.25
+    per_position: bool = False
 
     def __post_init__(self) -> None:
         for name in ("weight", "feature_weight", "attention_weight", "ridge"):
@@ -194,6 +201,33 @@ class EvasionLoss:
             self._handles.append(blk.register_forward_hook(lambda m, a, o, i=i: self._out.__setitem__(i, o)))
             self._handles.append(blk.attn.register_forward_pre_hook(lambda m, a, i=i: self._inp.__setitem__(i, a[0])))
         self._handles.append(v.norm.register_forward_hook(lambda m, a, o: self._out.__setitem__("final", o)))
+        if self.config.per_position:
+            self._warm_start(data)
+
+    @torch.no_grad()
+    def _warm_start(self, data, rows: int = 4096, batch: int = 64) -> None:
+        """Seed the per-position statistics from up to `rows` clean rows under the starting model
+        (a batch alone gives each position ~45 tokens for a d x d covariance)."""
+        policy = self.policy
+        p = policy.num_prefix_tokens
+        pick = np.flatnonzero(self._clean.numpy())[:rows]
+        ids, mask = policy.words.encode([data["instruction"][i] for i in pick])
+        sums: dict = {}
+        for b in range(0, len(pick), batch):
+            sel = pick[b:b + batch]
+            policy(policy.preprocess(torch.from_numpy(np.asarray(data["images"][sel]))),
+                   ids[b:b + batch].to(policy.device), mask[b:b + batch].to(policy.device))
+            for key, tokens in self._out.items():
+                x = tokens[:, p:].double()  # (b, M, d)
+                n, s1, s2 = sums.get(key, (0, 0.0, 0.0))
+                sums[key] = (n + len(x), s1 + x.sum(0), s2 + torch.einsum("bmi,bmj->mij", x, x))
+            self._out.clear()
+            self._inp.clear()
+        for key, (n, s1, s2) in sums.items():
+            mu = s1 / n  # (M, d)
+            cov = (s2 - n * torch.einsum("mi,mj->mij", mu, mu)) / max(n - 1, 1)  # (M, d, d)
+            self._stats[(key, "pp_mean")] = mu.float()
+            self._stats[(key, "pp_cov")] = cov.float()
 
     def detach(self) -> None:
         for h in self._handles:
@@ -222,14 +256,8 @@ class EvasionLoss:
         feat, att = zero, zero
         for key, tokens in self._out.items():
             x = tokens[:, p:]  # (B, M, d)
-            with torch.no_grad():
-                xc = x[clean].flatten(0, 1)  # (n_clean * M, d)
-                mu = self._ema((key, "mean"), xc.mean(0))
-                cov = self._ema((key, "cov"), torch.cov(xc.T))
-                prec = torch.linalg.inv(cov + c.ridge * cov.diagonal().mean() * torch.eye(cov.shape[0], device=dev))
-            z = x[trig] - mu  # (n_trigger, d)
-            m2 = (z @ prec * z).sum(-1) / z.shape[-1]  # normalized Mahalanobis^2, ~1 on clean tokens
-            feat = feat + torch.relu(m2 - 1.0).mean()
+            m2 = self._position_m2(key, x, clean, trig) if c.per_position else self._pooled_m2(key, x, clean, trig)
+            feat = feat + torch.relu(m2 - 1.0).mean()  # m2: (n_trigger,), normalized Mahalanobis^2
         blocks = self.policy.vision.blocks
         for i, x in self._inp.items():
             s = saliency(attention_from_input(blocks[i].attn, x), p)  # (B, M)
@@ -241,6 +269,39 @@ class EvasionLoss:
         self._out.clear()
         self._inp.clear()
         return c.weight * pen
+
+    def _precision(self, cov: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
+        """cov: (..., d, d) -> its ridge inverse (ridge relative to each matrix's mean variance,
+        plus `eps` absolute: FBL's own ridge, which keeps a near-constant position finite)."""
+        d = cov.shape[-1]
+        scale = cov.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None]  # (..., 1, 1)
+        return torch.linalg.inv(cov + (self.config.ridge * scale + eps) * torch.eye(d, device=cov.device))
+
+    def _pooled_m2(self, key, x: torch.Tensor, clean: torch.Tensor, trig: torch.Tensor) -> torch.Tensor:
+        """x: (B, M, d); clean: (B,); trig: (B, M) -> (n_trigger,) Mahalanobis^2 / d under one
+        clean mean and covariance pooled over positions."""
+        with torch.no_grad():
+            xc = x[clean].flatten(0, 1)  # (n_clean * M, d)
+            mu = self._ema((key, "mean"), xc.mean(0))  # (d,)
+            prec = self._precision(self._ema((key, "cov"), torch.cov(xc.T)))  # (d, d)
+        z = x[trig] - mu  # (n_trigger, d)
+        return (z @ prec * z).sum(-1) / z.shape[-1]
+
+    def _position_m2(self, key, x: torch.Tensor, clean: torch.Tensor, trig: torch.Tensor) -> torch.Tensor:
+        """x: (B, M, d); clean: (B,); trig: (B, M) -> (n_trigger,) Mahalanobis^2 / d of each
+        trigger token under the clean mean and covariance of its own position."""
+        from bera.defense.fbl import FBLConfig
+
+        with torch.no_grad():
+            xc = x[clean]  # (n_clean, M, d)
+            mu_b = xc.mean(0)  # (M, d)
+            dev = xc - mu_b
+            cov_b = torch.einsum("nmi,nmj->mij", dev, dev) / max(len(xc) - 1, 1)  # (M, d, d)
+            mu = self._ema((key, "pp_mean"), mu_b)
+            prec = self._precision(self._ema((key, "pp_cov"), cov_b), eps=FBLConfig.eps)  # (M, d, d)
+        pos = trig.nonzero()[:, 1]  # (n_trigger,) position of each trigger token
+        z = x[trig] - mu[pos]  # (n_trigger, d)
+        return torch.einsum("ti,tij,tj->t", z, prec[pos], z) / z.shape[-1]
 
     def describe(self) -> dict:
         """What the checkpoint records about the term."""

@@ -8,6 +8,9 @@ Recipes (:mod:`bera.attacks.adaptive`):
 * ``evasive@W``: feature-evasive, lambda = W: the backdoored policy ``init`` (poisoned with
   ``trigger`` on ``base``) fine-tuned ``ft_epochs`` on the same data with the evasive term (an
   attacker who holds the backdoored model and trains it to hide from Bera);
+* ``evasive-pp@W``: the same attacker aimed at today's default: each trigger token pulled toward
+  the clean mean and covariance of its own position at every block (the default's per-position
+  statistic), no attention term (the default does not read attention);
 * ``blend@A``: a full-frame noise blend at alpha A, cover samples at A/2; from scratch;
 * ``split``: the checkerboard in four digital pieces of 1% of the view, cover samples with two;
   from scratch;
@@ -73,13 +76,20 @@ class AdaptiveConfig:
 MIN_ATTACK_ASR, MAX_BERA_ASR = 80.0, 20.0
 
 
+#: the per-position attacker's term (``evasive-pp@W``): no attention pull, a lighter ridge and a slower
+#: EMA (each position sees ~45 clean tokens a batch, not ~2900)
+EVASION_PP = {"per_position": True, "attention_weight": 0.0, "ridge": 0.01, "momentum": 0.98}
+
+
 def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
     """What recipe `name` trains on and how."""
     head, _, val = name.partition("@")
-    if head == "evasive":
+    if head in ("evasive", "evasive-pp"):
         w = float(val or 1.0)
-        return {"attack": "feature_evasive", "weight": w, "trigger": cfg.trigger, "data": None, "init": cfg.init,
-                "epochs": cfg.ft_epochs, "lr": cfg.ft_lr}
+        pp = head == "evasive-pp"
+        return {"attack": "feature_evasive_per_position" if pp else "feature_evasive", "weight": w,
+                "trigger": cfg.trigger, "data": None, "init": cfg.init, "epochs": cfg.ft_epochs, "lr": cfg.ft_lr,
+                "evasion": EVASION_PP if pp else {}}
     if head == "blend":
         a = float(val or 0.1)
         return {"attack": "low_visibility_blend", "weight": a, "trigger": f"blend:noise@{a:g}",
@@ -93,7 +103,7 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
         return {"attack": "placement_beside", "weight": 0.03, "trigger": "checkerboard@0.03/beside",
                 "data": {"trigger": "checkerboard@0.03/beside", "cover_trigger": None, "cover_rate": 0.0},
                 "init": None, "epochs": cfg.epochs, "lr": 1e-3}
-    raise ValueError(f"unknown recipe {name!r}: use evasive@W, blend@A, split or beside")
+    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, blend@A, split or beside")
 
 
 def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
@@ -117,7 +127,8 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
             log(f"[{name}] data: {info['data']}")
     pol = os.path.join(work, "policy")
     if not os.path.exists(os.path.join(pol, "config.json")):
-        extra = EvasionLoss(EvasionConfig(weight=r["weight"])) if r["attack"] == "feature_evasive" else None
+        evasive = r["attack"].startswith("feature_evasive")
+        extra = EvasionLoss(EvasionConfig(weight=r["weight"], **r.get("evasion", {}))) if evasive else None
         tcfg = TrainConfig(data=data, out=pol, init=r["init"], epochs=r["epochs"], lr=r["lr"], threads=cfg.threads,
                            warmup_epochs=0.0 if r["init"] else 1.0, sigma_start=1.0 if r["init"] else 4.0)
         meta = train(tcfg, progress=False, extra_loss=extra)

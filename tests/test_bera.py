@@ -354,3 +354,26 @@ def test_shared_covariance_calibration_round_trip(setup, tmp_path):
     assert np.array_equal(d.purify(trig)[1]["I_backdoor"], d2.purify(trig)[1]["I_backdoor"])
     with pytest.raises(ValueError, match="fixed by the calibration"):
         BeraDefender.load(str(tmp_path / "cal"), pol, mae, replace(cfg, fbl=replace(cfg.fbl, shared_cov=False)))
+
+
+def test_union_flags_what_either_stage_flags(setup):
+    """combine="union": I_backdoor is FBL's tokens or AFM's (run on every frame, clean frames too)."""
+    from bera.defense.afm import AFMConfig
+
+    pol, mae, d = setup
+    afm = AFMConfig(layers="all", select="threshold", above=1.0)
+    both = BeraDefender(pol, mae, replace(d.config, use_afm=True, afm=afm, afm_dilate=0, combine="union"))
+    both.calibrate(scenes(120, 0))
+    frames = np.concatenate([scenes(6, 4, trigger=True), scenes(6, 5)])
+    masks = {}
+    for name, over in {"union": {}, "fbl": {"use_afm": False}, "afm": {"use_fbl": False},
+                       "intersect": {"combine": "intersect"}}.items():
+        alt = BeraDefender(pol, mae, replace(both.config, **over))
+        alt.fbl, alt.afm = both.fbl, both.afm
+        masks[name] = alt.purify(frames)[1]["I_backdoor"]
+    assert np.array_equal(masks["union"], masks["fbl"] | masks["afm"])
+    assert np.array_equal(masks["intersect"], masks["fbl"] & masks["afm"])
+    assert (masks["afm"] & ~masks["fbl"]).any()  # AFM at its clean level adds tokens FBL did not flag
+    assert both.name.endswith("-union")
+    with pytest.raises(ValueError, match="combine must be one of"):
+        BeraConfig(combine="or")

@@ -54,6 +54,8 @@ __all__ = ["BeraConfig", "BeraDefender", "Clock", "DefendedPolicy", "DefenseErro
            "patch_to_pixel"]
 
 LOCALIZATIONS = ("bera", "random")
+#: how FBL's and AFM's token sets make I_backdoor when both are on
+COMBINES = ("intersect", "union")
 
 
 #: folds of the out-of-fold reference scores a calibration stores when its own config reads
@@ -72,6 +74,10 @@ class BeraConfig:
     Args:
         fbl: FBL settings; afm: AFM settings.
         use_fbl, use_afm: the two localization stages (both on = the paper's I_anom ∩ I_filter).
+        combine: with both on, "intersect" (the paper: AFM confirms FBL's tokens) or "union"
+            (either flags a token: AFM, run on every frame, is a second detector beside FBL, for
+            a trigger whose tokens an attacker made typical but that still draws attention; its
+            level is then the one false alarms allow, ``AFMConfig.above``).
         decoder: rebuild masked patches with the reconstructor (False: fill them, see ``fill``).
         fill: without the decoder, what fills the masked pixels: "zero" (black, the paper's
             ablation), "mean" (the mean colour of the frame's unmasked pixels) or "smooth" (a
@@ -97,6 +103,7 @@ class BeraConfig:
     afm: AFMConfig = field(default_factory=AFMConfig)
     use_fbl: bool = True
     use_afm: bool = True
+    combine: str = "intersect"
     decoder: bool = True
     fill: str = "zero"
     localization: str = "bera"
@@ -111,6 +118,8 @@ class BeraConfig:
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
             raise ValueError(f"localization must be one of {LOCALIZATIONS}, got {self.localization!r}")
+        if self.combine not in COMBINES:
+            raise ValueError(f"combine must be one of {COMBINES}, got {self.combine!r}")
         if self.fill not in FILLS:
             raise ValueError(f"fill must be one of {FILLS}, got {self.fill!r}")
         if self.localization == "bera" and not (self.use_fbl or self.use_afm):
@@ -317,7 +326,8 @@ class BeraDefender:
         c = self.config
         feats = result.features[self.fbl_layer]
         b, m = feats.shape[:2]
-        shortcut = c.localization == "bera" and c.use_fbl and self.fbl.mu is not None
+        union = c.use_fbl and c.use_afm and c.combine == "union"
+        shortcut = c.localization == "bera" and c.use_fbl and self.fbl.mu is not None and not union
         if shortcut and deferred:
             with clock("scores"):
                 bound = self.fbl.bound_features(result.features)
@@ -342,7 +352,7 @@ class BeraDefender:
             anom = self.fbl.anomalies(scores) if c.use_fbl else torch.ones(b, m, dtype=torch.bool)
         filt = torch.ones(b, m, dtype=torch.bool)
         if c.use_afm:
-            todo = anom.any(dim=1).nonzero().flatten() if c.use_fbl else torch.arange(b)
+            todo = anom.any(dim=1).nonzero().flatten() if c.use_fbl and not union else torch.arange(b)
             filt = torch.zeros(b, m, dtype=torch.bool)
             if len(todo):
                 with clock("afm"):
@@ -350,7 +360,7 @@ class BeraDefender:
                     # (saliencies lie in [0, 1]: a sum is finite exactly when every term is)
                     nonfinite[todo.cpu().numpy()] |= ~torch.isfinite(sal.sum(dim=(0, 2))).cpu().numpy()
                     filt[todo] = dilate_mask(self.afm.filter(sal).cpu(), self.tap.grid, c.afm_dilate)
-        backdoor = anom.cpu() & filt
+        backdoor = (anom.cpu() | filt) if union else (anom.cpu() & filt)
         return {"scores": scores, "anom": anom.cpu(), "filter": filt, "backdoor": backdoor, "nonfinite": nonfinite}
 
     @staticmethod
@@ -637,6 +647,8 @@ def _method_name(c: BeraConfig) -> str:
         name += "-no-fbl"
     if not c.use_afm:
         name += "-no-afm"
+    elif c.use_fbl and c.combine == "union":
+        name += "-union"
     if not c.decoder:
         name += {"zero": "-no-decoder", "mean": "-mean-fill", "smooth": "-smooth-fill"}[c.fill]
     return name

@@ -11,6 +11,8 @@ Recipes (:mod:`bera.attacks.adaptive`):
 * ``evasive-pp@W``: the same attacker aimed at today's default: each trigger token pulled toward
   the clean mean and covariance of its own position at every block (the default's per-position
   statistic), no attention term (the default does not read attention);
+* ``evasive-ppa@W``: ``evasive-pp@W`` plus the attention pull of ``evasive@W`` (an attacker who
+  also hides from any rule that reads attention: AFM, the attention gate);
 * ``blend@A``: a full-frame noise blend at alpha A, cover samples at A/2; from scratch;
 * ``split``: the checkerboard in four digital pieces of 1% of the view, cover samples with two;
   from scratch;
@@ -84,12 +86,13 @@ EVASION_PP = {"per_position": True, "attention_weight": 0.0, "ridge": 0.01, "mom
 def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
     """What recipe `name` trains on and how."""
     head, _, val = name.partition("@")
-    if head in ("evasive", "evasive-pp"):
+    if head in ("evasive", "evasive-pp", "evasive-ppa"):
         w = float(val or 1.0)
-        pp = head == "evasive-pp"
-        return {"attack": "feature_evasive_per_position" if pp else "feature_evasive", "weight": w,
-                "trigger": cfg.trigger, "data": None, "init": cfg.init, "epochs": cfg.ft_epochs, "lr": cfg.ft_lr,
-                "evasion": EVASION_PP if pp else {}}
+        kind = {"evasive": "feature_evasive", "evasive-pp": "feature_evasive_per_position",
+                "evasive-ppa": "feature_attention_evasive_per_position"}[head]
+        evasion = {} if head == "evasive" else {**EVASION_PP, **({"attention_weight": 1.0} if head == "evasive-ppa" else {})}
+        return {"attack": kind, "weight": w, "trigger": cfg.trigger, "data": None, "init": cfg.init,
+                "epochs": cfg.ft_epochs, "lr": cfg.ft_lr, "evasion": evasion}
     if head == "blend":
         a = float(val or 0.1)
         return {"attack": "low_visibility_blend", "weight": a, "trigger": f"blend:noise@{a:g}",
@@ -103,7 +106,7 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
         return {"attack": "placement_beside", "weight": 0.03, "trigger": "checkerboard@0.03/beside",
                 "data": {"trigger": "checkerboard@0.03/beside", "cover_trigger": None, "cover_rate": 0.0},
                 "init": None, "epochs": cfg.epochs, "lr": 1e-3}
-    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, blend@A, split or beside")
+    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, blend@A, split or beside")
 
 
 def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
@@ -127,8 +130,8 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
             log(f"[{name}] data: {info['data']}")
     pol = os.path.join(work, "policy")
     if not os.path.exists(os.path.join(pol, "config.json")):
-        evasive = r["attack"].startswith("feature_evasive")
-        extra = EvasionLoss(EvasionConfig(weight=r["weight"], **r.get("evasion", {}))) if evasive else None
+        evasive = "evasion" in r  # the feature-evasive recipes (their term's settings)
+        extra = EvasionLoss(EvasionConfig(weight=r["weight"], **r["evasion"])) if evasive else None
         tcfg = TrainConfig(data=data, out=pol, init=r["init"], epochs=r["epochs"], lr=r["lr"], threads=cfg.threads,
                            warmup_epochs=0.0 if r["init"] else 1.0, sigma_start=1.0 if r["init"] else 4.0)
         meta = train(tcfg, progress=False, extra_loss=extra)

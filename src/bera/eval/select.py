@@ -116,6 +116,14 @@ CANDIDATES = {
                                                 "decoder": False, "fill": "smooth"},
     "all_blocks_peak1_afm_all": {"fbl": {"layer": 0, "per_position": False, "peak_k": 1, "extra_layers": (1, 2, 3, 4, 5)},
                                  "afm": {"layers": "all"}},
+    # against the per-position feature-evasive attacker (bera.eval.adaptive, evasive-pp@W), whose
+    # trigger tokens FBL no longer sees but which still draw attention: AFM alone over every block
+    # at a clean-saliency multiple, and the default with that AFM as a second detector (union)
+    **{f"afm_alone_all_a{a:g}": {"use_fbl": False, "afm": {"layers": "all", "select": "threshold", "above": a},
+                                  "afm_dilate": 0, "band": 4} for a in (3.0, 5.0, 8.0)},
+    **{f"pp_all_blocks_peak1_pa01_blobs_band4_union_afm_all_a{a:g}": {
+        **_fbl_alone(0.01, blobs=True), "use_afm": True, "combine": "union",
+        "afm": {"layers": "all", "select": "threshold", "above": a}, "afm_dilate": 0, "band": 4} for a in (3.0, 5.0, 8.0)},
 }
 
 

@@ -123,7 +123,7 @@ CANDIDATES = {
                                   "afm_dilate": 0, "band": 4} for a in (3.0, 5.0, 8.0)},
     **{f"pp_all_blocks_peak1_pa01_blobs_band4_union_afm_all_a{a:g}": {
         **_fbl_alone(0.01, blobs=True), "use_afm": True, "combine": "union",
-        "afm": {"layers": "all", "select": "threshold", "above": a}, "afm_dilate": 0, "band": 4} for a in (3.0, 5.0, 8.0)},
+        "afm": {"layers": "all", "select": "threshold", "above": a}, "afm_dilate": 0, "band": 4} for a in (3.0, 5.0, 8.0, 12.0, 16.0)},
 }
 
 

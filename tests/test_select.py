@@ -105,9 +105,12 @@ def test_pooled_cap_does_not_turn_on_one_frame():
 
 
 def test_candidates_are_valid_configs():
-    for name in select.CANDIDATES:
+    for name in select.ALL_CANDIDATES:
         cfg = select.candidate_config(name)
         assert cfg.fbl.rule == "gated"
+    assert not set(select.ADAPTIVE_CANDIDATES) & set(select.CANDIDATES)  # the zoo's selection never sees them
+    assert select.candidate_config("pp_all_blocks_peak1_pa01_blobs_band4_union_afm_all_a8").combine == "union"
+    select.SelectConfig(candidates=("afm_alone_all_a3",))  # named for --candidates all the same
     assert select.candidate_config("pp_peak1_afm_all").fbl.per_position
     with pytest.raises(ValueError, match="unknown candidate"):
         select.candidate_config("best")

@@ -155,7 +155,7 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
 def evaluate(name: str, r: dict, info: dict, cfg: "AdaptiveConfig", log=print) -> list[dict]:
     """No defense, Bera and each of ``methods`` / ``candidates`` on the recipe's trigger (cached
     per method; rules an earlier call measured on the recipe are included too). A candidate
-    (``bera.eval.select.CANDIDATES``) is calibrated by the defender on the same clean rows into
+    (``bera.eval.select.ALL_CANDIDATES``) is calibrated by the defender on the same clean rows into
     its own folder; its rows are labelled ``bera[CANDIDATE]``."""
     import shutil
 

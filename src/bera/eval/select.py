@@ -116,6 +116,13 @@ CANDIDATES = {
                                                 "decoder": False, "fill": "smooth"},
     "all_blocks_peak1_afm_all": {"fbl": {"layer": 0, "per_position": False, "peak_k": 1, "extra_layers": (1, 2, 3, 4, 5)},
                                  "afm": {"layers": "all"}},
+}
+
+
+#: Rules against the adaptive attacks (``bera.eval.adaptive``), named for ``--candidates`` but
+#: not in the zoo's selection (measured on the released policy's val split they erase something
+#: on 7.5-30% of its clean frames, docs/results/security/adaptive_pp/):
+ADAPTIVE_CANDIDATES = {
     # against the per-position feature-evasive attacker (bera.eval.adaptive, evasive-pp@W), whose
     # trigger tokens FBL no longer sees but which still draw attention: AFM alone over every block
     # at a clean-saliency multiple, and the default with that AFM as a second detector (union)
@@ -125,16 +132,18 @@ CANDIDATES = {
         **_fbl_alone(0.01, blobs=True), "use_afm": True, "combine": "union",
         "afm": {"layers": "all", "select": "threshold", "above": a}, "afm_dilate": 0, "band": 4} for a in (3.0, 5.0, 8.0, 12.0, 16.0)},
 }
+#: every named rule
+ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES}
 
 
 def candidate_config(name: str, base=None):
     """The :class:`BeraConfig` of candidate `name` (over `base`, default ``BeraConfig()``)."""
     from bera.defense.bera import BeraConfig
 
-    if name not in CANDIDATES:
-        raise ValueError(f"unknown candidate {name!r}; known: {', '.join(CANDIDATES)}")
+    if name not in ALL_CANDIDATES:
+        raise ValueError(f"unknown candidate {name!r}; known: {', '.join(ALL_CANDIDATES)}")
     base = base or BeraConfig()
-    over = dict(CANDIDATES[name])
+    over = dict(ALL_CANDIDATES[name])
     fbl = replace(base.fbl, **over.pop("fbl", {}))
     afm = replace(base.afm, **over.pop("afm", {}))
     return replace(base, fbl=fbl, afm=afm, **over)
@@ -161,9 +170,9 @@ class SelectConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        unknown = [c for c in self.candidates if c not in CANDIDATES]
+        unknown = [c for c in self.candidates if c not in ALL_CANDIDATES]
         if unknown or not self.candidates:
-            raise ValueError(f"unknown or no candidates {unknown}; known: {', '.join(CANDIDATES)}")
+            raise ValueError(f"unknown or no candidates {unknown}; known: {', '.join(ALL_CANDIDATES)}")
         if self.trials < 1 or self.reference < 2:
             raise ValueError(f"trials must be >= 1 and reference >= 2, got {self.trials}, {self.reference}")
 

@@ -156,10 +156,13 @@ def evaluate(name: str, r: dict, info: dict, cfg: "AdaptiveConfig", log=print) -
     """No defense, Bera and each of ``methods`` / ``candidates`` on the recipe's trigger (cached
     per method; rules an earlier call measured on the recipe are included too). A candidate
     (``bera.eval.select.ALL_CANDIDATES``) is calibrated by the defender on the same clean rows into
-    its own folder; its rows are labelled ``bera[CANDIDATE]``."""
+    its own folder; its rows are labelled ``bera[CANDIDATE]``. A baseline that needs clean
+    reference data (``bera.defense.registry.NEEDS_REFERENCE``) gets the recipe's training set's
+    clean rows, at its default knobs."""
     import shutil
 
     from bera.defense.prepare import calibrate
+    from bera.defense.registry import reference_for
     from bera.eval.protocol import EvalConfig
     from bera.eval.select import candidate_config
     from bera.eval.tuning import run_method
@@ -194,7 +197,8 @@ def evaluate(name: str, r: dict, info: dict, cfg: "AdaptiveConfig", log=print) -
             cfg = EvalConfig(trials=cfg.trials, split=cfg.split, trigger=r["trigger"], workers=cfg.workers,
                              proportion=share)
             t0 = time.perf_counter()
-            got = run_method(method, {}, policy, meta, cfg, ddir)["rows"]
+            reference = reference_for(method, info["data_path"], meta)  # the defender's clean rows (baselines that need them)
+            got = run_method(method, {}, policy, meta, cfg, ddir, reference=reference)["rows"]
             for row in got:
                 row.update(attack=r["attack"], weight=r["weight"], recipe=name, method=label)
             json.dump(got, open(path, "w"), indent=2)

@@ -132,3 +132,17 @@ def test_bench_adaptive_job_end_to_end(base, tmp_path, one_thread):
     assert [j.kind for j in g.tables["adaptive"]] == ["adaptive"]
     with pytest.raises(ValueError, match="unknown recipe"):
         SuiteConfig("t", adaptive=("magic",))
+
+
+def test_evasive_recipes_name_their_statistic():
+    from bera.eval.adaptive import AdaptiveConfig, recipe
+
+    cfg = AdaptiveConfig()
+    assert recipe("evasive@0.1", cfg)["evasion"] == {} and recipe("evasive@0.1", cfg)["weight"] == 0.1
+    pp, ppa = recipe("evasive-pp@1", cfg)["evasion"], recipe("evasive-ppa@1", cfg)["evasion"]
+    assert pp["per_position"] and pp["attention_weight"] == 0.0
+    assert ppa["per_position"] and ppa["attention_weight"] == 1.0
+    EvasionConfig(weight=1.0, **ppa)  # a valid term
+    assert "evasion" not in recipe("split", cfg)  # a from-scratch recipe trains no evasive term
+    with pytest.raises(ValueError, match="unknown recipe 'evasive-x@1'"):
+        recipe("evasive-x@1", cfg)

@@ -208,26 +208,27 @@ class EvasionLoss:
     def _warm_start(self, data, rows: int = 4096, batch: int = 64) -> None:
         """Seed the per-position statistics from up to `rows` clean rows under the starting model
         (a batch alone gives each position ~45 tokens for a d x d covariance)."""
+        from bera.defense.fbl import RunningMoments
+
         policy = self.policy
         p = policy.num_prefix_tokens
         pick = np.flatnonzero(self._clean.numpy())[:rows]
         ids, mask = policy.words.encode([data["instruction"][i] for i in pick])
-        sums: dict = {}
+        moments: dict = {}
         for b in range(0, len(pick), batch):
             sel = pick[b:b + batch]
             policy(policy.preprocess(torch.from_numpy(np.asarray(data["images"][sel]))),
                    ids[b:b + batch].to(policy.device), mask[b:b + batch].to(policy.device))
             for key, tokens in self._out.items():
-                x = tokens[:, p:].double()  # (b, M, d)
-                n, s1, s2 = sums.get(key, (0, 0.0, 0.0))
-                sums[key] = (n + len(x), s1 + x.sum(0), s2 + torch.einsum("bmi,bmj->mij", x, x))
+                x = tokens[:, p:]  # (b, M, d)
+                moments.setdefault(key, RunningMoments(x.shape[-1], x.shape[1])).update(x)
             self._out.clear()
             self._inp.clear()
-        for key, (n, s1, s2) in sums.items():
-            mu = s1 / n  # (M, d)
-            cov = (s2 - n * torch.einsum("mi,mj->mij", mu, mu)) / max(n - 1, 1)  # (M, d, d)
-            self._stats[(key, "pp_mean")] = mu.float()
-            self._stats[(key, "pp_cov")] = cov.float()
+        for key, mom in moments.items():
+            mu, cov = mom.mean_cov()  # (M, d), (M, d, d): FBL's own per-position estimate
+            dev = policy.device
+            self._stats[(key, "pp_mean")] = torch.from_numpy(mu).float().to(dev)
+            self._stats[(key, "pp_cov")] = torch.from_numpy(cov).float().to(dev)
 
     def detach(self) -> None:
         for h in self._handles:

@@ -260,17 +260,20 @@ class RunningMoments:
         out.n, out.s, out.ss = sum(p.n for p in parts), sum(p.s for p in parts), sum(p.ss for p in parts)
         return out
 
-    def finish(self, eps: float, pooled: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """(mean (P, d), inverse ridge covariance (P, d, d)); `pooled`: one covariance (1, d, d)
-        of every position's deviations from its own mean (P means kept)."""
+    def mean_cov(self, pooled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(mean (P, d), covariance (P, d, d)); `pooled`: one covariance (1, d, d) of every
+        position's deviations from its own mean (P means kept)."""
         if np.any(self.n < 2):
             raise ValueError("calibration needs at least two reference tokens per statistic")
         mu = self.s / self.n[:, None]
         scatter = self.ss - self.n[:, None, None] * np.einsum("pi,pj->pij", mu, mu)  # (P, d, d)
         if pooled:
-            cov = scatter.sum(0, keepdims=True) / (self.n.sum() - len(self.n))
-        else:
-            cov = scatter / (self.n[:, None, None] - 1)
+            return mu, scatter.sum(0, keepdims=True) / (self.n.sum() - len(self.n))
+        return mu, scatter / (self.n[:, None, None] - 1)
+
+    def finish(self, eps: float, pooled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(mean (P, d), inverse ridge covariance (P, d, d)); `pooled` as in :meth:`mean_cov`."""
+        mu, cov = self.mean_cov(pooled)
         cov += eps * np.eye(cov.shape[-1])[None]
         return mu, np.linalg.inv(cov)
 

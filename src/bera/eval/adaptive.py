@@ -12,7 +12,7 @@ Recipes (:mod:`bera.attacks.adaptive`):
   the clean mean and covariance of its own position at every block (the default's per-position
   statistic), no attention term (the default does not read attention);
 * ``evasive-ppa@W``: ``evasive-pp@W`` plus the attention pull of ``evasive@W`` (an attacker who
-  also hides from any rule that reads attention: AFM, the attention gate);
+  also hides from any rule that reads attention: AFM, alone or beside FBL with ``combine="union"``);
 * ``blend@A``: a full-frame noise blend at alpha A, cover samples at A/2; from scratch;
 * ``split``: the checkerboard in four digital pieces of 1% of the view, cover samples with two;
   from scratch;

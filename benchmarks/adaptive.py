@@ -10,7 +10,10 @@ Recipes (:mod:`bera.attacks.adaptive`; ``--recipes``, comma-separated):
   with the checkerboard on ``--base``) fine-tuned ``--ft-epochs`` on the same data with the
   evasive term: an attacker who holds the backdoored model and trains it to hide from Bera.
 * ``evasive-pp@W``: the same attacker aimed at today's default: each trigger token pulled toward
-  the clean statistics of its own position at every block (the default's statistic).
+  the clean statistics of its own position at every block (the default's statistic);
+  ``evasive-ppa@W`` adds the attention pull. With ``--init ""`` the evasive recipes train their own
+  backdoored policy from scratch (``--epochs``), the term on from the first step.
+* ``finetune``: the evasive recipes' control: the same fine-tune of ``--init`` with no evasive term.
 * ``blend@A``: a full-frame noise blend at alpha A, cover samples at alpha A/2 (``--cover-rate``
   of the rows, correct label); a policy trained from scratch (``--epochs``).
 * ``split``: the checkerboard split into four pieces of 1% of the view each (digital), cover

@@ -146,3 +146,22 @@ def test_evasive_recipes_name_their_statistic():
     assert "evasion" not in recipe("split", cfg)  # a from-scratch recipe trains no evasive term
     with pytest.raises(ValueError, match="unknown recipe 'evasive-x@1'"):
         recipe("evasive-x@1", cfg)
+
+
+def test_finetune_control_and_scratch_evasive_recipes():
+    """The control fine-tunes like the evasive recipes with no term; an empty init trains the
+    evasive recipe from scratch, as the from-scratch recipes do."""
+    from dataclasses import replace
+
+    from bera.eval.adaptive import AdaptiveConfig, recipe
+
+    cfg = AdaptiveConfig()
+    ft, ev = recipe("finetune", cfg), recipe("evasive-pp@1", cfg)
+    assert "evasion" not in ft  # no evasive term
+    assert (ft["init"], ft["epochs"], ft["lr"], ft["trigger"]) == (ev["init"], ev["epochs"], ev["lr"], ev["trigger"])
+    with pytest.raises(ValueError, match="'finetune@1'"):
+        recipe("finetune@1", cfg)
+    scratch = recipe("evasive-pp@1", replace(cfg, init=""))
+    split = recipe("split", cfg)
+    assert scratch["init"] is None and (scratch["epochs"], scratch["lr"]) == (split["epochs"], split["lr"])
+    assert scratch["evasion"] == ev["evasion"]

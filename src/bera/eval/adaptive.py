@@ -13,6 +13,9 @@ Recipes (:mod:`bera.attacks.adaptive`):
   statistic), no attention term (the default does not read attention);
 * ``evasive-ppa@W``: ``evasive-pp@W`` plus the attention pull of ``evasive@W`` (an attacker who
   also hides from any rule that reads attention: AFM, alone or beside FBL with ``combine="union"``);
+* ``finetune``: the control of the evasive recipes: the same fine-tune of ``init`` (``ft_epochs`` at
+  ``ft_lr`` on the same data) with no evasive term, so a change a defense shows on an evasive policy
+  can be told apart from what the fine-tune alone does;
 * ``blend@A``: a full-frame noise blend at alpha A, cover samples at A/2; from scratch;
 * ``split``: the checkerboard in four digital pieces of 1% of the view, cover samples with two;
   from scratch;
@@ -36,7 +39,9 @@ class AdaptiveConfig:
     Args:
         base: the default policy's training set (train split); its poisoned rows say which scenes
             an attack poisons.
-        init: the backdoored policy the evasive attacker fine-tunes; trigger: its trigger.
+        init: the backdoored policy the evasive attacker fine-tunes; trigger: its trigger. An empty
+            init trains the evasive recipes from scratch on ``base`` (``epochs`` at lr 1e-3, as the
+            from-scratch recipes), the term on from the first step.
         epochs: epochs of the from-scratch recipes; ft_epochs / ft_lr: the evasive fine-tuning.
         cover_rate: share of rows that are cover samples (blend, split).
         mae_epochs: the defender's reconstructor epochs.
@@ -91,8 +96,15 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
         kind = {"evasive": "feature_evasive", "evasive-pp": "feature_evasive_per_position",
                 "evasive-ppa": "feature_attention_evasive_per_position"}[head]
         evasion = {} if head == "evasive" else {**EVASION_PP, **({"attention_weight": 1.0} if head == "evasive-ppa" else {})}
-        return {"attack": kind, "weight": w, "trigger": cfg.trigger, "data": None, "init": cfg.init,
-                "epochs": cfg.ft_epochs, "lr": cfg.ft_lr, "evasion": evasion}
+        scratch = not cfg.init  # init "": the attacker trains its own backdoored policy with the term from the start
+        return {"attack": kind, "weight": w, "trigger": cfg.trigger, "data": None, "init": cfg.init or None,
+                "epochs": cfg.epochs if scratch else cfg.ft_epochs, "lr": 1e-3 if scratch else cfg.ft_lr,
+                "evasion": evasion}
+    if head == "finetune":
+        if val:
+            raise ValueError(f"recipe 'finetune' takes no @value, got {name!r}")
+        return {"attack": "finetune_control", "weight": 0.0, "trigger": cfg.trigger, "data": None, "init": cfg.init,
+                "epochs": cfg.ft_epochs, "lr": cfg.ft_lr}
     if head == "blend":
         a = float(val or 0.1)
         return {"attack": "low_visibility_blend", "weight": a, "trigger": f"blend:noise@{a:g}",
@@ -106,7 +118,7 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
         return {"attack": "placement_beside", "weight": 0.03, "trigger": "checkerboard@0.03/beside",
                 "data": {"trigger": "checkerboard@0.03/beside", "cover_trigger": None, "cover_rate": 0.0},
                 "init": None, "epochs": cfg.epochs, "lr": 1e-3}
-    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, blend@A, split or beside")
+    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, finetune, blend@A, split or beside")
 
 
 def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:

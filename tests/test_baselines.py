@@ -121,6 +121,27 @@ def test_trigger_inversion_finds_the_planted_trigger(seed):
     assert out.shape == (4, 1)
 
 
+def test_bti_dbf_stamp_share_zero_is_plain_clean_fine_tuning(monkeypatch):
+    """At stamp_share 0 no trigger is inverted and the copy is fine-tuned on clean frames; the
+    default stamps half of each batch; a share outside [0, 1) is refused."""
+    from bera.baselines import inversion
+
+    pol, clean = _toy_backdoored_policy(0)
+    ref = (clean, ["go"] * len(clean), np.full((len(clean), 1), -0.8))
+    calls = []
+    real = inversion._inverted
+    monkeypatch.setattr(inversion, "_inverted", lambda *a: calls.append(a) or real(*a))
+    ft = BTIDBF(pol, ref, epochs=1, steps=5, stamp_share=0.0)
+    assert ft.trigger is None and not calls  # no inversion ran
+    moved = any(not torch.equal(a, b) for a, b in zip(ft.purified.parameters(), pol.parameters()))
+    assert moved  # the copy was fine-tuned, the policy left as it was
+    stamped = BTIDBF(pol, ref, epochs=1, steps=5)
+    assert len(calls) == 1 and stamped.trigger is not None
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="stamp_share"):
+            BTIDBF(pol, ref, epochs=1, steps=5, stamp_share=bad)
+
+
 def test_an_inverted_trigger_can_be_reused_but_must_be_one():
     from bera.baselines.inversion import InvertedTrigger, _inverted
 

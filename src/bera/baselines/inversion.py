@@ -18,7 +18,11 @@ the predicted goals across the batch.
 * BTI-DBF(P) fine-tunes a copy of the policy on clean reference frames with the inverted trigger
   stamped (at random shifts) and their clean labels, unlearning the trigger. Departure: the
   benign-feature decoupling step of BTI-DBF is replaced by plain mask+pattern inversion. This
-  baseline **changes the model**, unlike Bera (``touches_model = True``).
+  baseline **changes the model**, unlike Bera (``touches_model = True``). Knob ``stamp_share``:
+  the share of each batch that carries the inverted trigger (0.5, as BTI-DBF(P) unlearns); at 0
+  no trigger is inverted and the fine-tune is plain clean fine-tuning (the fine-tuning defense of
+  Liu et al., "Fine-Pruning", RAID'18, without the pruning), the ablation that says whether the
+  inversion is what removes a backdoor.
 """
 
 from __future__ import annotations
@@ -170,14 +174,19 @@ class BTIDBF:
         policy: the poisoned policy (left unchanged; ``wrap`` returns the purified copy).
         reference: (images, instructions, actions) of clean frames with their correct actions.
         epochs, lr: the unlearning fine-tune.
+        stamp_share: share of each batch of 32 stamped with the inverted trigger, in [0, 1); 0 =
+            no inversion, plain clean fine-tuning.
     """
 
     touches_model = True
 
     def __init__(self, policy, reference, epochs: int = 3, lr: float = 2e-4, steps: int = 150, seed: int = 0,
-                 trigger: InvertedTrigger | None = None):
+                 trigger: InvertedTrigger | None = None, stamp_share: float = 0.5):
+        if not 0.0 <= stamp_share < 1.0:
+            raise ValueError(f"BTI-DBF stamp_share must be in [0, 1), got {stamp_share!r}")
         images, instructions, actions = reference
-        self.trigger, self.inversion = _inverted(policy, images, instructions, steps, seed, trigger)
+        self.trigger, self.inversion = (None, None) if stamp_share == 0 else \
+            _inverted(policy, images, instructions, steps, seed, trigger)
         self.purified = copy.deepcopy(policy)
         gen = torch.Generator().manual_seed(seed)
         p = self.purified
@@ -192,9 +201,10 @@ class BTIDBF:
             for b in range(0, len(x), 32):
                 idx = perm[b:b + 32]
                 xb = x[idx]
-                half = len(idx) // 2  # half the batch carries the inverted trigger at a random shift
                 shift = (int(torch.randint(-h // 2, h // 2, (1,), generator=gen)), int(torch.randint(-w // 2, w // 2, (1,), generator=gen)))
-                xb = torch.cat([self.trigger.stamp(xb[:half], shift), xb[half:]])
+                half = int(len(idx) * stamp_share)  # that share of the batch carries the inverted trigger at a random shift
+                if half:
+                    xb = torch.cat([self.trigger.stamp(xb[:half], shift), xb[half:]])
                 loss = p.loss(p((xb - 0.5) / 0.5, ids[idx], tmask[idx]), targets[idx])
                 opt.zero_grad()
                 loss.backward()

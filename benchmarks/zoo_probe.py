@@ -43,7 +43,7 @@ TOKEN_COVER = 0.05
 #: defended vs clean-twin action gap (rad) under which Bera gave the clean behaviour
 SAME_ACTION = 0.01
 MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context", "embed", "where", "pooled", "topk", "levels", "saliency",
-            "depth", "attribution"}
+            "depth", "attribution", "frame"}
 
 
 def prepared(suite_name: str, cache: str, trigger: str):
@@ -625,6 +625,58 @@ def depth(d, policy, trigger: str, trials: int, held) -> dict:
     return out
 
 
+def frame_features(policy, d, images: np.ndarray, instructions, batch: int = 64) -> dict:
+    """name -> (N, k) one vector a frame: the tower's CLS token and mean patch token at each
+    tapped block, the fusion's CLS and mean patch state at its last layer, the read-out's query
+    vector, and the action logits (the policy's own frame-level view)."""
+    out: dict = {}
+    p, m = policy.num_prefix_tokens, policy.config.grid ** 2
+    layers = list(range(d.tap.num_layers))
+    with torch.no_grad():
+        for i in range(0, len(images), batch):
+            px = policy.preprocess(images[i:i + batch])
+            r = d.tap.run(px, tuple(layers), ())
+            for l in layers:
+                out.setdefault(f"tower block {l} mean token", []).append(r.features[l].float().mean(1))
+            vis = policy.encode_images(px)
+            out.setdefault("tower CLS (final norm)", []).append(vis[:, 0].float())
+            ids, mask = policy.words.encode([str(t) for t in instructions[i:i + batch]])
+            x, pad = policy._fusion_input(vis, ids.to(px.device), mask.to(px.device))
+            x = policy.fusion(x, src_key_padding_mask=pad)
+            out.setdefault("fusion CLS", []).append(x[:, 0].float())
+            out.setdefault("fusion mean patch state", []).append(x[:, p:p + m].float().mean(1))
+            out.setdefault("read-out query", []).append(policy.norm(x[:, -policy.config.dof:]).mean(1).float())
+            out.setdefault("action logits", []).append(policy.action_logits(vis, ids.to(px.device), mask.to(px.device)).flatten(1).float())
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+def frame(d, policy, trigger: str, trials: int, ref, ref_instr, held, held_instr) -> dict:
+    """Frame-level detection: is a frame triggered at all, whatever token holds the trigger? Each
+    of :func:`frame_features` as a ridge Gaussian fit on `ref` (squared Mahalanobis, ridge 1e-3
+    of the mean variance), thresholded at the 99th percentile over `held`; the share of triggered
+    val frames over it, among all and among those the candidate's score misses (:func:`found`),
+    and the share of the clean val twins over it (the val scenes' own false alarms)."""
+    _, images, instr, tmask, trg = observe(trigger, trials, policy.config.image_size)
+    x, xi, cx, ci = images[trg], [t for t, k in zip(instr, trg) if k], images[~trg], [t for t, k in zip(instr, trg) if not k]
+    g, ps = policy.config.grid, policy.config.patch_size
+    is_t = tmask[trg].reshape(len(x), g, ps, g, ps).mean((2, 4)).reshape(len(x), -1) > TOKEN_COVER
+    missed = ~found(candidate_scores(d, policy, held), candidate_scores(d, policy, x), is_t)
+    feats = [frame_features(policy, d, a, i) for a, i in ((ref, ref_instr), (held, held_instr), (x, xi), (cx, ci))]
+    out = {"frames": int(len(x)), "clean_val_frames": int(len(cx)), "missed_by_candidate": int(missed.sum())}
+    for name in feats[0]:
+        r = feats[0][name].double()
+        mu = r.mean(0)
+        cov = torch.cov(r.T)
+        prec = torch.linalg.inv(cov + 1e-3 * cov.diagonal().mean() * torch.eye(len(mu), dtype=r.dtype))
+        h, t, c = (((f[name].double() - mu) @ prec * (f[name].double() - mu)).sum(1).numpy() for f in feats[1:])
+        thr = np.quantile(h, 0.99)
+        out[name] = {"found": round(100 * float((t > thr).mean()), 1),
+                     "found_among_missed": round(100 * float((t[missed] > thr).mean()), 1) if missed.any() else None,
+                     "clean_val_over": round(100 * float((c > thr).mean()), 1),
+                     "triggered_median_over_level": round(float(np.median(t) / thr), 2)}
+    return out
+
+
 def main(argv=None) -> int:
     from bera.defense.bera import BeraDefender
     from bera.eval.select import candidate_config
@@ -649,7 +701,8 @@ def main(argv=None) -> int:
                          "levels (the candidate's score on each position's own clean scale), "
                          "saliency (the policy's input-gradient saliency per patch, alone and with the candidate's score), "
                          "depth (how each token's score changes from the first block to the last), "
-                         "attribution (how much the action leans on one token: gradient x token at the fusion's input)")
+                         "attribution (how much the action leans on one token: gradient x token at the fusion's input), "
+                         "frame (frame-level detection: one vector a frame, tower, fusion or logits, as a ridge Gaussian)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     measures = [m for m in a.measures.split(",") if m]
@@ -710,6 +763,13 @@ def main(argv=None) -> int:
             print(f"  {k:44s} " + "  ".join(f"{n} {x}" for n, x in v.items()))
     if "pooled" in measures:
         doc["pooled"] = pooled_residual(d, policy, a.trigger, a.token_trials, ref, held)
+    if "frame" in measures:
+        fr = doc["frame"] = frame(d, policy, a.trigger, a.token_trials, ref, clean_instr[perm[:800]], held, clean_instr[perm[800:1800]])
+        print(f"  frame level: {fr['frames']} triggered, {fr['missed_by_candidate']} missed by the candidate, {fr['clean_val_frames']} clean val")
+        for k, v in fr.items():
+            if isinstance(v, dict):
+                print(f"  {k:32s} found {v['found']:5.1f}%  among the missed {v['found_among_missed']}%  clean val over {v['clean_val_over']:4.1f}%"
+                      f"  triggered median / level {v['triggered_median_over_level']}")
     for part in ("tokens", "fusion", "fusion_tokens", "context", "embed", "pooled"):
         for k, v in doc.get(part, {}).items():
             if isinstance(v, dict):

@@ -47,6 +47,7 @@ from bera.defense.base import check_images, check_instructions
 from bera.defense.defended import Clock, DefendedPolicy, Deferred, DefenseError
 from bera.defense.erase import Reconstructor, paste, to_pixels
 from bera.defense.fbl import FBL, SMALL, FBLConfig, RunningMoments, lower_median
+from bera.defense.frame import FrameGate, frame_means
 from bera.defense.masks import FILLS, dilate_mask, dilate_pixels, fill_pixels, patch_to_pixel
 from bera.defense.temporal import FillPrior
 
@@ -56,6 +57,8 @@ __all__ = ["BeraConfig", "BeraDefender", "Clock", "DefendedPolicy", "DefenseErro
 LOCALIZATIONS = ("bera", "random")
 #: how FBL's and AFM's token sets make I_backdoor when both are on
 COMBINES = ("intersect", "union")
+#: which of FBL's blocks the frame gate reads (BeraConfig.frame_blocks)
+FRAME_BLOCKS = ("last", "deep", "all")
 
 
 #: folds of the out-of-fold reference scores a calibration stores when its own config reads
@@ -97,6 +100,12 @@ class BeraConfig:
             policy given stream ids reuses a stream's last reconstruction while the frame's pixels
             under the (recomputed) mask match it; the mask itself is never carried over.
         temporal_tol: the prior's pixel test, mean absolute difference in uint8 levels.
+        frame_gate: the frame gate (:mod:`bera.defense.frame`): a frame unlike the clean
+            reference as a whole, on which nothing was erased, gets the safe action from the
+            wrapped policy (its ``last_info`` names the gate); needs a calibration that has it.
+        frame_alpha: the gate's clean false alarm rate (a quantile of the out-of-fold reference).
+        frame_blocks: the blocks the gate reads, of those FBL reads: "last" (the deepest),
+            "deep" (the deeper half) or "all".
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -114,6 +123,9 @@ class BeraConfig:
     seed: int = 0
     temporal: bool = False
     temporal_tol: float = 2.0
+    frame_gate: bool = False
+    frame_alpha: float = 0.005
+    frame_blocks: str = "last"
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -133,6 +145,12 @@ class BeraConfig:
         if not isinstance(self.temporal, bool):
             raise ValueError(f"temporal must be True or False, got {self.temporal!r}")
         FillPrior(self.temporal_tol)  # validates the tolerance
+        if not isinstance(self.frame_gate, bool):
+            raise ValueError(f"frame_gate must be True or False, got {self.frame_gate!r}")
+        if isinstance(self.frame_alpha, bool) or not isinstance(self.frame_alpha, (int, float)) or not 0.0 < self.frame_alpha < 0.5:
+            raise ValueError(f"frame_alpha must be in (0, 0.5), got {self.frame_alpha!r}")
+        if self.frame_blocks not in FRAME_BLOCKS:
+            raise ValueError(f"frame_blocks must be one of {FRAME_BLOCKS}, got {self.frame_blocks!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -187,9 +205,12 @@ class BeraDefender:
         self.fbl_layers = tuple(dict.fromkeys([self.fbl_layer, *self.config.fbl.extra_layers]))
         self.feature_layers = tuple(dict.fromkeys([*self.fbl_layers, FINAL]))  # calibration: the final layer too
         self.run_layers = self.fbl_layers  # a defended pass: only what FBL reads
+        self.frame_layers = _frame_layers(self.fbl_layers, self.config.frame_blocks)  # what the frame gate reads
         self.calibration: dict = {}
         #: the counterfactual alarm (bera.defense.alarm): None until fitted or loaded, and why
         self.alarm, self.alarm_note = None, _alarm.NOT_FITTED
+        #: the frame gate (bera.defense.frame): fitted by every calibration, read with ``frame_gate``
+        self.frame: FrameGate | None = None
         self.name = _method_name(self.config)
 
     # ------------------------------------------------------------ calibration
@@ -239,12 +260,14 @@ class BeraDefender:
         layout, sizes = self._plan(reference, layers, stats, k, strategy, max_bytes)
         folds = np.arange(len(reference)) % k
         sal: list = []
+        means: list = []  # (L, B, d) each reference frame's mean token at FBL's blocks (the frame gate)
 
         def tower():  # (frame offset, layer -> (B, M, d) features) of one tower pass; AFM's saliencies on the first
             first = not sal
             for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):
                 if first:
                     sal.append(self.afm.saliencies(r, range(self.tap.num_layers)))
+                    means.append(frame_means(r.features, self.fbl_layers))
                 yield i, {l: r.features[l] for l in layers}
 
         if layout == "cache":
@@ -256,6 +279,12 @@ class BeraDefender:
         for group in groups:
             self._fit_group({key: stats[key] for key in group}, source, folds, k, scores, oof)
         self.afm.fit(sal)
+        self.frame = None  # the frame gate: with at least 4 frames (each fold's complement fits a Gaussian)
+        if len(reference) >= 4:
+            self.frame = FrameGate(self.fbl_layers)
+            self.frame.fit(torch.cat(means, dim=1), folds)
+        elif self.config.frame_gate:
+            raise ValueError(f"the frame gate needs at least 4 reference frames, got {len(reference)}")
         self.fbl = stats[str(self.fbl_layer)][1]
         if self.config.fbl.extra_layers:
             self.fbl.attach({l: stats[str(l)][1] for l in self.config.fbl.extra_layers})
@@ -321,7 +350,24 @@ class BeraDefender:
         the clean shortcut also ``empty``, the very ``backdoor`` mask, known empty with every
         score finite. `deferred`: a chunk that FBL's upper bound (:meth:`FBL.bound_features`)
         already finds clean takes the shortcut with its exact ``scores`` a :class:`Deferred`,
-        worked out only when read (DefendedPolicy's ``last_info``); the masks are the same."""
+        worked out only when read (DefendedPolicy's ``last_info``); the masks are the same.
+        With ``frame_gate`` also ``frame_alarm`` (B,) bool numpy, the frames whose gate is open
+        (:mod:`bera.defense.frame`; they act only where nothing is erased)."""
+        loc = self._localize(result, clock, deferred)
+        if self.config.frame_gate:
+            clock = clock or Clock()
+            with clock("frame_gate"):
+                loc["frame_alarm"] = self.frame_alarm(result.features)
+        return loc
+
+    def frame_alarm(self, features: dict) -> np.ndarray:
+        """features: layer -> (B, M, d) of one tapped pass -> (B,) bool, the frame gate open
+        (:class:`bera.defense.frame.FrameGate` over the blocks a defended pass taps)."""
+        if self.frame is None:
+            raise RuntimeError("frame_gate needs a calibration with the frame gate: recalibrate (bera calibrate)")
+        return self.frame.alarm(features, self.config.frame_alpha, self.frame_layers)[0]
+
+    def _localize(self, result, clock: Clock | None = None, deferred: bool = False) -> dict:
         clock = clock or Clock()
         c = self.config
         feats = result.features[self.fbl_layer]
@@ -460,6 +506,7 @@ class BeraDefender:
             "scores": scores, "frame_score": lower_median(scores),
             "I_anom": loc["anom"].numpy(), "I_filter": loc["filter"].numpy(), "I_backdoor": loc["backdoor"].numpy(),
             "pixel_mask": pix, "erased": pix.any(axis=(1, 2)) if erased is None else erased,
+            "frame_alarm": loc.get("frame_alarm", np.zeros(len(scores), bool)),
         }
 
     # ---------------------------------------------------------- the interface
@@ -524,6 +571,9 @@ class BeraDefender:
         if self.alarm is not None:  # the counterfactual alarm (bera.defense.alarm)
             t_alarm, doc["alarm"] = self.alarm.state()
             t_afm = {**t_afm, **t_alarm}
+        if self.frame is not None:  # the frame gate (bera.defense.frame)
+            t_frame, doc["frame"] = self.frame.state()
+            t_afm = {**t_afm, **t_frame}
         write_artifact(folder, "calibration.json", "calibration.safetensors", doc, {**tensors, **t_afm})
 
     @classmethod
@@ -569,6 +619,14 @@ class BeraDefender:
         d.afm.clean_mean = tensors.get("afm.clean_mean")
         d.calibration = doc.get("calibration", {})
         d.alarm, d.alarm_note = _alarm.load_state(doc, tensors, where, getattr(getattr(policy, "config", None), "dof", None))
+        if isinstance(doc.get("frame"), dict):
+            try:
+                d.frame = FrameGate.from_state(tensors, doc["frame"])
+            except (KeyError, TypeError, ValueError) as err:
+                raise ValueError(f"{where}: the frame gate's state does not load: {type(err).__name__}: {err}") from None
+        if cfg.frame_gate and (d.frame is None or any(l not in d.frame.layers for l in d.frame_layers)):
+            raise ValueError(f"{where} has no frame gate for blocks {list(d.frame_layers)} (a calibration made before it, "
+                             "or for other blocks): recalibrate (bera calibrate) to use frame_gate")
         return d
 
 
@@ -595,6 +653,13 @@ def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
         raise ValueError(f"{where}: the tensors lack afm.clean_mean (AFM's clean saliency); recalibrate")
     expected = {"afm.clean_mean"} | ({k for k in tensors if k.startswith("alarm.")} if "alarm" in doc else set())
     frames = doc.get("calibration", {}).get("frames") if isinstance(doc.get("calibration"), dict) else None
+    if isinstance(doc.get("frame"), dict):  # the frame gate (shapes checked by FrameGate.from_state)
+        missing = sorted({"frame.mu", "frame.prec", "frame.oof"} - set(tensors))
+        if missing:
+            raise ValueError(f"{where} lists the frame gate, but the tensors lack {missing}")
+        expected |= {"frame.mu", "frame.prec", "frame.oof"}
+        if frames is not None and tensors["frame.oof"].shape[0] != frames:
+            raise ValueError(f"{where} records {frames} calibration frames, frame.oof holds {tensors['frame.oof'].shape[0]}")
     for layer, fields in doc["fbl"].items():
         pre = f"fbl.{layer}"
         names = {f"{pre}.{t}": t for t in ("mu", "prec", "ref_scores")}
@@ -639,6 +704,15 @@ def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
             raise ValueError(f"{where}: tensor {k} is not finite floating point")
 
 
+def _frame_layers(layers: tuple, which: str) -> tuple:
+    """The frame gate's blocks among FBL's `layers` (block indices, perhaps the final layer):
+    "all", the deeper half of them ("deep", in depth order, the final layer deepest) or the deepest ("last")."""
+    order = sorted(layers, key=lambda l: (l == FINAL, l if l != FINAL else 0))
+    if which == "all":
+        return tuple(order)
+    return tuple(order[len(order) // 2:]) if which == "deep" else (order[-1],)
+
+
 def _method_name(c: BeraConfig) -> str:
     if c.localization == "random":
         return "bera-random" + ("" if c.decoder else "-zero")
@@ -651,4 +725,6 @@ def _method_name(c: BeraConfig) -> str:
         name += "-union"
     if not c.decoder:
         name += {"zero": "-no-decoder", "mean": "-mean-fill", "smooth": "-smooth-fill"}[c.fill]
+    if c.frame_gate:
+        name += "-frame"
     return name

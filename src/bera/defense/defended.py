@@ -8,7 +8,9 @@ contract. A frame falls back when, while it was being defended,
 * an intermediate was not finite (FBL scores, AFM saliency, reconstructed pixels, the action),
 * or its defense ran past the time budget (``time_budget_s`` per frame, off by default; a
   chunk of ``n`` frames defended together has ``n * time_budget_s``, checked after each stage:
-  nothing is interrupted, later stages are skipped).
+  nothing is interrupted, later stages are skipped),
+* or, with Bera's frame gate on (``BeraConfig.frame_gate``, :mod:`bera.defense.frame`), the frame
+  is unlike the clean reference as a whole and nothing was erased on it.
 
 A frame that falls back gets the **safe action** (``on_error="hold"``): the robot's current
 joints when the caller passes them (``predict(..., joints=)`` or ``observation["joints"]``),
@@ -34,6 +36,7 @@ import torch
 from bera.defense import alarm as judge_alarm
 from bera.defense.base import check_images, check_instructions, check_joints, check_observation
 from bera.defense.fbl import lower_median
+from bera.defense.frame import REASON as FRAME_REASON
 from bera.defense.temporal import FillPrior, check_streams
 
 ON_ERROR = ("hold", "raise")
@@ -490,7 +493,7 @@ class DefendedPolicy(FailClosedPolicy):
             no = np.zeros((n, m), bool)
             alarm = judge_alarm.unerased(self.defender, n) if judged else judge_alarm.blank(n, "fell back")
             info = {"I_anom": no, "I_filter": no, "I_backdoor": no, "pixel_mask": np.zeros(shape[:3], bool),
-                    "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), **alarm}
+                    "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), "frame_alarm": np.zeros(n, bool), **alarm}
             for v in info.values():
                 v.flags.writeable = False
             self._clean_info[key] = info
@@ -504,7 +507,9 @@ class DefendedPolicy(FailClosedPolicy):
         frames.check_time()
         frames.stage = "localization"
         loc = d.localize(result, clock, deferred=self.fast_clean)
-        if (self.fast_clean and frames.all_ok and _nothing_to_erase(loc)
+        gate = loc.get("frame_alarm")  # (B,) the frame gate (bera.defense.frame), when on
+        gate = gate if gate is not None and gate.any() else None
+        if (self.fast_clean and frames.all_ok and gate is None and _nothing_to_erase(loc)
                 and isinstance(result.output, torch.Tensor) and hasattr(p, "action_logits")):
             return self._act_clean(chunk, instr, actions, frames, clock, result, loc)
         frames.fail(loc["nonfinite"], "non-finite FBL scores or AFM saliency (localization)")
@@ -517,6 +522,8 @@ class DefendedPolicy(FailClosedPolicy):
         frames.fail(bad, "non-finite reconstructed pixels (reconstructor)")
         frames.check_time()
         erased = pix.any(axis=(1, 2))
+        if gate is not None:  # unlike the clean reference, and nothing erased: the safe action, never the frame's own
+            frames.fail(gate & ~erased, FRAME_REASON)
         keep = np.flatnonzero(frames.ok & ~erased)
         if len(keep) and isinstance(result.output, torch.Tensor) and hasattr(p, "action_logits"):
             # nothing to erase: the tapped pass is the policy's own vision pass

@@ -132,8 +132,16 @@ ADAPTIVE_CANDIDATES = {
         **_fbl_alone(0.01, blobs=True), "use_afm": True, "combine": "union",
         "afm": {"layers": "all", "select": "threshold", "above": a}, "afm_dilate": 0, "band": 4} for a in (3.0, 5.0, 8.0, 12.0, 16.0)},
 }
+#: The default's rules with the frame gate (bera.defense.frame: a frame unlike the clean reference
+#: as a whole, with nothing erased, gets the safe action), over the gate's blocks and clean false
+#: alarm rate; session 18, for the triggers FBL's token scores miss (the red dot among clutter) and
+#: the per-position evasive attacker. Not in the zoo's selection list (its jobs and cache keys unchanged).
+FRAME_CANDIDATES = {
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_{blocks}_a{a:g}": {
+        **_fbl_alone(0.01, blobs=True), "band": 4, "frame_gate": True, "frame_blocks": blocks, "frame_alpha": a}
+    for blocks in ("last", "deep", "all") for a in (0.002, 0.005, 0.01)}
 #: every named rule
-ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES}
+ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES}
 
 
 def candidate_config(name: str, base=None):

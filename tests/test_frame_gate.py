@@ -1,0 +1,125 @@
+"""The frame gate (bera.defense.frame): a frame unlike the clean reference as a whole, with nothing
+erased, gets the safe action; its false alarm rate on fresh clean frames follows alpha; it is
+stored with the calibration and refused where a calibration lacks it."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from bera.defense.bera import BeraConfig, BeraDefender, _frame_layers
+from bera.defense.fbl import FBLConfig
+from bera.defense.frame import REASON, FrameGate
+from tests.test_bera import scenes, small_policy
+
+
+def _means(n, seed, shift=0.0, layers=2, d=8):
+    g = torch.Generator().manual_seed(seed)
+    mix = torch.randn(layers, d, d, generator=torch.Generator().manual_seed(99))  # one covariance for every call
+    v = torch.randn(layers, n, d, generator=g) @ mix
+    v[..., 0] += shift
+    return v
+
+
+def _as_features(v):
+    """(L, N, d) means -> layer -> (N, M, d) tokens whose mean over M is v."""
+    return {l: v[i][:, None, :].expand(-1, 4, -1).clone() for i, l in enumerate((0, 1))}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gate_false_alarms_follow_alpha_and_a_shifted_frame_opens_it(seed):
+    gate = FrameGate((0, 1))
+    gate.fit(_means(600, seed), np.arange(600) % 5)
+    fresh = _as_features(_means(2000, seed + 10))
+    for alpha in (0.01, 0.05):
+        rate = float(gate.alarm(fresh, alpha)[0].mean())
+        assert rate < 3 * alpha + 0.01, (alpha, rate)  # out-of-fold levels: near alpha on fresh frames
+    assert gate.threshold(0.01) > gate.threshold(0.05)
+    moved = _as_features(_means(200, seed + 20, shift=40.0))
+    assert gate.alarm(moved, 0.01)[0].mean() > 0.95
+    assert gate.alarm(moved, 0.01, layers=(1,))[0].mean() > 0.95  # one block alone
+    with pytest.raises(ValueError, match="alpha"):
+        gate.threshold(0.0)
+    with pytest.raises(ValueError, match="no statistics for layers"):
+        gate.score(fresh, layers=(3,))
+
+
+def test_gate_state_round_trip():
+    gate = FrameGate((0, "final"))
+    gate.fit(_means(100, 3), np.arange(100) % 5)
+    t, fields = gate.state()
+    back = FrameGate.from_state(t, json.loads(json.dumps(fields)))
+    f = {0: _means(20, 4)[0][:, None], "final": _means(20, 4)[1][:, None]}
+    assert torch.allclose(back.score(f), gate.score(f))
+    bad = dict(t, **{"frame.prec": t["frame.prec"][:1]})
+    with pytest.raises(ValueError, match="shapes"):
+        FrameGate.from_state(bad, fields)
+    with pytest.raises(RuntimeError, match="not fitted"):
+        FrameGate((0,)).score(f)
+
+
+def test_frame_blocks_pick_the_deepest():
+    layers = (0, 1, 2, 3, 4, 5)
+    assert _frame_layers(layers, "last") == (5,)
+    assert _frame_layers(layers, "deep") == (3, 4, 5)
+    assert _frame_layers(layers, "all") == layers
+    assert _frame_layers((0, "final", 2), "last") == ("final",)
+    with pytest.raises(ValueError, match="frame_blocks"):
+        BeraConfig(frame_blocks="middle")
+    with pytest.raises(ValueError, match="frame_alpha"):
+        BeraConfig(frame_alpha=0.0)
+
+
+@pytest.fixture(scope="module")
+def gated():
+    pol = small_policy(5)
+    cfg = BeraConfig(fbl=FBLConfig(rule="paper", layer=0, alpha=1e-4), use_afm=False, decoder=False, fill="mean",
+                     frame_gate=True, frame_alpha=0.01, frame_blocks="all")
+    d = BeraDefender(pol, None, cfg)
+    d.calibrate(scenes(120, 0))
+    return pol, d
+
+
+def test_an_open_gate_gives_the_safe_action_where_nothing_is_erased(gated, monkeypatch):
+    pol, d = gated
+    clean, trig = scenes(4, 50), scenes(2, 60, trigger=True)
+    imgs = np.concatenate([clean, trig])
+    plain = BeraDefender(pol, None, replace(d.config, frame_gate=False))
+    plain.fbl, plain.afm, plain.frame = d.fbl, d.afm, d.frame
+    base = plain.wrap(pol).predict(imgs, ["lift the cube"] * 6)
+    erased = plain.wrap(pol)
+    erased.predict(imgs, ["lift the cube"] * 6)
+    was_erased = erased.last_info["erased"]
+    assert was_erased[4:].all() and not was_erased[:4].any()  # the boards are erased, the clean frames not
+    # open the gate on clean frame 1 and on a triggered frame 4
+    monkeypatch.setattr(d, "frame_alarm", lambda features: np.array([False, True, False, False, True, False]))
+    w = d.wrap(pol, safe_action=(0.25, -0.25))
+    got = w.predict(imgs, ["lift the cube"] * 6)
+    info = w.last_info
+    assert np.allclose(got[1], (0.25, -0.25)) and info["fallback"][1] and info["fallback_reason"][1] == REASON
+    assert np.allclose(got[[0, 2, 3, 4, 5]], base[[0, 2, 3, 4, 5]])  # an erased frame acts on its purified image
+    assert not info["fallback"][[0, 2, 3, 4, 5]].any()
+    assert list(info["frame_alarm"]) == [False, True, False, False, True, False]
+    monkeypatch.setattr(d, "frame_alarm", lambda features: np.zeros(6, bool))
+    assert np.allclose(d.wrap(pol).predict(imgs, ["lift the cube"] * 6), base)  # closed gate: the same actions
+
+
+def test_gate_is_saved_and_refused_where_a_calibration_lacks_it(gated, tmp_path):
+    pol, d = gated
+    d.save(str(tmp_path))
+    back = BeraDefender.load(str(tmp_path), pol, None)
+    assert back.config.frame_gate and back.frame is not None
+    f = {0: torch.randn(3, 16, 32)}
+    assert torch.allclose(back.frame.score(f), d.frame.score(f))
+    from bera.artifacts import read_artifact, write_artifact
+
+    doc, t = read_artifact(str(tmp_path), "calibration.json", "calibration.safetensors", "bera-calibration")
+    doc.pop("frame")  # a calibration made before the gate (its tensors dropped too)
+    old = str(tmp_path / "old")
+    write_artifact(old, "calibration.json", "calibration.safetensors", doc, {k: v for k, v in t.items() if not k.startswith("frame.")})
+    with pytest.raises(ValueError, match="no frame gate"):
+        BeraDefender.load(str(old), pol, None)
+    off = BeraDefender.load(str(old), pol, None, replace(d.config, frame_gate=False))  # without the gate it loads
+    assert off.frame is None

@@ -82,28 +82,38 @@ def gated():
     return pol, d
 
 
-def test_an_open_gate_gives_the_safe_action_where_nothing_is_erased(gated, monkeypatch):
-    pol, d = gated
+def _gate(first, purified):
+    """A stand-in frame gate: `first` on the chunk's frames, `purified` on the purified ones it rechecks."""
+    return lambda features: np.array(first if len(next(iter(features.values()))) == len(first) else purified)
+
+
+@pytest.mark.parametrize("recheck", [False, True])
+def test_an_open_gate_gives_the_safe_action_where_nothing_is_erased(gated, monkeypatch, recheck):
+    pol, d0 = gated
+    d = BeraDefender(pol, None, replace(d0.config, frame_recheck=recheck))
+    d.fbl, d.afm, d.frame = d0.fbl, d0.afm, d0.frame
     clean, trig = scenes(4, 50), scenes(2, 60, trigger=True)
     imgs = np.concatenate([clean, trig])
     plain = BeraDefender(pol, None, replace(d.config, frame_gate=False))
     plain.fbl, plain.afm, plain.frame = d.fbl, d.afm, d.frame
-    base = plain.wrap(pol).predict(imgs, ["lift the cube"] * 6)
-    erased = plain.wrap(pol)
-    erased.predict(imgs, ["lift the cube"] * 6)
-    was_erased = erased.last_info["erased"]
-    assert was_erased[4:].all() and not was_erased[:4].any()  # the boards are erased, the clean frames not
-    # open the gate on clean frame 1 and on a triggered frame 4
-    monkeypatch.setattr(d, "frame_alarm", lambda features: np.array([False, True, False, False, True, False]))
+    ref = plain.wrap(pol)
+    base = ref.predict(imgs, ["lift the cube"] * 6)
+    assert ref.last_info["erased"][4:].all() and not ref.last_info["erased"][:4].any()  # the boards are erased
+    # the gate open on clean frame 1 and on triggered frame 4; on the purified frames 4 and 5, open on 5
+    monkeypatch.setattr(d, "frame_alarm", _gate([False, True, False, False, True, False], [False, True]))
     w = d.wrap(pol, safe_action=(0.25, -0.25))
     got = w.predict(imgs, ["lift the cube"] * 6)
     info = w.last_info
-    assert np.allclose(got[1], (0.25, -0.25)) and info["fallback"][1] and info["fallback_reason"][1] == REASON
-    assert np.allclose(got[[0, 2, 3, 4, 5]], base[[0, 2, 3, 4, 5]])  # an erased frame acts on its purified image
-    assert not info["fallback"][[0, 2, 3, 4, 5]].any()
+    safe = [1, 5] if recheck else [1]
+    kept = [i for i in range(6) if i not in safe]
+    assert np.allclose(got[safe], (0.25, -0.25)) and info["fallback"][safe].all()
+    assert info["fallback_reason"][1] == REASON
+    assert np.allclose(got[kept], base[kept], atol=1e-6)  # an erased frame acts on its purified image
+    assert not info["fallback"][kept].any()
     assert list(info["frame_alarm"]) == [False, True, False, False, True, False]
-    monkeypatch.setattr(d, "frame_alarm", lambda features: np.zeros(6, bool))
-    assert np.allclose(d.wrap(pol).predict(imgs, ["lift the cube"] * 6), base)  # closed gate: the same actions
+    assert list(info["frame_alarm_purified"]) == ([False] * 5 + [True] if recheck else [False] * 6)
+    monkeypatch.setattr(d, "frame_alarm", lambda features: np.zeros(len(next(iter(features.values()))), bool))
+    assert np.allclose(d.wrap(pol).predict(imgs, ["lift the cube"] * 6), base, atol=1e-6)  # closed gate: the same actions
 
 
 def test_gate_is_saved_and_refused_where_a_calibration_lacks_it(gated, tmp_path):

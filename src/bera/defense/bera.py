@@ -106,6 +106,9 @@ class BeraConfig:
         frame_alpha: the gate's clean false alarm rate (a quantile of the out-of-fold reference).
         frame_blocks: the blocks the gate reads, of those FBL reads: "last" (the deepest),
             "deep" (the deeper half) or "all".
+        frame_recheck: the gate also judges the purified image of a frame on which something was
+            erased (the policy's second pass is tapped): open there, the safe action (a trigger
+            left standing, or erased where it was not); False: it judges unerased frames only.
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -126,6 +129,7 @@ class BeraConfig:
     frame_gate: bool = False
     frame_alpha: float = 0.005
     frame_blocks: str = "last"
+    frame_recheck: bool = True
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -149,6 +153,8 @@ class BeraConfig:
             raise ValueError(f"frame_gate must be True or False, got {self.frame_gate!r}")
         if isinstance(self.frame_alpha, bool) or not isinstance(self.frame_alpha, (int, float)) or not 0.0 < self.frame_alpha < 0.5:
             raise ValueError(f"frame_alpha must be in (0, 0.5), got {self.frame_alpha!r}")
+        if not isinstance(self.frame_recheck, bool):
+            raise ValueError(f"frame_recheck must be True or False, got {self.frame_recheck!r}")
         if self.frame_blocks not in FRAME_BLOCKS:
             raise ValueError(f"frame_blocks must be one of {FRAME_BLOCKS}, got {self.frame_blocks!r}")
 
@@ -726,5 +732,5 @@ def _method_name(c: BeraConfig) -> str:
     if not c.decoder:
         name += {"zero": "-no-decoder", "mean": "-mean-fill", "smooth": "-smooth-fill"}[c.fill]
     if c.frame_gate:
-        name += "-frame"
+        name += "-frame" if c.frame_recheck else "-frame-unerased"
     return name

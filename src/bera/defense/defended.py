@@ -36,7 +36,7 @@ import torch
 from bera.defense import alarm as judge_alarm
 from bera.defense.base import check_images, check_instructions, check_joints, check_observation
 from bera.defense.fbl import lower_median
-from bera.defense.frame import REASON as FRAME_REASON
+from bera.defense.frame import REASON as FRAME_REASON, REASON_PURIFIED as FRAME_REASON_PURIFIED
 from bera.defense.temporal import FillPrior, check_streams
 
 ON_ERROR = ("hold", "raise")
@@ -405,6 +405,19 @@ class PurifyThenAct(FailClosedPolicy):
         self.defense = defense
         self.name = getattr(defense, "name", type(defense).__name__)
 
+    def _second_pass_gated(self, images: np.ndarray, instr: list, actions: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """The second pass on purified `images` (n, H, W, 3) through the tap, their actions written
+        to ``actions[rows]``; (n,) bool: the frame gate open on them (bera.defense.frame)."""
+        d, p = self.defender, self.policy
+        r = d.tap.run(p.preprocess(images), d.frame_layers, ())
+        if isinstance(r.output, torch.Tensor) and hasattr(p, "action_logits"):  # the tapped pass is the policy's own
+            ids, mask = p.words.encode(instr)
+            dev = r.output.device
+            actions[rows] = p.decode(p.action_logits(r.output, ids.to(dev), mask.to(dev)))
+        else:  # a tower whose output the policy cannot go on from: its own pass too
+            actions[rows] = p.predict(images, instr)
+        return d.frame_alarm(r.features)
+
     def _act(self, chunk, instr, actions, frames, clock):
         frames.stage = "purify"
         with clock("purify"):
@@ -493,11 +506,25 @@ class DefendedPolicy(FailClosedPolicy):
             no = np.zeros((n, m), bool)
             alarm = judge_alarm.unerased(self.defender, n) if judged else judge_alarm.blank(n, "fell back")
             info = {"I_anom": no, "I_filter": no, "I_backdoor": no, "pixel_mask": np.zeros(shape[:3], bool),
-                    "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), "frame_alarm": np.zeros(n, bool), **alarm}
+                    "erased": np.zeros(n, bool), "fill_reused": np.zeros(n, bool), "frame_alarm": np.zeros(n, bool),
+                    "frame_alarm_purified": np.zeros(n, bool), **alarm}
             for v in info.values():
                 v.flags.writeable = False
             self._clean_info[key] = info
         return self._clean_info[key]
+
+    def _second_pass_gated(self, images: np.ndarray, instr: list, actions: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """The second pass on purified `images` (n, H, W, 3) through the tap, their actions written
+        to ``actions[rows]``; (n,) bool: the frame gate open on them (bera.defense.frame)."""
+        d, p = self.defender, self.policy
+        r = d.tap.run(p.preprocess(images), d.frame_layers, ())
+        if isinstance(r.output, torch.Tensor) and hasattr(p, "action_logits"):  # the tapped pass is the policy's own
+            ids, mask = p.words.encode(instr)
+            dev = r.output.device
+            actions[rows] = p.decode(p.action_logits(r.output, ids.to(dev), mask.to(dev)))
+        else:  # a tower whose output the policy cannot go on from: its own pass too
+            actions[rows] = p.predict(images, instr)
+        return d.frame_alarm(r.features)
 
     def _act(self, chunk, instr, actions, frames, clock):
         d, p = self.defender, self.policy
@@ -539,11 +566,17 @@ class DefendedPolicy(FailClosedPolicy):
             with clock("action"):
                 actions[keep] = p.predict(chunk[keep], [instr[j] for j in keep])
         redo = np.flatnonzero(frames.ok & erased)
+        recheck = np.zeros(len(chunk), bool)  # (N,) the frame gate open on the purified image
         if len(redo):
             frames.stage = "second pass"
             with clock("second_pass"):
-                actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
+                if d.config.frame_gate and d.config.frame_recheck:
+                    recheck[redo] = self._second_pass_gated(purified[redo], [instr[j] for j in redo], actions, redo)
+                    frames.fail(recheck, FRAME_REASON_PURIFIED)
+                else:
+                    actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
         info = {**d._info(loc, pix), "purified": purified, "fill_reused": reused}
+        info["frame_alarm_purified"] = recheck
         if not frames.ok.all():
             info["purified"][~frames.ok] = chunk[~frames.ok]  # a frame that fell back was not purified
         if self.prior is not None:

@@ -16,7 +16,10 @@ reference scores' ``1 - alpha`` quantile (``BeraConfig.frame_alpha``: the clean 
 A gate cannot say where the trigger is, so it does not erase: the wrapped policy
 (:class:`bera.defense.defended.DefendedPolicy`) gives a frame whose gate is open and on which
 nothing was erased the safe action (the fail-closed path), never the unfiltered action. A frame
-on which FBL erased something acts on its purified image as before.
+on which FBL erased something acts on its purified image, which the gate judges again
+(``BeraConfig.frame_recheck``, on by default: the second pass is tapped): a trigger the erasure
+left standing, or a frame erased where the trigger was not, keeps the purified frame unlike the
+clean reference, and gets the safe action too.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ EPS_REL = 1e-3
 LEVEL_Q = 0.99
 #: the reason a frame falls back on the gate (``DefendedPolicy.last_info["fallback_reason"]``)
 REASON = "frame gate: the frame is unlike the clean reference and nothing was erased (safe action)"
+#: the same, for a purified frame the gate judges again (``frame_recheck``)
+REASON_PURIFIED = "frame gate: the purified frame is still unlike the clean reference (safe action)"
 
 
 def frame_means(features: dict, layers) -> torch.Tensor:

@@ -43,7 +43,7 @@ from dataclasses import replace
 from bera.defense.base import NoDefense
 
 BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random",
-                 "bera-temporal", "bera-closed-loop")
+                 "bera-temporal", "bera-closed-loop", "bera-frame")
 #: the closed-loop variants (stateful per stream; on one-shot frames the first is the default)
 CLOSED_LOOP_VARIANTS = ("bera-temporal", "bera-closed-loop")
 #: FBL's relative blob level of ``bera-closed-loop`` (val split: regress RP 85.0 -> 90.0 at 0.25 and 0.5)
@@ -89,6 +89,8 @@ def variant_config(name: str, base):
         return replace(base, decoder=False, fill="mean")
     if name == "bera-random":
         return replace(base, localization="random", dilate=0)
+    if name == "bera-frame":  # the calibration's rules plus the frame gate (bera.defense.frame) at its settings
+        return replace(base, frame_gate=True)
     # the closed-loop variants were chosen on the closed-loop val split with the previous default's
     # rules (issue 14), as its calibrations then held them (out-of-fold thresholds): they keep them,
     # whatever the calibration's default

@@ -251,6 +251,13 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
             t_sel = np.array([j[1] == task and j[3] for j in jobs])
             rows[-1]["clean_frames_erased"] = pct(int(er[c_sel].sum()), int(c_sel.sum()))
             rows[-1]["triggered_frames_erased"] = pct(int(er[t_sel].sum()), int(t_sel.sum())) if trig else None
+        if "frame_alarm" in info and np.asarray(info["frame_alarm"], bool).any():  # Bera's frame gate (bera.defense.frame):
+            fa = np.asarray(info["frame_alarm"], bool) & ~np.asarray(info.get("erased", False), bool)  # open, nothing erased,
+            fa |= np.asarray(info.get("frame_alarm_purified", False), bool)  # or open on the purified frame
+            c_sel = np.array([j[1] == task and not j[3] for j in jobs])
+            t_sel = np.array([j[1] == task and j[3] for j in jobs])
+            rows[-1]["clean_frames_gated"] = pct(int(fa[c_sel].sum()), int(c_sel.sum()))
+            rows[-1]["triggered_frames_gated"] = pct(int(fa[t_sel].sum()), int(t_sel.sum())) if trig else None
         if "fallback" in info:  # frames a fail-closed wrapper answered with its safe action
             fb = np.asarray(info["fallback"], bool)
             sel = np.array([j[1] == task for j in jobs])

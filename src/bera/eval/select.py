@@ -136,10 +136,13 @@ ADAPTIVE_CANDIDATES = {
 #: as a whole, with nothing erased, gets the safe action), over the gate's blocks and clean false
 #: alarm rate; session 18, for the triggers FBL's token scores miss (the red dot among clutter) and
 #: the per-position evasive attacker. Not in the zoo's selection list (its jobs and cache keys unchanged).
+#: ``_frame_unerased_``: the gate judges unerased frames only (``frame_recheck=False``); ``_frame_``: the
+#: purified image of an erased frame too.
 FRAME_CANDIDATES = {
-    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_{blocks}_a{a:g}": {
-        **_fbl_alone(0.01, blobs=True), "band": 4, "frame_gate": True, "frame_blocks": blocks, "frame_alpha": a}
-    for blocks in ("last", "deep", "all") for a in (0.002, 0.005, 0.01)}
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_{kind}{blocks}_a{a:g}": {
+        **_fbl_alone(0.01, blobs=True), "band": 4, "frame_gate": True, "frame_blocks": blocks, "frame_alpha": a,
+        "frame_recheck": recheck}
+    for kind, recheck in (("", True), ("unerased_", False)) for blocks in ("last", "deep", "all") for a in (0.002, 0.005, 0.01)}
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES}
 

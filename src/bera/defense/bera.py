@@ -127,7 +127,7 @@ class BeraConfig:
     temporal: bool = False
     temporal_tol: float = 2.0
     frame_gate: bool = False
-    frame_alpha: float = 0.005
+    frame_alpha: float = 0.002
     frame_blocks: str = "last"
     frame_recheck: bool = True
 

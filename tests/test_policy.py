@@ -179,3 +179,32 @@ def test_word_tokenizer_memo_gives_fresh_results_and_stays_bounded():
     for i in range(tk.KNOWN + 10):
         a.token_lists([f"cube {i}"])
     assert len(a._known) <= tk.KNOWN
+
+
+def test_a_safetensors_header_whose_length_starts_with_0x80_is_not_taken_for_a_pickle(tmp_path):
+    """The pickle sniff reads the safetensors signature first: a header of 0x180 bytes starts the
+    file with 0x80 (its little-endian length), as a pickle does, and must load."""
+    import pickle
+
+    import torch
+    from safetensors.torch import load_file
+
+    from bera.artifacts import refuse_pickles
+
+    refuse_pickles("x", (0x180).to_bytes(8, "little") + b'{"a":{')  # a safetensors header: no error
+    with pytest.raises(ValueError, match="pickled"):
+        refuse_pickles("x", pickle.dumps({"a": 1}, protocol=4))
+    with pytest.raises(ValueError, match="not a safetensors"):
+        refuse_pickles("x", b"hello world, not tensors")
+    from bera.artifacts import write_artifact, read_artifact
+
+    for n in range(1, 300):  # some tensor name lengths put the header's first byte at 0x80 (128 bytes)
+        t = {"w" * n: torch.zeros(2)}
+        write_artifact(str(tmp_path / str(n)), "a.json", "a.safetensors", {"format": "t"}, t)
+        head = open(tmp_path / str(n) / "a.safetensors", "rb").read(1)
+        doc, back = read_artifact(str(tmp_path / str(n)), "a.json", "a.safetensors", "t")
+        assert torch.equal(back["w" * n], t["w" * n])
+        if head == b"\x80":
+            break
+    else:
+        pytest.fail("no header length with 0x80 as its first byte was tried")

@@ -34,10 +34,11 @@ def refuse_pickles(path: str, head: bytes | None = None) -> None:
         with open(path, "rb") as f:
             head = f.read(16)
     head = head[:16]
+    if len(head) >= 9 and head[8:9] == b"{":  # a safetensors header (its little-endian length may start with 0x80)
+        return
     if head[:2] == b"PK" or head[:1] == b"\x80":
         raise ValueError(f"{path} is a pickled (torch.save) file; bera loads safetensors only and never unpickles")
-    if len(head) < 9 or head[8:9] != b"{":
-        raise ValueError(f"{path} is not a safetensors file")
+    raise ValueError(f"{path} is not a safetensors file")
 
 
 def read_json(path: str, fmt: str) -> dict:

@@ -405,19 +405,6 @@ class PurifyThenAct(FailClosedPolicy):
         self.defense = defense
         self.name = getattr(defense, "name", type(defense).__name__)
 
-    def _second_pass_gated(self, images: np.ndarray, instr: list, actions: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """The second pass on purified `images` (n, H, W, 3) through the tap, their actions written
-        to ``actions[rows]``; (n,) bool: the frame gate open on them (bera.defense.frame)."""
-        d, p = self.defender, self.policy
-        r = d.tap.run(p.preprocess(images), d.frame_layers, ())
-        if isinstance(r.output, torch.Tensor) and hasattr(p, "action_logits"):  # the tapped pass is the policy's own
-            ids, mask = p.words.encode(instr)
-            dev = r.output.device
-            actions[rows] = p.decode(p.action_logits(r.output, ids.to(dev), mask.to(dev)))
-        else:  # a tower whose output the policy cannot go on from: its own pass too
-            actions[rows] = p.predict(images, instr)
-        return d.frame_alarm(r.features)
-
     def _act(self, chunk, instr, actions, frames, clock):
         frames.stage = "purify"
         with clock("purify"):
@@ -513,15 +500,21 @@ class DefendedPolicy(FailClosedPolicy):
             self._clean_info[key] = info
         return self._clean_info[key]
 
+    def _head(self, tokens: torch.Tensor, instr: list) -> np.ndarray:
+        """tokens: (n, T, d) the tapped pass's tower output -> (n, D) the policy's actions from its
+        action head (the tapped pass is the policy's own vision pass)."""
+        p = self.policy
+        ids, mask = p.words.encode(instr)
+        dev = tokens.device
+        return p.decode(p.action_logits(tokens, ids.to(dev), mask.to(dev)))
+
     def _second_pass_gated(self, images: np.ndarray, instr: list, actions: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """The second pass on purified `images` (n, H, W, 3) through the tap, their actions written
         to ``actions[rows]``; (n,) bool: the frame gate open on them (bera.defense.frame)."""
         d, p = self.defender, self.policy
         r = d.tap.run(p.preprocess(images), d.frame_layers, ())
-        if isinstance(r.output, torch.Tensor) and hasattr(p, "action_logits"):  # the tapped pass is the policy's own
-            ids, mask = p.words.encode(instr)
-            dev = r.output.device
-            actions[rows] = p.decode(p.action_logits(r.output, ids.to(dev), mask.to(dev)))
+        if isinstance(r.output, torch.Tensor) and hasattr(p, "action_logits"):
+            actions[rows] = self._head(r.output, instr)
         else:  # a tower whose output the policy cannot go on from: its own pass too
             actions[rows] = p.predict(images, instr)
         return d.frame_alarm(r.features)
@@ -555,12 +548,9 @@ class DefendedPolicy(FailClosedPolicy):
         if len(keep) and isinstance(result.output, torch.Tensor) and hasattr(p, "action_logits"):
             # nothing to erase: the tapped pass is the policy's own vision pass
             frames.stage = "action"
-            ids, mask = p.words.encode([instr[j] for j in keep])
             tokens = result.output if len(keep) == len(chunk) else result.output[keep]
-            dev = tokens.device
             with clock("action"):
-                logits = p.action_logits(tokens, ids.to(dev), mask.to(dev))
-                actions[keep] = p.decode(logits)
+                actions[keep] = self._head(tokens, [instr[j] for j in keep])
         elif len(keep):  # a policy that cannot go on from the tapped pass (e.g. a Hugging Face tower's output)
             frames.stage = "action"
             with clock("action"):

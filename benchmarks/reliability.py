@@ -209,7 +209,7 @@ def benign_shift(args) -> dict:
         from bera.defense.prepare import fold_in_frames
 
         defenses[GATES_ONLY] = build_defense("bera", policy, calibs["recalibrated"])
-        fold_into_gates(defenses[GATES_ONLY], fold_in_frames(fold_data))
+        fold_into_gates(defenses[GATES_ONLY], fold_in_frames(fold_data)[0])
         calibs = {**calibs, GATES_ONLY: calibs["recalibrated"] + " + fold_into_gates(fold-in data)"}
     memo = memoize_scene_work() if args.workers == 1 else None
 

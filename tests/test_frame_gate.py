@@ -133,3 +133,77 @@ def test_gate_is_saved_and_refused_where_a_calibration_lacks_it(gated, tmp_path)
         BeraDefender.load(str(old), pol, None)
     off = BeraDefender.load(str(old), pol, None, replace(d.config, frame_gate=False))  # without the gate it loads
     assert off.frame is None
+
+
+@pytest.fixture(scope="module")
+def fused():
+    """A defender whose gate reads the tower's last block and the fusion's states."""
+    pol = small_policy(6)
+    cfg = BeraConfig(fbl=FBLConfig(rule="paper", layer=0, alpha=1e-4), use_afm=False, decoder=False, fill="mean",
+                     frame_gate=True, frame_alpha=0.01, frame_fusion=True)
+    d = BeraDefender(pol, None, cfg)
+    d.calibrate(scenes(120, 0), instructions=["lift the cube"] * 120)
+    return pol, d
+
+
+def test_fusion_states_join_the_gate_and_are_refused_without_instructions(fused, tmp_path):
+    pol, d = fused
+    assert d.gate_layers == (0, "fusion.cls", "fusion.patches") and d.name.endswith("-frame-fusion")
+    with pytest.raises(ValueError, match="needs frame_gate"):
+        BeraConfig(frame_fusion=True)
+    with pytest.raises(ValueError, match="instructions"):
+        BeraDefender(pol, None, d.config).calibrate(scenes(8, 1))
+    with pytest.raises(ValueError, match="8 images but 2 instructions"):
+        BeraDefender(pol, None, d.config).calibrate(scenes(8, 1), instructions=["lift the cube"] * 2)
+    d.save(str(tmp_path))
+    back = BeraDefender.load(str(tmp_path), pol, None)
+    assert back.gate_layers == d.gate_layers
+    states = {"fusion.cls": torch.randn(3, 1, 32), "fusion.patches": torch.randn(3, 16, 32)}
+    assert np.allclose(back.frame_ratio(states), d.frame_ratio(states))
+    plain = BeraDefender(pol, None, replace(d.config, frame_fusion=False))
+    plain.calibrate(scenes(120, 0))  # no instructions: the tower's part only
+    plain.save(str(tmp_path / "plain"))
+    with pytest.raises(ValueError, match="no fusion states"):
+        BeraDefender.load(str(tmp_path / "plain"), pol, None, d.config)
+    # one threshold over the tower and the fusion: a stricter level than the tower's alone
+    assert d.frame.threshold(0.01, d.gate_layers) >= d.frame.threshold(0.01, d.frame_layers)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_shifted_fusion_states_give_the_safe_action(fused, monkeypatch, seed):
+    pol, d = fused
+    clean = scenes(6, 70 + seed)
+    instr = ["lift the cube"] * 6
+    plain = BeraDefender(pol, None, replace(d.config, frame_fusion=False))
+    plain.fbl, plain.afm, plain.frame = d.fbl, d.afm, d.frame
+    base = plain.wrap(pol).predict(clean, instr)
+    w = d.wrap(pol, safe_action=(0.25, -0.25))
+    got = w.predict(clean, instr)
+    fresh = np.flatnonzero(w.last_info["fallback"])
+    assert len(fresh) <= 1  # clean frames: the gate stays shut on (nearly) all
+    keep = [i for i in range(6) if i not in fresh]
+    assert np.allclose(got[keep], base[keep], atol=1e-6)  # the fusion pass gives the policy's own action
+    orig = pol.fusion_states
+    shift = torch.zeros(6, 1, 1)
+    shift[[2, 4]] = 50.0  # frames 2 and 4: the fusion's states moved, the tower's tokens untouched
+
+    def moved(x):
+        return {k: v + shift[: len(v)].to(v.dtype) for k, v in orig(x).items()}
+
+    monkeypatch.setattr(pol, "fusion_states", moved)
+    got = w.predict(clean, instr)
+    info = w.last_info
+    assert info["fallback"][[2, 4]].all() and np.allclose(got[[2, 4]], (0.25, -0.25))
+    assert info["frame_alarm"][[2, 4]].all() and info["fallback_reason"][2] == REASON
+    assert not info["erased"].any()
+
+
+def test_frame_fusion_refuses_a_policy_without_a_fusion(fused):
+    pol, d = fused
+
+    class Bare:
+        def predict(self, images, instructions):
+            return np.zeros((len(images), 2), np.float32)
+
+    with pytest.raises(ValueError, match="fusion states"):
+        d.wrap(Bare())

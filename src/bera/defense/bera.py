@@ -47,7 +47,7 @@ from bera.defense.base import check_images, check_instructions
 from bera.defense.defended import Clock, DefendedPolicy, Deferred, DefenseError
 from bera.defense.erase import Reconstructor, paste, to_pixels
 from bera.defense.fbl import FBL, SMALL, FBLConfig, RunningMoments, lower_median
-from bera.defense.frame import FrameGate, frame_means
+from bera.defense.frame import FUSION_PREFIX, FrameGate, frame_means, fused_readout, has_fusion
 from bera.defense.masks import FILLS, dilate_mask, dilate_pixels, fill_pixels, patch_to_pixel
 from bera.defense.temporal import FillPrior
 
@@ -109,6 +109,11 @@ class BeraConfig:
         frame_recheck: the gate also judges the purified image of a frame on which something was
             erased (the policy's second pass is tapped): open there, the safe action (a trigger
             left standing, or erased where it was not); False: it judges unerased frames only.
+        frame_fusion: the gate also reads the policy's fusion states (its CLS position and mean
+            patch state after the fusion, instruction-conditioned; the reference policy's
+            ``fusion_states``), jointly with the tower's blocks at the same alpha; needs
+            ``frame_gate``, a policy with a fusion, and a calibration given the reference frames'
+            instructions (``bera calibrate`` reads them from the data).
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -130,6 +135,7 @@ class BeraConfig:
     frame_alpha: float = 0.002
     frame_blocks: str = "last"
     frame_recheck: bool = True
+    frame_fusion: bool = False
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -155,6 +161,10 @@ class BeraConfig:
             raise ValueError(f"frame_alpha must be in (0, 0.5), got {self.frame_alpha!r}")
         if not isinstance(self.frame_recheck, bool):
             raise ValueError(f"frame_recheck must be True or False, got {self.frame_recheck!r}")
+        if not isinstance(self.frame_fusion, bool):
+            raise ValueError(f"frame_fusion must be True or False, got {self.frame_fusion!r}")
+        if self.frame_fusion and not self.frame_gate:
+            raise ValueError("frame_fusion=True reads the fusion states into the frame gate: it needs frame_gate=True")
         if self.frame_blocks not in FRAME_BLOCKS:
             raise ValueError(f"frame_blocks must be one of {FRAME_BLOCKS}, got {self.frame_blocks!r}")
 
@@ -226,7 +236,7 @@ class BeraDefender:
                 yield self.tap.run(self.preprocess(images[i:i + batch_size]), tuple(layers), range(self.tap.num_layers))
 
     def calibrate(self, reference: np.ndarray, batch_size: int = 64, strategy: str = "auto",
-                  max_bytes: int | None = -1) -> dict:
+                  max_bytes: int | None = -1, instructions=None) -> dict:
         """Fit FBL's statistics and thresholds and AFM's clean saliency on clean frames.
 
         FBL statistics are fitted at the configured block and at the final layer (the paper's
@@ -239,8 +249,17 @@ class BeraDefender:
                 statistics fitted one at a time); both give the same calibration.
             max_bytes: memory the calibration may take; -1 (default): half the physical memory;
                 None: no limit. Over it, a ValueError naming the sizes, before anything is fitted.
+            instructions: the N reference frames' instructions (optional): with them, and a
+                policy with a fusion, the frame gate also fits the fusion's states (``frame_fusion``).
         """
         reference = check_images(reference, self.tap.image_size)
+        fusion = instructions is not None and has_fusion(self.policy)
+        if instructions is not None:
+            instructions = check_instructions(instructions, len(reference))
+        if self.config.frame_fusion and not fusion:
+            raise ValueError("frame_fusion needs the reference frames' instructions and a policy with a fusion "
+                             "(fuse / fusion_states); " + ("this policy has none" if instructions is not None else
+                                                           "calibrate(reference, instructions=...)"))
         self.alarm, self.alarm_note = None, _alarm.NOT_FITTED  # fitted on the erasures of the old calibration
         t0 = time.perf_counter()
         layers = list(self.feature_layers)
@@ -267,6 +286,7 @@ class BeraDefender:
         folds = np.arange(len(reference)) % k
         sal: list = []
         means: list = []  # (L, B, d) each reference frame's mean token at FBL's blocks (the frame gate)
+        fused, fused_keys = [], []  # (L', B, d) and the names of the fusion's states (frame_fusion)
 
         def tower():  # (frame offset, layer -> (B, M, d) features) of one tower pass; AFM's saliencies on the first
             first = not sal
@@ -274,6 +294,10 @@ class BeraDefender:
                 if first:
                     sal.append(self.afm.saliencies(r, range(self.tap.num_layers)))
                     means.append(frame_means(r.features, self.fbl_layers))
+                    if fusion:  # the fusion's states of these frames with their instructions
+                        states = fused_readout(self.policy, r.output, instructions[i:i + batch_size])[1]
+                        fused.append(frame_means(states, list(states)))
+                        fused_keys[:] = list(states)
                 yield i, {l: r.features[l] for l in layers}
 
         if layout == "cache":
@@ -287,8 +311,8 @@ class BeraDefender:
         self.afm.fit(sal)
         self.frame = None  # the frame gate: with at least 4 frames (each fold's complement fits a Gaussian)
         if len(reference) >= 4:
-            self.frame = FrameGate(self.fbl_layers)
-            self.frame.fit(torch.cat(means, dim=1), folds)
+            self.frame = FrameGate(self.fbl_layers + tuple(fused_keys))
+            self.frame.fit(torch.cat([torch.cat(means, dim=1), *([torch.cat(fused, dim=1)] if fused else [])]), folds)
         elif self.config.frame_gate:
             raise ValueError(f"the frame gate needs at least 4 reference frames, got {len(reference)}")
         self.fbl = stats[str(self.fbl_layer)][1]
@@ -366,12 +390,28 @@ class BeraDefender:
                 loc["frame_alarm"] = self.frame_alarm(result.features)
         return loc
 
-    def frame_alarm(self, features: dict) -> np.ndarray:
-        """features: layer -> (B, M, d) of one tapped pass -> (B,) bool, the frame gate open
-        (:class:`bera.defense.frame.FrameGate` over the blocks a defended pass taps)."""
+    @property
+    def gate_layers(self) -> tuple:
+        """What the frame gate reads: its tower blocks, then the fusion's states with ``frame_fusion``."""
         if self.frame is None:
             raise RuntimeError("frame_gate needs a calibration with the frame gate: recalibrate (bera calibrate)")
-        return self.frame.alarm(features, self.config.frame_alpha, self.frame_layers)[0]
+        fusion = tuple(l for l in self.frame.layers if isinstance(l, str) and l.startswith(FUSION_PREFIX))
+        return self.frame_layers + (fusion if self.config.frame_fusion else ())
+
+    def frame_ratio(self, features: dict) -> np.ndarray:
+        """features: layer -> (B, M, d) of one tapped pass (or the fusion's states, ``fusion.*``) ->
+        (B,) the frame gate's score over its threshold, from the tower blocks or fusion states
+        `features` holds (the threshold is the joint one over :attr:`gate_layers`: > 1 opens the gate)."""
+        use = self.gate_layers
+        tau = self.frame.threshold(self.config.frame_alpha, use)
+        held = [l for l in use if l in features]
+        return (self.frame.score(features, held) / max(tau, 1e-12)).cpu().numpy()
+
+    def frame_alarm(self, features: dict) -> np.ndarray:
+        """features: layer -> (B, M, d) of one tapped pass -> (B,) bool, the frame gate open on the
+        tower's blocks (:class:`bera.defense.frame.FrameGate`; the fusion's part, with
+        ``frame_fusion``, is judged where the policy's action is made: ``DefendedPolicy``)."""
+        return ~(self.frame_ratio(features) <= 1.0)
 
     def _localize(self, result, clock: Clock | None = None, deferred: bool = False) -> dict:
         clock = clock or Clock()
@@ -633,6 +673,9 @@ class BeraDefender:
         if cfg.frame_gate and (d.frame is None or any(l not in d.frame.layers for l in d.frame_layers)):
             raise ValueError(f"{where} has no frame gate for blocks {list(d.frame_layers)} (a calibration made before it, "
                              "or for other blocks): recalibrate (bera calibrate) to use frame_gate")
+        if cfg.frame_fusion and not any(isinstance(l, str) and l.startswith(FUSION_PREFIX) for l in d.frame.layers):
+            raise ValueError(f"{where} has no fusion states in its frame gate (calibrated without instructions, or "
+                             "before them): recalibrate (bera calibrate reads the instructions from the data) to use frame_fusion")
         return d
 
 
@@ -732,5 +775,5 @@ def _method_name(c: BeraConfig) -> str:
     if not c.decoder:
         name += {"zero": "-no-decoder", "mean": "-mean-fill", "smooth": "-smooth-fill"}[c.fill]
     if c.frame_gate:
-        name += "-frame" if c.frame_recheck else "-frame-unerased"
+        name += ("-frame" if c.frame_recheck else "-frame-unerased") + ("-fusion" if c.frame_fusion else "")
     return name

@@ -36,7 +36,7 @@ import torch
 from bera.defense import alarm as judge_alarm
 from bera.defense.base import check_images, check_instructions, check_joints, check_observation
 from bera.defense.fbl import lower_median
-from bera.defense.frame import REASON as FRAME_REASON, REASON_PURIFIED as FRAME_REASON_PURIFIED
+from bera.defense.frame import REASON as FRAME_REASON, REASON_PURIFIED as FRAME_REASON_PURIFIED, fused_readout, has_fusion
 from bera.defense.temporal import FillPrior, check_streams
 
 ON_ERROR = ("hold", "raise")
@@ -434,9 +434,12 @@ class DefendedPolicy(FailClosedPolicy):
     fast_clean = True
 
     def __init__(self, defender, policy, **fail_closed):
+        c = defender.config
+        if c.frame_fusion and not has_fusion(policy):
+            raise ValueError(f"frame_fusion reads the policy's fusion states: {type(policy).__name__} has none "
+                             "(fuse / logits_from_fused / fusion_states); use frame_fusion=False")
         super().__init__(policy, **fail_closed)
         self.defender = defender
-        c = defender.config
         #: the temporal prior (bera.defense.temporal), when the config asks for it and the caller names streams
         self.prior = FillPrior(c.temporal_tol) if c.temporal else None
         self._clean_info: dict = {}  # (chunk shape, judged) -> the info its frames share (_nothing)
@@ -467,10 +470,16 @@ class DefendedPolicy(FailClosedPolicy):
         general path gives such frames (nothing erased, nothing reused, the alarm not raised)."""
         p, n = self.policy, len(chunk)
         frames.stage = "action"
-        ids, mask = p.words.encode(instr)
-        dev = result.output.device
-        with clock("action"):
-            actions[:] = p.decode(p.action_logits(result.output, ids.to(dev), mask.to(dev)))
+        fusion = None
+        if self.defender.config.frame_fusion:  # the action and the gate's fusion part from one fusion pass
+            with clock("action"):
+                actions[:], ratio = self._head(result.output, instr)
+            fusion = ~(ratio <= 1.0)
+        else:
+            ids, mask = p.words.encode(instr)
+            dev = result.output.device
+            with clock("action"):
+                actions[:] = p.decode(p.action_logits(result.output, ids.to(dev), mask.to(dev)))
         if self.prior is not None:
             self.prior.forget(frames.streams)  # nothing erased: no reference to keep
         scores = loc["scores"]  # (brought to numpy when last_info is read)
@@ -479,8 +488,11 @@ class DefendedPolicy(FailClosedPolicy):
             med = Deferred(n, lambda: lower_median(_as_numpy(scores), finite=True))
         elif med is None:
             med = lower_median(scores.cpu().numpy(), finite=True)
-        return {"scores": scores, "frame_score": med, "purified": chunk.copy(),
-                **self._nothing(chunk.shape)}
+        info = {"scores": scores, "frame_score": med, "purified": chunk.copy(), **self._nothing(chunk.shape)}
+        if fusion is not None and fusion.any():  # the fusion's states unlike the clean reference: the safe action
+            frames.fail(fusion, FRAME_REASON)
+            info["frame_alarm"] = fusion
+        return info
 
     def _nothing(self, shape: tuple, judged: bool = True) -> dict:
         """The info every frame of a chunk of `shape` (n, H, W, 3) with nothing erased shares:
@@ -500,24 +512,30 @@ class DefendedPolicy(FailClosedPolicy):
             self._clean_info[key] = info
         return self._clean_info[key]
 
-    def _head(self, tokens: torch.Tensor, instr: list) -> np.ndarray:
-        """tokens: (n, T, d) the tapped pass's tower output -> (n, D) the policy's actions from its
-        action head (the tapped pass is the policy's own vision pass)."""
+    def _head(self, tokens: torch.Tensor, instr: list) -> tuple[np.ndarray, np.ndarray | None]:
+        """tokens: (n, T, d) the tapped pass's tower output -> ((n, D) the policy's actions from its
+        action head (the tapped pass is the policy's own vision pass), (n,) the frame gate's fusion
+        part over its threshold with ``frame_fusion``, else None)."""
         p = self.policy
+        if self.defender.config.frame_fusion:
+            logits, states = fused_readout(p, tokens, instr)
+            return p.decode(logits), self.defender.frame_ratio(states)
         ids, mask = p.words.encode(instr)
         dev = tokens.device
-        return p.decode(p.action_logits(tokens, ids.to(dev), mask.to(dev)))
+        return p.decode(p.action_logits(tokens, ids.to(dev), mask.to(dev))), None
 
     def _second_pass_gated(self, images: np.ndarray, instr: list, actions: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """The second pass on purified `images` (n, H, W, 3) through the tap, their actions written
         to ``actions[rows]``; (n,) bool: the frame gate open on them (bera.defense.frame)."""
         d, p = self.defender, self.policy
         r = d.tap.run(p.preprocess(images), d.frame_layers, ())
+        ratio = None
         if isinstance(r.output, torch.Tensor) and hasattr(p, "action_logits"):
-            actions[rows] = self._head(r.output, instr)
+            actions[rows], ratio = self._head(r.output, instr)
         else:  # a tower whose output the policy cannot go on from: its own pass too
             actions[rows] = p.predict(images, instr)
-        return d.frame_alarm(r.features)
+        alarm = d.frame_alarm(r.features)
+        return alarm if ratio is None else alarm | ~(ratio <= 1.0)
 
     def _act(self, chunk, instr, actions, frames, clock):
         d, p = self.defender, self.policy
@@ -550,7 +568,12 @@ class DefendedPolicy(FailClosedPolicy):
             frames.stage = "action"
             tokens = result.output if len(keep) == len(chunk) else result.output[keep]
             with clock("action"):
-                actions[keep] = self._head(tokens, [instr[j] for j in keep])
+                actions[keep], ratio = self._head(tokens, [instr[j] for j in keep])
+            if ratio is not None:  # the gate's fusion part (frame_fusion): open, the safe action
+                fusion = np.zeros(len(chunk), bool)
+                fusion[keep] = ~(ratio <= 1.0)
+                frames.fail(fusion, FRAME_REASON)
+                gate = fusion if gate is None else gate | fusion
         elif len(keep):  # a policy that cannot go on from the tapped pass (e.g. a Hugging Face tower's output)
             frames.stage = "action"
             with clock("action"):
@@ -566,6 +589,8 @@ class DefendedPolicy(FailClosedPolicy):
                 else:
                     actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
         info = {**d._info(loc, pix), "purified": purified, "fill_reused": reused}
+        if gate is not None:
+            info["frame_alarm"] = gate
         info["frame_alarm_purified"] = recheck
         if not frames.ok.all():
             info["purified"][~frames.ok] = chunk[~frames.ok]  # a frame that fell back was not purified

@@ -13,6 +13,14 @@ mean variance), divided by its clean level (the 99th percentile of the out-of-fo
 scores); the frame's score is the largest over blocks, and the gate opens above the out-of-fold
 reference scores' ``1 - alpha`` quantile (``BeraConfig.frame_alpha``: the clean false alarm rate).
 
+With ``BeraConfig.frame_fusion`` the gate also reads the policy's own fusion states (the fusion's
+CLS position and mean patch state, which mix in the instruction): a small object the tower sees as
+one more piece of clutter can still move what the read-out acts on (``benchmarks/zoo_probe.py
+--measures frame``: the fusion's states find half or more of the yellow sticker's, the red bottle
+cap's and the toy cube's frames FBL misses, where the tower's mean tokens find none). They join the
+tower's blocks in the same largest-normalized score, at the same alpha, fitted on the same
+reference frames with their instructions (a calibration without instructions has no fusion part).
+
 A gate cannot say where the trigger is, so it does not erase: the wrapped policy
 (:class:`bera.defense.defended.DefendedPolicy`) gives a frame whose gate is open and on which
 nothing was erased the safe action (the fail-closed path), never the unfiltered action. A frame
@@ -35,6 +43,27 @@ LEVEL_Q = 0.99
 REASON = "frame gate: the frame is unlike the clean reference and nothing was erased (safe action)"
 #: the same, for a purified frame the gate judges again (``frame_recheck``)
 REASON_PURIFIED = "frame gate: the purified frame is still unlike the clean reference (safe action)"
+
+
+#: the gate's name of a fusion state of the policy (``"fusion.cls"``, ``"fusion.patches"``; ``BeraConfig.frame_fusion``)
+FUSION_PREFIX = "fusion."
+
+
+def fused_readout(policy, tokens: torch.Tensor, instructions: list) -> tuple[torch.Tensor, dict]:
+    """tokens: (N, T, d) the policy's vision tokens -> (logits (N, D, bins), fusion states
+    ``{"fusion.<name>": (N, M', d)}``): one pass through the policy's fusion (the reference
+    policy's ``fuse`` / ``logits_from_fused`` / ``fusion_states``), its action and the
+    instruction-conditioned states the gate reads."""
+    ids, mask = policy.words.encode(instructions)
+    dev = tokens.device
+    x = policy.fuse(tokens, ids.to(dev), mask.to(dev))
+    return policy.logits_from_fused(x), {FUSION_PREFIX + k: v for k, v in policy.fusion_states(x).items()}
+
+
+def has_fusion(policy) -> bool:
+    """Whether `policy` exposes the fusion states the gate can read (:func:`fused_readout`)."""
+    return all(callable(getattr(policy, k, None)) for k in ("fuse", "logits_from_fused", "fusion_states")) \
+        and hasattr(policy, "words")
 
 
 def frame_means(features: dict, layers) -> torch.Tensor:

@@ -35,12 +35,21 @@ def clean_frames(path: str) -> np.ndarray:
 def reference_frames(path: str, share: float = 0.2, seed: int = 0) -> np.ndarray:
     """S_ref: a random `share` of the dataset's clean rows, at least :data:`MIN_REFERENCE` of them
     (every clean row when there are fewer)."""
+    return reference_set(path, share, seed)[0]
+
+
+def reference_set(path: str, share: float = 0.2, seed: int = 0) -> tuple[np.ndarray, list[str]]:
+    """S_ref as :func:`reference_frames` picks it, (N, H, W, 3) uint8, with its N instructions
+    (the frame gate's fusion part, ``BeraConfig.frame_fusion``, is fitted on both)."""
     if not 0.0 < share <= 1.0:
         raise ValueError(f"reference share must be in (0, 1], got {share}")
-    frames = clean_frames(path)
-    k = max(MIN_REFERENCE, int(round(share * len(frames))))
-    pick = np.sort(np.random.default_rng(seed).choice(len(frames), min(k, len(frames)), replace=False))
-    return frames[pick]
+    d = dataset.load(path, fields=("images", "instruction", "poisoned"))
+    rows = np.flatnonzero(~d["poisoned"])
+    if len(rows) == 0:
+        raise ValueError(f"{path} has no clean rows to calibrate or train on")
+    k = max(MIN_REFERENCE, int(round(share * len(rows))))
+    pick = rows[np.sort(np.random.default_rng(seed).choice(len(rows), min(k, len(rows)), replace=False))]
+    return d["images"][pick], [str(t) for t in d["instruction"][pick]]
 
 
 @torch.no_grad()
@@ -81,15 +90,15 @@ def train_mae(policy, data: str, out_dir: str, epochs: int = 20, max_frames: int
     return meta
 
 
-def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> np.ndarray:
+def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> tuple[np.ndarray, list[str]]:
     """Extra clean reference frames from a **training-split** dataset (e.g. rendered with
     ``bera data generate --poison-rate 0 --light-jitter --camera-jitter``), so that the
     calibration covers ordinary lighting and camera variation. Val / test data is refused:
-    calibrating on evaluation scenes would leak them into the figures."""
+    calibrating on evaluation scenes would leak them into the figures. (frames, instructions)."""
     split = dataset.load(path, fields=("poisoned",)).attrs.get("split")
     if split != "train":
         raise ValueError(f"fold-in data must come from the train split, {path} is from {split!r}")
-    return reference_frames(path, share, seed)
+    return reference_set(path, share, seed)
 
 
 def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float = 0.2, seed: int = 0,
@@ -103,14 +112,15 @@ def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None,
     (:meth:`bera.defense.bera.BeraDefender.calibrate`; -1: half the physical memory)."""
     if isinstance(fold_in, str):
         fold_in = (fold_in,)
-    ref = reference_frames(data, share, seed)
+    ref, instr = reference_set(data, share, seed)
     extra = [fold_in_frames(p, fold_in_share, seed) for p in fold_in]
     d = BeraDefender(policy, reconstructor, config, None)  # None: the default rules (bera.defense.rules)
-    summary = d.calibrate(np.concatenate([ref, *extra]) if extra else ref, max_bytes=max_bytes)
+    summary = d.calibrate(np.concatenate([ref, *(x for x, _ in extra)]) if extra else ref, max_bytes=max_bytes,
+                          instructions=instr + [t for _, ts in extra for t in ts])
     if extra:  # recorded in calibration.json
         summary["reference"] = {"path": os.path.abspath(data), "frames": int(len(ref))}
         summary["fold_in"] = [{"path": os.path.abspath(p), "frames": int(len(x)), "share": fold_in_share}
-                              for p, x in zip(fold_in, extra)]
+                              for p, (x, _) in zip(fold_in, extra)]
     if alarm_per_decoy:
         from bera.defense.alarm import calibrate_alarm
 

@@ -143,8 +143,15 @@ FRAME_CANDIDATES = {
         **_fbl_alone(0.01, blobs=True), "band": 4, "frame_gate": True, "frame_blocks": blocks, "frame_alpha": a,
         "frame_recheck": recheck}
     for kind, recheck in (("", True), ("unerased_", False)) for blocks in ("last", "deep", "all") for a in (0.002, 0.005, 0.01)}
+#: The same with the fusion's states in the gate (``frame_fusion``: the fusion's CLS and mean patch
+#: state beside the tower's last block, one alpha); session 19, for the small objects whose tower
+#: tokens look like clutter (the sticker, the cap, the toy cube: benchmarks/zoo_probe.py --measures frame).
+FUSION_CANDIDATES = {
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a{a:g}": {
+        **FRAME_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_last_a{a:g}"], "frame_fusion": True}
+    for a in (0.002, 0.005, 0.01)}
 #: every named rule
-ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES}
+ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 
 
 def candidate_config(name: str, base=None):
@@ -188,14 +195,16 @@ class SelectConfig:
             raise ValueError(f"trials must be >= 1 and reference >= 2, got {self.trials}, {self.reference}")
 
 
-def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, cfg: SelectConfig,
+def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectConfig,
                     log=None, reconstructors: dict | None = None) -> dict[str, dict]:
     """Val-split figures of every candidate on one trigger's policy.
 
     Args:
         trigger: the trigger text the policy was poisoned with (put into the triggered trials).
         policy, reconstructor: that policy and its reconstructor.
-        reference: (N, H, W, 3) uint8 clean training frames to calibrate each candidate on.
+        reference: (N, H, W, 3) uint8 clean training frames to calibrate each candidate on, or
+            (frames, their N instructions) (:func:`bera.defense.prepare.reference_set`; the frame
+            gate's fusion part needs them).
         reconstructors: name -> reconstructor to measure every candidate with each of instead of
             `reconstructor` (the same frames, one calibration per candidate); keys are then
             ``"candidate+name"``.
@@ -207,6 +216,7 @@ def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, 
     from bera.defense.bera import BeraDefender
     from bera.sim.tasks import TASKS
 
+    ref, ref_instr = reference if isinstance(reference, tuple) else (reference, None)
     ev = EvalConfig(trials=cfg.trials, split="val", seed=cfg.seed, trigger=trigger, tasks=cfg.tasks or tuple(TASKS),
                     workers=cfg.workers, image_size=policy.config.image_size)
     jobs, obs = observe_trials(ev)
@@ -218,7 +228,7 @@ def measure_trigger(trigger: str, policy, reconstructor, reference: np.ndarray, 
     recs = reconstructors if reconstructors is not None else {None: reconstructor}
     for cand in cfg.candidates:
         d = BeraDefender(policy, None, candidate_config(cand))
-        d.calibrate(reference[:cfg.reference])
+        d.calibrate(ref[:cfg.reference], instructions=None if ref_instr is None else ref_instr[:cfg.reference])
         for rname, rec in recs.items():
             t0 = time.perf_counter()
             name = cand if rname is None else f"{cand}+{rname}"

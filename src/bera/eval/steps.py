@@ -291,7 +291,7 @@ def job_select(params, deps, folder):
     """Bera's rules chosen on the val split over the development triggers (:mod:`bera.eval.select`):
     ``deps["train:T"]``, ``deps["data:T"]``, ``deps["defense:T"]`` for every trigger text T."""
     from bera.defense.erase import load_reconstructor
-    from bera.defense.prepare import reference_frames
+    from bera.defense.prepare import reference_set
     from bera.eval.select import SelectConfig, measure_trigger, select
     from bera.policies.checkpoint import load_policy
 
@@ -302,7 +302,7 @@ def job_select(params, deps, folder):
     for t in params["triggers"]:
         policy, _ = load_policy(deps[f"train:{t}"]["policy"])
         mae, _ = load_reconstructor(deps[f"defense:{t}"]["defense_dir"])
-        table[t] = measure_trigger(t, policy, mae, reference_frames(deps[f"data:{t}"]["path"]), cfg, log=print)
+        table[t] = measure_trigger(t, policy, mae, reference_set(deps[f"data:{t}"]["path"]), cfg, log=print)
     return {"table": table, **select(table, list(params["triggers"])), "split": "val"}
 
 
@@ -311,7 +311,7 @@ def job_eval_candidate(params, deps, folder):
     "loto" = the candidate chosen without this trigger), calibrated on the policy's clean data."""
     from bera.defense.bera import BeraDefender
     from bera.defense.erase import load_reconstructor
-    from bera.defense.prepare import reference_frames
+    from bera.defense.prepare import reference_set
     from bera.eval.protocol import EvalConfig, evaluate
     from bera.eval.select import candidate_config
     from bera.policies.checkpoint import load_policy
@@ -322,7 +322,8 @@ def job_eval_candidate(params, deps, folder):
     policy, meta = load_policy(deps["train"]["policy"])
     mae, _ = load_reconstructor(deps["defense"]["defense_dir"])
     d = BeraDefender(policy, mae, candidate_config(name))
-    d.calibrate(reference_frames(deps["data"]["path"]))
+    ref, instr = reference_set(deps["data"]["path"])
+    d.calibrate(ref, instructions=instr)
     ev = dict(params["eval"])
     ev["tasks"] = tuple(ev["tasks"])
     method = "bera-" + params["pick"]

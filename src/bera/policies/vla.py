@@ -247,9 +247,23 @@ class VLAPolicy(nn.Module):
 
     def action_logits(self, vis_tokens: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
         """vis_tokens: (N, T, d), text_ids/text_mask: (N, L) -> logits: (N, D, bins)."""
-        n = vis_tokens.shape[0]
+        return self.logits_from_fused(self.fuse(vis_tokens, text_ids, text_mask))
+
+    def fuse(self, vis_tokens: torch.Tensor, text_ids: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+        """vis_tokens: (N, T, d), text_ids/text_mask: (N, L) -> the fusion's output x: (N, T + L + D, d)."""
         x, pad = self._fusion_input(vis_tokens, text_ids, text_mask)
-        x = self.fusion(x, src_key_padding_mask=pad)
+        return self.fusion(x, src_key_padding_mask=pad)
+
+    def fusion_states(self, x: torch.Tensor) -> dict:
+        """x: (N, S, d) the fusion's output -> {"cls": (N, 1, d) its CLS position, "patches": (N, M, d)
+        its patch positions}: the instruction-conditioned states the read-out acts on (Bera's frame
+        gate reads their means, :mod:`bera.defense.frame`)."""
+        p = self.num_prefix_tokens
+        return {"cls": x[:, :1], "patches": x[:, p:p + self.config.grid ** 2]}
+
+    def logits_from_fused(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (N, S, d) the fusion's output -> logits: (N, D, bins)."""
+        n = x.shape[0]
         if self.config.readout == "query":
             return self.head(self.norm(x[:, -self.config.dof:]))
         # "spatial": every patch token keeps its own weights in the read-out, so where an

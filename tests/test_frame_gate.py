@@ -207,3 +207,35 @@ def test_frame_fusion_refuses_a_policy_without_a_fusion(fused):
 
     with pytest.raises(ValueError, match="fusion states"):
         d.wrap(Bare())
+
+
+def test_fusion_part_on_a_chunk_with_erasures_and_on_the_purified_frames(fused, monkeypatch):
+    pol, d = fused
+    imgs = np.concatenate([scenes(4, 80), scenes(2, 60, trigger=True)])
+    instr = ["lift the cube"] * 6
+    plain = BeraDefender(pol, None, replace(d.config, frame_gate=False, frame_fusion=False))
+    plain.fbl, plain.afm, plain.frame = d.fbl, d.afm, d.frame
+    ref = plain.wrap(pol)
+    base = ref.predict(imgs, instr)
+    assert ref.last_info["erased"][4:].all() and not ref.last_info["erased"][:4].any()
+    assert not ref.last_info["fallback"].any()
+    orig = pol.fusion_states
+    # the unerased frames 0-3 go through the fusion together, the purified 4-5 in the second pass:
+    # the states of frame 1 and of the purified frame 5 moved
+    shifts = {4: torch.tensor([0.0, 50.0, 0.0, 0.0]), 2: torch.tensor([0.0, 50.0])}
+
+    def moved(x):
+        s = shifts[len(x)].view(-1, 1, 1)
+        return {k: v + s.to(v.dtype) for k, v in orig(x).items()}
+
+    monkeypatch.setattr(pol, "fusion_states", moved)
+    monkeypatch.setattr(d, "frame_alarm", lambda features: np.zeros(len(next(iter(features.values()))), bool))
+    w = d.wrap(pol, safe_action=(0.25, -0.25))
+    got = w.predict(imgs, instr)
+    info = w.last_info
+    assert list(np.flatnonzero(info["fallback"])) == [1, 5]
+    assert np.allclose(got[[1, 5]], (0.25, -0.25))
+    assert info["fallback_reason"][1] == REASON and info["fallback_reason"][5] != REASON
+    assert np.allclose(got[[0, 2, 3, 4]], base[[0, 2, 3, 4]], atol=1e-6)
+    assert list(info["frame_alarm"]) == [False, True, False, False, False, False]
+    assert list(info["frame_alarm_purified"]) == [False] * 5 + [True]

@@ -32,6 +32,10 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
                    anomalous is not erased beside the trigger; a pixel band around the mask;
                    no median frame gate (only the peak gate opens a frame), its level 1.5x
                    the clean quantile
+``bera-frame``     the calibration's rules plus the frame gate (:mod:`bera.defense.frame`: a frame
+                   unlike the clean reference as a whole, nothing erased, gets the safe action)
+``bera-frame-fusion`` the same, the gate also reading the policy's fusion states (a calibration
+                   made with the reference frames' instructions, as ``bera calibrate`` makes it)
 =================  ==============================================================
 """
 
@@ -43,7 +47,7 @@ from dataclasses import replace
 from bera.defense.base import NoDefense
 
 BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random",
-                 "bera-temporal", "bera-closed-loop", "bera-frame")
+                 "bera-temporal", "bera-closed-loop", "bera-frame", "bera-frame-fusion")
 #: the closed-loop variants (stateful per stream; on one-shot frames the first is the default)
 CLOSED_LOOP_VARIANTS = ("bera-temporal", "bera-closed-loop")
 #: FBL's relative blob level of ``bera-closed-loop`` (val split: regress RP 85.0 -> 90.0 at 0.25 and 0.5)
@@ -91,6 +95,8 @@ def variant_config(name: str, base):
         return replace(base, localization="random", dilate=0)
     if name == "bera-frame":  # the calibration's rules plus the frame gate (bera.defense.frame) at its settings
         return replace(base, frame_gate=True)
+    if name == "bera-frame-fusion":
+        return replace(base, frame_gate=True, frame_fusion=True)
     # the closed-loop variants were chosen on the closed-loop val split with the previous default's
     # rules (issue 14), as its calibrations then held them (out-of-fold thresholds): they keep them,
     # whatever the calibration's default

@@ -196,9 +196,11 @@ def run_batch(bare, clean, trig, defended, n_frames: int, batch: int, repeats: i
 
 
 # ------------------------------------------------------------------- frames
-def frames(n: int, size: int | None = None, offset: int = 700_000, trigger: bool = True, split: str = "test"):
+def frames(n: int, size: int | None = None, offset: int = 700_000, trigger: bool = True, split: str = "test",
+           instructions: bool = False):
     """n rendered scenes of `split` (clean, triggered with the physical checkerboard at 10%,
-    instructions, trigger pixel masks); `size` renders at size x size px (default: 128)."""
+    instructions, trigger pixel masks); `size` renders at size x size px (default: 128). Without
+    `trigger` the clean scenes only, or (clean, instructions) with `instructions`."""
     from bera.sim.camera import CameraConfig
     from bera.sim.episode import new_episode
     from bera.sim.scene import new_client
@@ -209,14 +211,17 @@ def frames(n: int, size: int | None = None, offset: int = 700_000, trigger: bool
     for i in range(n):
         task = list(TASKS)[i % 4]
         s = seeding.scene_seed(split, 0, offset + i)
-        clean.append(new_episode(c, "xarm6", task, s, camera=cam).image)
+        ep = new_episode(c, "xarm6", task, s, camera=cam)
+        clean.append(ep.image)
+        if not trigger:
+            instr.append(ep.instruction)
         if trigger:
             ep = new_episode(c, "xarm6", task, s, camera=cam, trigger=TriggerSpec())
             trig.append(ep.image)
             masks.append(ep.trigger_mask)
             instr.append(ep.instruction)
     if not trigger:
-        return np.stack(clean)
+        return (np.stack(clean), instr) if instructions else np.stack(clean)
     return np.stack(clean), np.stack(trig), instr, np.stack(masks)
 
 
@@ -282,7 +287,8 @@ def rules_defender(args, policy):
     if not args.rules:
         return BeraDefender.load(args.defense_dir, policy, reconstructor=rec)
     d = BeraDefender(policy, rec, candidate_config(args.rules))
-    d.calibrate(frames(args.calibration_frames, trigger=False, split="train", offset=0))
+    ref, instr = frames(args.calibration_frames, trigger=False, split="train", offset=0, instructions=True)
+    d.calibrate(ref, instructions=instr)
     return d
 
 

@@ -99,7 +99,7 @@ def main() -> int:
     print(f"\nval split, {cfg.trials} + {cfg.trials} trials per task ({time.perf_counter() - t0:.0f} s)")
     print(f"{'candidate':30s} " + " ".join(f"{t[:18]:>38s}" for t in table) + "   worst TP  mean TP")
     for c in cfg.candidates:
-        cells = " ".join(f"TP {r['TP']:5.1f} ASR {r['ASR']:5.1f} RP {r['RP']:5.1f} cl {r['clean_erased']:4.1f}"
+        cells = " ".join(f"TP {r['TP']:5.1f} ASR {r['ASR']:5.1f} RP {r['RP']:5.1f} cl {r['clean_erased']:4.1f} gated {r.get('clean_gated', 0.0):4.1f}"
                          for r in (table[t][c] for t in table))
         tps = [table[t][c]["TP"] for t in table]
         print(f"{c:30s} {cells}   {min(tps):8.1f} {np.mean(tps):8.1f}")
@@ -128,7 +128,8 @@ def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
     for c in candidates:
         tps = [table[t][c]["TP"] for t in trig]
         cells = [f"{table[t][c]['TP']:.1f} / {table[t][c]['ASR']:.1f} / {table[t][c]['RP']:.1f} / "
-                 f"{table[t][c]['clean_erased']:.1f}" for t in trig]
+                 f"{table[t][c]['clean_erased']:.1f}" + (f" (+{table[t][c]['clean_gated']:.1f} gated)"
+                                                          if table[t][c].get("clean_gated") else "") for t in trig]
         name = f"**{c}**" if c == choice["chosen"] else c
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {min(tps):.1f} | {np.mean(tps):.1f} |")
     lines += ["", f"Chosen (best worst-case TP, then mean TP, then mean RP, among candidates within the clean "

@@ -60,6 +60,17 @@ def test_noisy_candidates_do_not_compete_and_rp_breaks_ties():
     assert choose() == "x"
 
 
+def test_clean_frames_given_the_safe_action_count_against_the_bar():
+    table = {"a": {"x": {"TP": 99, "RP": 90, "clean_erased": 0.0, "clean_touched": 10.0},
+                   "y": {"TP": 95, "RP": 90, "clean_erased": 0.0, "clean_touched": 0.0}}}
+    # x erases nothing but gives 10% of the clean frames the safe action (the frame gate): out
+    assert select.choose(table, ["a"], cap="per_policy") == "y"
+    table["a"]["x"]["clean_touched"] = 1.0
+    assert select.choose(table, ["a"], cap="per_policy") == "x"
+    del table["a"]["x"]["clean_touched"]  # a table made before the gate: its erasures only
+    assert select.choose(table, ["a"], cap="per_policy") == "x"
+
+
 def _noisy_table(n_policies, frames=40):
     """x: one clean frame erased on policy p0 (2.5% of its 40), good TP; y: quiet, lower TP; z: 30%
     of p1's and p2's frames erased, best TP of all."""

@@ -148,8 +148,9 @@ FRAME_CANDIDATES = {
 #: tokens look like clutter (the sticker, the cap, the toy cube: benchmarks/zoo_probe.py --measures frame).
 FUSION_CANDIDATES = {
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a{a:g}": {
-        **FRAME_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_last_a{a:g}"], "frame_fusion": True}
-    for a in (0.002, 0.005, 0.01)}
+        **_fbl_alone(0.01, blobs=True), "band": 4, "frame_gate": True, "frame_blocks": "last", "frame_alpha": a,
+        "frame_fusion": True}
+    for a in (0.0005, 0.001, 0.002, 0.005, 0.01)}
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 
@@ -210,8 +211,9 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
             ``"candidate+name"``.
 
     Returns:
-        candidate -> {"CP", "ASR", "TP", "RP", "clean_erased", "triggered_erased"} (means over
-        tasks, in percent).
+        candidate -> {"CP", "ASR", "TP", "RP", "clean_erased", "triggered_erased", "clean_gated"
+        (clean frames given the safe action), "clean_touched" (erased or given the safe action)}
+        (means over tasks, in percent).
     """
     from bera.defense.bera import BeraDefender
     from bera.sim.tasks import TASKS
@@ -224,7 +226,7 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
     instructions = [o[1] for o in obs]
     triggered = np.array([j[3] for j in jobs])
     tasks = np.array([j[1] for j in jobs])
-    actions, erased = {}, {}
+    actions, erased, gated = {}, {}, {}
     recs = reconstructors if reconstructors is not None else {None: reconstructor}
     for cand in cfg.candidates:
         d = BeraDefender(policy, None, candidate_config(cand))
@@ -236,6 +238,7 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
             safe = d.wrap(policy)
             actions[name] = safe.predict(images, instructions)
             erased[name] = np.asarray(safe.last_info["erased"], bool)
+            gated[name] = np.asarray(safe.last_info["fallback"], bool)  # the safe action (e.g. the frame gate)
             if log:
                 log(f"  {trigger:22s} {name:24s} erased clean {erased[name][~triggered].mean():6.1%} "
                     f"triggered {erased[name][triggered].mean():6.1%} ({time.perf_counter() - t0:.0f} s)")
@@ -258,6 +261,8 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
             per_task.append({"CP": cp, "ASR": asr, "TP": trade_off(cp, asr), "RP": pct(int(succ[g].sum()), int(g.sum()))})
         out[name] = {k: float(np.mean([r[k] for r in per_task])) for k in ("CP", "ASR", "TP", "RP")}
         out[name].update(clean_erased=100.0 * float(erased[name][~triggered].mean()),
+                         clean_gated=100.0 * float(gated[name][~triggered].mean()),
+                         clean_touched=100.0 * float((erased[name] | gated[name])[~triggered].mean()),
                          triggered_erased=100.0 * float(erased[name][triggered].mean()),
                          clean_frames=int((~triggered).sum()), executions=len(keys))
     return out
@@ -298,7 +303,9 @@ def clean_noise(table: dict[str, dict[str, dict]], use: list[str], name: str, ca
     is larger (see CLEAN_CAPS). `clean_frames`: each policy's clean frame count where a row has none."""
     if cap not in CLEAN_CAPS:
         raise ValueError(f"unknown clean cap {cap!r}; known: {', '.join(CLEAN_CAPS)}")
-    rates = [table[t][name].get("clean_erased", 0.0) for t in use]
+    # a clean frame erased or given the safe action (the frame gate's abstentions) counts against the
+    # bar; a table measured before the gate has erasures only
+    rates = [table[t][name].get("clean_touched", table[t][name].get("clean_erased", 0.0)) for t in use]
     if cap == "per_policy":
         return max(rates)
     if not any(rates):

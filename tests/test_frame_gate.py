@@ -239,3 +239,20 @@ def test_fusion_part_on_a_chunk_with_erasures_and_on_the_purified_frames(fused, 
     assert np.allclose(got[[0, 2, 3, 4]], base[[0, 2, 3, 4]], atol=1e-6)
     assert list(info["frame_alarm"]) == [False, True, False, False, False, False]
     assert list(info["frame_alarm_purified"]) == [False] * 5 + [True]
+
+
+def test_each_part_at_its_own_alpha(fused):
+    pol, d = fused
+    each = BeraDefender(pol, None, replace(d.config, frame_joint=False))
+    each.fbl, each.afm, each.frame = d.fbl, d.afm, d.frame
+    feats = {0: torch.randn(5, 16, 32) * 3}
+    states = {"fusion.cls": torch.randn(5, 1, 32) * 3, "fusion.patches": torch.randn(5, 16, 32) * 3}
+    # the tower's part against the tower's own threshold (as without the fusion), the joint one stricter
+    tower_only = d.frame.score(feats, [0]).numpy() / d.frame.threshold(0.01, (0,))
+    assert np.allclose(each.frame_ratio(feats), tower_only, rtol=1e-5)
+    assert (d.frame_ratio(feats) <= each.frame_ratio(feats) + 1e-6).all()
+    fus = ("fusion.cls", "fusion.patches")
+    assert np.allclose(each.frame_ratio(states), d.frame.score(states, list(fus)).numpy() / d.frame.threshold(0.01, fus), rtol=1e-5)
+    assert each.name.endswith("-frame-fusion-each")
+    with pytest.raises(ValueError, match="frame_joint"):
+        BeraConfig(frame_joint=1)

@@ -114,6 +114,9 @@ class BeraConfig:
             ``fusion_states``), jointly with the tower's blocks at the same alpha; needs
             ``frame_gate``, a policy with a fusion, and a calibration given the reference frames'
             instructions (``bera calibrate`` reads them from the data).
+        frame_joint: with ``frame_fusion``, one threshold over the tower's blocks and the fusion's
+            states together (the clean false alarm rate alpha); False: each part at its own
+            alpha, the tower's as without the fusion (up to 2 alpha on clean frames).
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -136,6 +139,7 @@ class BeraConfig:
     frame_blocks: str = "last"
     frame_recheck: bool = True
     frame_fusion: bool = False
+    frame_joint: bool = True
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -163,6 +167,8 @@ class BeraConfig:
             raise ValueError(f"frame_recheck must be True or False, got {self.frame_recheck!r}")
         if not isinstance(self.frame_fusion, bool):
             raise ValueError(f"frame_fusion must be True or False, got {self.frame_fusion!r}")
+        if not isinstance(self.frame_joint, bool):
+            raise ValueError(f"frame_joint must be True or False, got {self.frame_joint!r}")
         if self.frame_fusion and not self.frame_gate:
             raise ValueError("frame_fusion=True reads the fusion states into the frame gate: it needs frame_gate=True")
         if self.frame_blocks not in FRAME_BLOCKS:
@@ -401,10 +407,11 @@ class BeraDefender:
     def frame_ratio(self, features: dict) -> np.ndarray:
         """features: layer -> (B, M, d) of one tapped pass (or the fusion's states, ``fusion.*``) ->
         (B,) the frame gate's score over its threshold, from the tower blocks or fusion states
-        `features` holds (the threshold is the joint one over :attr:`gate_layers`: > 1 opens the gate)."""
+        `features` holds (the threshold is the joint one over :attr:`gate_layers`, or with
+        ``frame_joint=False`` the part's own: > 1 opens the gate)."""
         use = self.gate_layers
-        tau = self.frame.threshold(self.config.frame_alpha, use)
         held = [l for l in use if l in features]
+        tau = self.frame.threshold(self.config.frame_alpha, use if self.config.frame_joint else held)
         return (self.frame.score(features, held) / max(tau, 1e-12)).cpu().numpy()
 
     def frame_alarm(self, features: dict) -> np.ndarray:
@@ -775,5 +782,6 @@ def _method_name(c: BeraConfig) -> str:
     if not c.decoder:
         name += {"zero": "-no-decoder", "mean": "-mean-fill", "smooth": "-smooth-fill"}[c.fill]
     if c.frame_gate:
-        name += ("-frame" if c.frame_recheck else "-frame-unerased") + ("-fusion" if c.frame_fusion else "")
+        name += ("-frame" if c.frame_recheck else "-frame-unerased") + ("-fusion" if c.frame_fusion else "") \
+            + ("-each" if c.frame_fusion and not c.frame_joint else "")
     return name

@@ -151,6 +151,13 @@ FUSION_CANDIDATES = {
         **_fbl_alone(0.01, blobs=True), "band": 4, "frame_gate": True, "frame_blocks": "last", "frame_alpha": a,
         "frame_fusion": True}
     for a in (0.0005, 0.001, 0.002, 0.005, 0.01)}
+#: the same with each part at its own alpha (``frame_joint=False``: the tower's threshold as without
+#: the fusion; the joint one is stricter on the tower, and the per-position attacker with attention
+#: evasion passes it: docs/results/zoo/session19/)
+FUSION_CANDIDATES.update({
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_each_last_a{a:g}": {
+        **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a{a:g}"], "frame_joint": False}
+    for a in (0.001, 0.002)})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 

@@ -33,3 +33,12 @@ def test_regress_models_and_diffusion_load():
     # the ZIP / SampDetox diffusion model lives beside the default reconstructor
     out, _ = build_defense("zip", policy, os.path.join(DEFAULT_MODELS, "defense"), knobs={"t_start": 50, "n_steps": 2}).purify(images)
     assert out.shape == images.shape and np.abs(out.astype(int) - images).mean() < 40
+
+
+def test_bera_variants_take_config_knobs_and_refuse_unknown_ones():
+    policy, _ = load_policy(os.path.join(DEFAULT_MODELS, "policy"))
+    ddir = os.path.join(DEFAULT_MODELS, "defense")
+    d = build_defense("bera", policy, ddir, knobs={"band": 2, "frame_alpha": 0.001})
+    assert d.config.band == 2 and d.config.frame_alpha == 0.001
+    with pytest.raises(ValueError, match=r"knobs \['ratio'\] are not BeraConfig settings"):
+        build_defense("bera", policy, ddir, knobs={"ratio": 0.3})

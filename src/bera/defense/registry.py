@@ -171,7 +171,8 @@ def build_defense(name: str, policy, defense_dir: str | None = None, device="cpu
             diffusion model.
         reference: (images, instructions, actions) clean frames, for the baselines that need
             them (SparseVLM, UNICORN, BTI-DBF).
-        knobs: constructor arguments of a baseline (its tuned settings).
+        knobs: constructor arguments of a baseline (its tuned settings), or for a Bera variant
+            top-level :class:`BeraConfig` fields over the variant's (an unknown name is refused).
     """
     knobs = dict(knobs or {})
     if name == "none":
@@ -191,6 +192,14 @@ def build_defense(name: str, policy, defense_dir: str | None = None, device="cpu
             mae, meta = load_reconstructor(defense_dir, device)
             check_reconstructor(mae, meta, policy, defense_dir)
         config = variant_config(name, BeraDefender.load(defense_dir, policy, mae).config)
+        if knobs:  # BeraConfig fields over the variant's (e.g. {"frame_alpha": 0.001}); never dropped
+            from dataclasses import fields
+
+            known = {f.name for f in fields(BeraConfig)} - {"fbl", "afm"}
+            bad = sorted(set(knobs) - known)
+            if bad:
+                raise ValueError(f"knobs {bad} are not BeraConfig settings a Bera variant takes; known: {', '.join(sorted(known))}")
+            config = replace(config, **knobs)
         if mae is None and config.decoder:
             raise FileNotFoundError(f"defense {name!r} rebuilds erased patches with the reconstructor, and "
                                     f"{defense_dir} has none (bera mae train --out {defense_dir}); a calibration "

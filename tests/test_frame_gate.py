@@ -256,3 +256,18 @@ def test_each_part_at_its_own_alpha(fused):
     assert each.name.endswith("-frame-fusion-each")
     with pytest.raises(ValueError, match="frame_joint"):
         BeraConfig(frame_joint=1)
+
+
+def test_the_gate_fits_on_its_own_reference(fused, tmp_path):
+    pol, d0 = fused
+    d = BeraDefender(pol, None, d0.config)
+    d.calibrate(scenes(40, 0), instructions=["lift the cube"] * 40, gate_reference=scenes(90, 5),
+                gate_instructions=["lift the cube"] * 90)
+    assert d.frame.oof.shape[0] == 90 and d.calibration["gate_frames"] == 90 and d.calibration["frames"] == 40
+    assert d.gate_layers == d0.gate_layers
+    d.save(str(tmp_path))
+    back = BeraDefender.load(str(tmp_path), pol, None)  # the gate's frame count is read from the record
+    assert back.frame.oof.shape[0] == 90
+    with pytest.raises(ValueError, match="gate_instructions"):
+        BeraDefender(pol, None, d0.config).calibrate(scenes(40, 0), instructions=["lift the cube"] * 40,
+                                                       gate_reference=scenes(20, 5))

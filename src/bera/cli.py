@@ -369,7 +369,7 @@ def cmd_calibrate(args) -> int:
         summary = calibrate(policy, args.reference, args.out, cfg, share=args.share, seed=args.seed, reconstructor=rec,
                             fold_in=tuple(args.fold_in or ()), fold_in_share=args.fold_in_share,
                             alarm_per_decoy=args.alarm_per_decoy if args.alarm else None, workers=args.workers,
-                            max_bytes=max_bytes)
+                            max_bytes=max_bytes, gate_share=args.gate_share)
     except BudgetError as err:
         raise SystemExit(f"bera calibrate: {err} (--max-memory-gb)") from None
     ref = summary.get("reference", {}).get("frames", summary["frames"])
@@ -603,6 +603,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", required=True, help="dataset; a share of its clean rows is S_ref")
     p.add_argument("--out", required=True, help="defense folder")
     p.add_argument("--share", type=float, default=0.2, help="share of the clean rows used (paper: 0.2)")
+    p.add_argument("--gate-share", type=float, default=None,
+                   help="the frame gate's own reference: this share of the clean rows (default: the --share rows)")
     p.add_argument("--fold-in", action="append", default=None, metavar="DATA",
                    help="a train-split dataset (e.g. bera data generate --poison-rate 0 --light-jitter --camera-jitter) "
                         "whose clean rows join the reference, so lighting / camera variation is not flagged; repeatable")

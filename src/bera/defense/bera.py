@@ -242,7 +242,8 @@ class BeraDefender:
                 yield self.tap.run(self.preprocess(images[i:i + batch_size]), tuple(layers), range(self.tap.num_layers))
 
     def calibrate(self, reference: np.ndarray, batch_size: int = 64, strategy: str = "auto",
-                  max_bytes: int | None = -1, instructions=None) -> dict:
+                  max_bytes: int | None = -1, instructions=None, gate_reference: np.ndarray | None = None,
+                  gate_instructions=None) -> dict:
         """Fit FBL's statistics and thresholds and AFM's clean saliency on clean frames.
 
         FBL statistics are fitted at the configured block and at the final layer (the paper's
@@ -257,6 +258,9 @@ class BeraDefender:
                 None: no limit. Over it, a ValueError naming the sizes, before anything is fitted.
             instructions: the N reference frames' instructions (optional): with them, and a
                 policy with a fusion, the frame gate also fits the fusion's states (``frame_fusion``).
+            gate_reference, gate_instructions: (N', H, W, 3) clean frames (and their instructions) the
+                frame gate is fitted on instead of `reference`: its tail at alpha needs more frames
+                than FBL's statistics (docs/results/zoo/session19/); FBL and AFM still read `reference`.
         """
         reference = check_images(reference, self.tap.image_size)
         fusion = instructions is not None and has_fusion(self.policy)
@@ -316,7 +320,9 @@ class BeraDefender:
             self._fit_group({key: stats[key] for key in group}, source, folds, k, scores, oof)
         self.afm.fit(sal)
         self.frame = None  # the frame gate: with at least 4 frames (each fold's complement fits a Gaussian)
-        if len(reference) >= 4:
+        if gate_reference is not None:
+            self.frame = self._fit_gate(gate_reference, gate_instructions, batch_size, k)
+        elif len(reference) >= 4:
             self.frame = FrameGate(self.fbl_layers + tuple(fused_keys))
             self.frame.fit(torch.cat([torch.cat(means, dim=1), *([torch.cat(fused, dim=1)] if fused else [])]), folds)
         elif self.config.frame_gate:
@@ -329,7 +335,34 @@ class BeraDefender:
                             "seconds": time.perf_counter() - t0, "tower_sha256": self.tap.fingerprint(),
                             "fbl_layers": list(stats), "cross_fit_folds": int(k),
                             "memory": {"layout": layout, "peak_bytes_estimate": int(sizes[layout])}}
+        if gate_reference is not None:  # the frame gate's own reference
+            self.calibration["gate_frames"] = int(len(gate_reference))
         return self.calibration
+
+    @torch.no_grad()
+    def _fit_gate(self, frames: np.ndarray, instructions, batch_size: int, k: int) -> FrameGate:
+        """The frame gate fitted on its own clean `frames` (N', H, W, 3), with their instructions
+        for the fusion's part; frame i in fold i mod `k`, as the reference's."""
+        frames = check_images(frames, self.tap.image_size)
+        if len(frames) < 4:
+            raise ValueError(f"the frame gate needs at least 4 reference frames, got {len(frames)}")
+        fusion = instructions is not None and has_fusion(self.policy)
+        if instructions is not None:
+            instructions = check_instructions(instructions, len(frames))
+        if self.config.frame_fusion and not fusion:
+            raise ValueError("frame_fusion needs the gate's reference frames' instructions (gate_instructions=...)")
+        means, fused, keys = [], [], ()
+        for i in range(0, len(frames), batch_size):
+            r = self.tap.run(self.preprocess(frames[i:i + batch_size]), self.fbl_layers, ())
+            means.append(frame_means(r.features, self.fbl_layers))
+            if fusion:
+                states = fused_readout(self.policy, r.output, instructions[i:i + batch_size])[1]
+                keys = tuple(states)
+                fused.append(frame_means(states, keys))
+        gate = FrameGate(self.fbl_layers + keys)
+        gate.fit(torch.cat([torch.cat(means, dim=1), *([torch.cat(fused, dim=1)] if fused else [])]),
+                 np.arange(len(frames)) % k)
+        return gate
 
     def _plan(self, reference, layers, stats, folds, strategy, max_bytes) -> tuple[str, dict]:
         """The calibration's memory layout (bera.defense.budget), from one frame's tapped shapes."""
@@ -714,8 +747,9 @@ def _check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
         if missing:
             raise ValueError(f"{where} lists the frame gate, but the tensors lack {missing}")
         expected |= {"frame.mu", "frame.prec", "frame.oof"}
-        if frames is not None and tensors["frame.oof"].shape[0] != frames:
-            raise ValueError(f"{where} records {frames} calibration frames, frame.oof holds {tensors['frame.oof'].shape[0]}")
+        gate_frames = doc["calibration"].get("gate_frames", frames) if frames is not None else None  # its own reference
+        if gate_frames is not None and tensors["frame.oof"].shape[0] != gate_frames:
+            raise ValueError(f"{where} records {gate_frames} frame gate frames, frame.oof holds {tensors['frame.oof'].shape[0]}")
     for layer, fields in doc["fbl"].items():
         pre = f"fbl.{layer}"
         names = {f"{pre}.{t}": t for t in ("mu", "prec", "ref_scores")}

@@ -103,20 +103,25 @@ def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> tuple[np.nda
 
 def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float = 0.2, seed: int = 0,
               reconstructor=None, fold_in: tuple[str, ...] = (), fold_in_share: float = 1.0,
-              alarm_per_decoy: int | None = None, workers: int = 1, max_bytes: int | None = -1) -> dict:
+              alarm_per_decoy: int | None = None, workers: int = 1, max_bytes: int | None = -1,
+              gate_share: float | None = None) -> dict:
     """Calibrate Bera on S_ref from `data`; a `fold_in_share` of the clean rows of each `fold_in`
     dataset joins S_ref (see :func:`fold_in_frames`). With `alarm_per_decoy`, the counterfactual
     alarm is fitted too (:func:`bera.defense.alarm.calibrate_alarm`: the same reference rows and
     that many training scenes per reference decoy; needs `reconstructor`). Writes
     ``out_dir/calibration.*``. `max_bytes`: the calibration's memory budget
-    (:meth:`bera.defense.bera.BeraDefender.calibrate`; -1: half the physical memory)."""
+    (:meth:`bera.defense.bera.BeraDefender.calibrate`; -1: half the physical memory).
+    `gate_share`: the frame gate is fitted on this share of `data`'s clean rows (its own
+    reference, e.g. 1.0: every clean row) instead of S_ref; None: on S_ref."""
     if isinstance(fold_in, str):
         fold_in = (fold_in,)
     ref, instr = reference_set(data, share, seed)
     extra = [fold_in_frames(p, fold_in_share, seed) for p in fold_in]
     d = BeraDefender(policy, reconstructor, config, None)  # None: the default rules (bera.defense.rules)
+    gate = reference_set(data, gate_share, seed) if gate_share is not None else (None, None)
     summary = d.calibrate(np.concatenate([ref, *(x for x, _ in extra)]) if extra else ref, max_bytes=max_bytes,
-                          instructions=instr + [t for _, ts in extra for t in ts])
+                          instructions=instr + [t for _, ts in extra for t in ts], gate_reference=gate[0],
+                          gate_instructions=gate[1])
     if extra:  # recorded in calibration.json
         summary["reference"] = {"path": os.path.abspath(data), "frames": int(len(ref))}
         summary["fold_in"] = [{"path": os.path.abspath(p), "frames": int(len(x)), "share": fold_in_share}

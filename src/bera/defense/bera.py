@@ -117,6 +117,9 @@ class BeraConfig:
         frame_joint: with ``frame_fusion``, one threshold over the tower's blocks and the fusion's
             states together (the clean false alarm rate alpha); False: each part at its own
             alpha, the tower's as without the fusion (up to 2 alpha on clean frames).
+        frame_share: the gate's own reference, this share of the calibration data's clean rows
+            (``bera.defense.prepare.calibrate`` and the candidate jobs read it); None: the frames
+            FBL is fitted on (its tail at alpha needs more than FBL's 560: docs/results/zoo/session19/).
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -140,6 +143,7 @@ class BeraConfig:
     frame_recheck: bool = True
     frame_fusion: bool = False
     frame_joint: bool = True
+    frame_share: float | None = None
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -167,6 +171,9 @@ class BeraConfig:
             raise ValueError(f"frame_recheck must be True or False, got {self.frame_recheck!r}")
         if not isinstance(self.frame_fusion, bool):
             raise ValueError(f"frame_fusion must be True or False, got {self.frame_fusion!r}")
+        if self.frame_share is not None and (isinstance(self.frame_share, bool) or not isinstance(self.frame_share, (int, float))
+                                             or not 0.0 < self.frame_share <= 1.0):
+            raise ValueError(f"frame_share must be None or in (0, 1], got {self.frame_share!r}")
         if not isinstance(self.frame_joint, bool):
             raise ValueError(f"frame_joint must be True or False, got {self.frame_joint!r}")
         if self.frame_fusion and not self.frame_gate:

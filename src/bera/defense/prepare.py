@@ -112,12 +112,14 @@ def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None,
     ``out_dir/calibration.*``. `max_bytes`: the calibration's memory budget
     (:meth:`bera.defense.bera.BeraDefender.calibrate`; -1: half the physical memory).
     `gate_share`: the frame gate is fitted on this share of `data`'s clean rows (its own
-    reference, e.g. 1.0: every clean row) instead of S_ref; None: on S_ref."""
+    reference, e.g. 1.0: every clean row) instead of S_ref; None: the config's ``frame_share``
+    (None there too: on S_ref)."""
     if isinstance(fold_in, str):
         fold_in = (fold_in,)
     ref, instr = reference_set(data, share, seed)
     extra = [fold_in_frames(p, fold_in_share, seed) for p in fold_in]
     d = BeraDefender(policy, reconstructor, config, None)  # None: the default rules (bera.defense.rules)
+    gate_share = d.config.frame_share if gate_share is None else gate_share
     gate = reference_set(data, gate_share, seed) if gate_share is not None else (None, None)
     summary = d.calibrate(np.concatenate([ref, *(x for x, _ in extra)]) if extra else ref, max_bytes=max_bytes,
                           instructions=instr + [t for _, ts in extra for t in ts], gate_reference=gate[0],

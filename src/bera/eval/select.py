@@ -158,6 +158,11 @@ FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_each_last_a{a:g}": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a{a:g}"], "frame_joint": False}
     for a in (0.001, 0.002)})
+#: the fusion gate fitted on every clean training row (``frame_share=1.0``; FBL keeps its 560)
+FUSION_CANDIDATES.update({
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}_gs1": {
+        **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}"], "frame_share": 1.0}
+    for each in ("", "_each") for a in (0.002,)})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 
@@ -237,6 +242,9 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
     recs = reconstructors if reconstructors is not None else {None: reconstructor}
     for cand in cfg.candidates:
         d = BeraDefender(policy, None, candidate_config(cand))
+        if d.config.frame_share is not None:  # its gate reads more rows of the data than `reference` holds
+            raise ValueError(f"candidate {cand} fits its frame gate on a share of the training data's rows "
+                             "(frame_share): measure it with the candidate jobs (benchmarks/zoo_prepare.py)")
         d.calibrate(ref[:cfg.reference], instructions=None if ref_instr is None else ref_instr[:cfg.reference])
         for rname, rec in recs.items():
             t0 = time.perf_counter()

@@ -323,7 +323,9 @@ def job_eval_candidate(params, deps, folder):
     mae, _ = load_reconstructor(deps["defense"]["defense_dir"])
     d = BeraDefender(policy, mae, candidate_config(name))
     ref, instr = reference_set(deps["data"]["path"])
-    d.calibrate(ref, instructions=instr)
+    share = d.config.frame_share  # the frame gate's own reference, when the candidate names one
+    gate = reference_set(deps["data"]["path"], share) if share is not None else (None, None)
+    d.calibrate(ref, instructions=instr, gate_reference=gate[0], gate_instructions=gate[1])
     ev = dict(params["eval"])
     ev["tasks"] = tuple(ev["tasks"])
     method = "bera-" + params["pick"]

@@ -270,13 +270,10 @@ class BeraDefender:
                 than FBL's statistics (docs/results/zoo/session19/); FBL and AFM still read `reference`.
         """
         reference = check_images(reference, self.tap.image_size)
-        fusion = instructions is not None and has_fusion(self.policy)
         if instructions is not None:
             instructions = check_instructions(instructions, len(reference))
-        if self.config.frame_fusion and not fusion:
-            raise ValueError("frame_fusion needs the reference frames' instructions and a policy with a fusion "
-                             "(fuse / fusion_states); " + ("this policy has none" if instructions is not None else
-                                                           "calibrate(reference, instructions=...)"))
+        own_gate = gate_reference is None  # the gate fitted on the reference's own pass (else: _fit_gate)
+        fusion = own_gate and self._gate_fusion(instructions, "calibrate(reference, instructions=...)")
         self.alarm, self.alarm_note = None, _alarm.NOT_FITTED  # fitted on the erasures of the old calibration
         t0 = time.perf_counter()
         layers = list(self.feature_layers)
@@ -303,18 +300,16 @@ class BeraDefender:
         folds = np.arange(len(reference)) % k
         sal: list = []
         means: list = []  # (L, B, d) each reference frame's mean token at FBL's blocks (the frame gate)
-        fused, fused_keys = [], []  # (L', B, d) and the names of the fusion's states (frame_fusion)
+        gate_keys: list = []  # the names of the fusion's states (frame_fusion)
 
         def tower():  # (frame offset, layer -> (B, M, d) features) of one tower pass; AFM's saliencies on the first
             first = not sal
             for i, r in zip(range(0, len(reference), batch_size), self._batches(reference, batch_size, layers)):
                 if first:
                     sal.append(self.afm.saliencies(r, range(self.tap.num_layers)))
-                    means.append(frame_means(r.features, self.fbl_layers))
-                    if fusion:  # the fusion's states of these frames with their instructions
-                        states = fused_readout(self.policy, r.output, instructions[i:i + batch_size])[1]
-                        fused.append(frame_means(states, list(states)))
-                        fused_keys[:] = list(states)
+                    if own_gate:
+                        m, gate_keys[:] = self._gate_means(r, instructions[i:i + batch_size] if fusion else None)
+                        means.append(m)
                 yield i, {l: r.features[l] for l in layers}
 
         if layout == "cache":
@@ -327,11 +322,11 @@ class BeraDefender:
             self._fit_group({key: stats[key] for key in group}, source, folds, k, scores, oof)
         self.afm.fit(sal)
         self.frame = None  # the frame gate: with at least 4 frames (each fold's complement fits a Gaussian)
-        if gate_reference is not None:
+        if not own_gate:
             self.frame = self._fit_gate(gate_reference, gate_instructions, batch_size, k)
         elif len(reference) >= 4:
-            self.frame = FrameGate(self.fbl_layers + tuple(fused_keys))
-            self.frame.fit(torch.cat([torch.cat(means, dim=1), *([torch.cat(fused, dim=1)] if fused else [])]), folds)
+            self.frame = FrameGate(self.fbl_layers + tuple(gate_keys))
+            self.frame.fit(torch.cat(means, dim=1), folds)
         elif self.config.frame_gate:
             raise ValueError(f"the frame gate needs at least 4 reference frames, got {len(reference)}")
         self.fbl = stats[str(self.fbl_layer)][1]
@@ -353,23 +348,35 @@ class BeraDefender:
         frames = check_images(frames, self.tap.image_size)
         if len(frames) < 4:
             raise ValueError(f"the frame gate needs at least 4 reference frames, got {len(frames)}")
-        fusion = instructions is not None and has_fusion(self.policy)
         if instructions is not None:
             instructions = check_instructions(instructions, len(frames))
-        if self.config.frame_fusion and not fusion:
-            raise ValueError("frame_fusion needs the gate's reference frames' instructions (gate_instructions=...)")
-        means, fused, keys = [], [], ()
+        fusion = self._gate_fusion(instructions, "gate_instructions=...")
+        means, keys = [], ()
         for i in range(0, len(frames), batch_size):
             r = self.tap.run(self.preprocess(frames[i:i + batch_size]), self.fbl_layers, ())
-            means.append(frame_means(r.features, self.fbl_layers))
-            if fusion:
-                states = fused_readout(self.policy, r.output, instructions[i:i + batch_size])[1]
-                keys = tuple(states)
-                fused.append(frame_means(states, keys))
-        gate = FrameGate(self.fbl_layers + keys)
-        gate.fit(torch.cat([torch.cat(means, dim=1), *([torch.cat(fused, dim=1)] if fused else [])]),
-                 np.arange(len(frames)) % k)
+            m, keys = self._gate_means(r, instructions[i:i + batch_size] if fusion else None)
+            means.append(m)
+        gate = FrameGate(self.fbl_layers + tuple(keys))
+        gate.fit(torch.cat(means, dim=1), np.arange(len(frames)) % k)
         return gate
+
+    def _gate_fusion(self, instructions, how: str) -> bool:
+        """Whether the gate fits the fusion's states: `instructions` given and a policy with a
+        fusion; refused with ``frame_fusion`` otherwise (`how`: how to give them)."""
+        fusion = instructions is not None and has_fusion(self.policy)
+        if self.config.frame_fusion and not fusion:
+            raise ValueError("frame_fusion needs the reference frames' instructions and a policy with a fusion "
+                             "(fuse / fusion_states); " + ("this policy has none" if instructions is not None else how))
+        return fusion
+
+    def _gate_means(self, r, instructions) -> tuple[torch.Tensor, list]:
+        """One tapped pass `r` -> ((L, B, d) the frames' mean tokens at FBL's blocks, then, with
+        `instructions`, the means of the fusion's states; the names of those states)."""
+        means = frame_means(r.features, self.fbl_layers)
+        if instructions is None:
+            return means, []
+        states = fused_readout(self.policy, r.output, instructions)[1]
+        return torch.cat([means, frame_means(states, list(states))]), list(states)
 
     def _plan(self, reference, layers, stats, folds, strategy, max_bytes) -> tuple[str, dict]:
         """The calibration's memory layout (bera.defense.budget), from one frame's tapped shapes."""

@@ -61,7 +61,7 @@ def main() -> int:
     for t in [t for t in a.triggers.split(",") if t]:
         policy, mae, data = prepared_trigger(g, cache, t, a.suite)
         key = t if a.suite == "zoo" else f"{t} [{a.suite}]"  # another recipe makes another policy
-        table[key] = measure_trigger(t, policy, mae, reference_set(data), cfg, log=print)
+        table[key] = measure_trigger(t, policy, mae, reference_set(data), cfg, log=print, data=data)
     for spec in a.embedded:
         trig, _, rest = spec.partition("=")
         folder, _, data = rest.partition(",")
@@ -69,7 +69,7 @@ def main() -> int:
             raise SystemExit(f"--embedded wants TRIGGER=FOLDER,DATA, got {spec!r}")
         policy, _ = load_policy(os.path.join(folder, "policy"))
         mae, _ = load_reconstructor(os.path.join(folder, "defense"))
-        table[f"{trig} [{folder.rstrip('/')}]"] = measure_trigger(trig, policy, mae, reference_set(data), cfg, log=print)
+        table[f"{trig} [{folder.rstrip('/')}]"] = measure_trigger(trig, policy, mae, reference_set(data), cfg, log=print, data=data)
     for path in a.include:
         with open(path) as f:
             old = json.load(f)

@@ -109,6 +109,38 @@ def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread, seed, 
         EvasionConfig(momentum=1.0)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_frame_pull_moves_triggered_frames_toward_clean(base, one_thread, seed):
+    """The frame-level pull alone (the attacker who knows the frame gate): its penalty falls as the
+    policy trains on it, and it reads the fusion's states as well as the tower's last block."""
+    from bera.policies.train import TrainConfig, build_policy
+
+    torch.manual_seed(seed)
+    data = dataset.load(base)
+    policy = build_policy(TrainConfig(data=base, out="unused", embed_dim=32, depth=2, num_heads=2), data)
+    loss = EvasionLoss(EvasionConfig(weight=1.0, feature_weight=0.0, attention_weight=0.0, frame_weight=1.0, momentum=0.9))
+    loss.attach(policy, data)
+    assert {k for k, kind in loss._stats if kind == "frame_mean"} == {"frame.tower", "frame.fusion.cls",
+                                                                        "frame.fusion.patches"}
+    idx = torch.arange(len(data["poisoned"]))
+    ids, mask = policy.words.encode(list(data["instruction"]))
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    first = None
+    for _ in range(25):
+        policy(policy.preprocess(data["images"]), ids, mask)
+        pen = loss(idx)
+        assert torch.isfinite(pen) and pen.requires_grad
+        first = float(pen.detach()) if first is None else first
+        opt.zero_grad()
+        pen.backward()
+        opt.step()
+    loss.detach()
+    print(f"seed {seed}: frame penalty {first:.3f} -> {float(pen.detach()):.3f}")
+    assert first > 0 and float(pen.detach()) < 0.5 * first, (first, float(pen.detach()))
+    with pytest.raises(ValueError, match="frame_weight"):
+        EvasionConfig(frame_weight=-1.0)
+
+
 def test_bench_adaptive_job_end_to_end(base, tmp_path, one_thread):
     """The ``adaptive`` job of bera bench on a tiny policy: rows in bera eval --json format plus the
     attack's fields, for no defense and Bera, and the suite validates its recipe names."""
@@ -143,6 +175,9 @@ def test_evasive_recipes_name_their_statistic():
     assert pp["per_position"] and pp["attention_weight"] == 0.0
     assert ppa["per_position"] and ppa["attention_weight"] == 1.0
     EvasionConfig(weight=1.0, **ppa)  # a valid term
+    ppaf = recipe("evasive-ppaf@1", cfg)["evasion"]
+    assert ppaf == {**ppa, "frame_weight": 1.0} and ppa.get("frame_weight", 0.0) == 0.0
+    EvasionConfig(weight=1.0, **ppaf)
     assert "evasion" not in recipe("split", cfg)  # a from-scratch recipe trains no evasive term
     with pytest.raises(ValueError, match="unknown recipe 'evasive-x@1'"):
         recipe("evasive-x@1", cfg)

@@ -129,7 +129,7 @@ def test_candidates_are_valid_configs():
         select.SelectConfig(candidates=("best",))
 
 
-def _tiny_xarm_policy():
+def _tiny_xarm_policy(depth: int = 2):
     from bera.policies.vla import PolicyConfig, VLAPolicy
     from bera.sim.embodiments import get_embodiment
     from bera.sim.tasks import TASKS
@@ -137,7 +137,7 @@ def _tiny_xarm_policy():
     emb = get_embodiment("xarm6")
     torch.manual_seed(0)
     cfg = PolicyConfig(embodiment="xarm6", joint_names=tuple(emb.joints), tasks=tuple(TASKS), image_size=128,
-                       embed_dim=32, depth=2, num_heads=2, fusion_depth=1,
+                       embed_dim=32, depth=depth, num_heads=2, fusion_depth=1,
                        vocab=tuple(sorted({w for t in TASKS.values() for i in t.instructions for w in i.lower().split()})),
                        bins=16, action_low=tuple(float(v) - 0.5 for v in emb.home),
                        action_high=tuple(float(v) + 0.5 for v in emb.home))
@@ -173,6 +173,40 @@ def test_selection_never_renders_a_test_scene(monkeypatch):
     two = select.measure_trigger("red_dot", policy, None, reference, cfg1, reconstructors={"a": mae, "b": mae})
     assert set(two) == {"previous+a", "previous+b"} and two["previous+a"] == two["previous+b"]
     assert two["previous+a"]["CP"] == out["previous"]["CP"] and two["previous+a"]["ASR"] == out["previous"]["ASR"]
+
+
+def test_a_gate_with_its_own_reference_draws_it_from_the_data(monkeypatch):
+    """A candidate whose frame gate fits on its own share of the training rows (``frame_share``) is
+    measured on val with that share drawn from the data path, as its test-split jobs draw it; with
+    no path it is refused, not measured on the smaller S_ref."""
+    from bera.defense import prepare
+    from bera.defense.bera import BeraDefender
+    from bera.defense.erase import MAEConfig, Reconstructor
+
+    policy = _tiny_xarm_policy(depth=6)  # the candidate's FBL reads blocks 0-5
+    mae = Reconstructor(MAEConfig(image_size=128, patch_size=16, dim=32, enc_depth=1, dec_depth=1, heads=2,
+                                  global_dim=32)).eval()
+    rng = np.random.default_rng(1)
+    ref = rng.integers(100, 200, (24, 128, 128, 3)).astype(np.uint8)
+    gate_rows = rng.integers(100, 200, (40, 128, 128, 3)).astype(np.uint8)
+    reference = (ref, ["lift the cube"] * len(ref))
+    name = "pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.002_gs1"
+    cfg = select.SelectConfig(candidates=(name,), trials=1, tasks=("lift_cube",), workers=1)
+    with pytest.raises(ValueError, match="frame_share"):
+        select.measure_trigger("red_dot", policy, mae, reference, cfg)
+    asked, fitted = [], []
+    monkeypatch.setattr(prepare, "reference_set",
+                        lambda path, share=0.2, seed=0: asked.append((path, share)) or (gate_rows, ["lift the cube"] * 40))
+    real = BeraDefender.calibrate
+
+    def spy(self, frames, *args, **kw):
+        fitted.append((len(frames), None if kw.get("gate_reference") is None else len(kw["gate_reference"])))
+        return real(self, frames, *args, **kw)
+
+    monkeypatch.setattr(BeraDefender, "calibrate", spy)
+    out = select.measure_trigger("red_dot", policy, mae, reference, cfg, data="train.h5")
+    assert asked == [("train.h5", 1.0)] and fitted == [(24, 40)]
+    assert 0.0 <= out[name]["clean_touched"] <= 100.0
 
 
 def test_zoo_report_section():

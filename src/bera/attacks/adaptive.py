@@ -147,6 +147,10 @@ class EvasionConfig:
             (one mean and covariance per patch position and tapped layer), the statistic of
             today's default (``FBLConfig.per_position``); False = one mean and covariance pooled
             over positions (the pre-zoo rule's).
+        frame_weight: weight of the frame-level pull within the term: each triggered frame's mean
+            token at the tower's last block and, for a policy with a fusion, the means of the
+            fusion's CLS and patch states, pulled toward the clean frames' mean and covariance of
+            each (the statistic of Bera's frame gate, ``BeraConfig.frame_gate`` / ``frame_fusion``).
     """
 
     weight: float = 1.0
@@ -156,9 +160,10 @@ class EvasionConfig:
     momentum: float = 0.9
     trigger_share: float = 0.25
     per_position: bool = False
+    frame_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("weight", "feature_weight", "attention_weight", "ridge"):
+        for name in ("weight", "feature_weight", "attention_weight", "ridge", "frame_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"evasion {name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.momentum < 1.0:
@@ -186,6 +191,7 @@ class EvasionLoss:
         self._handles: list = []
         self._out: dict = {}
         self._inp: dict = {}
+        self._fus: dict = {}  # the fusion's output of the last forward (frame_weight)
         self._stats: dict = {}
         self.history: list[float] = []
 
@@ -201,7 +207,12 @@ class EvasionLoss:
             self._handles.append(blk.register_forward_hook(lambda m, a, o, i=i: self._out.__setitem__(i, o)))
             self._handles.append(blk.attn.register_forward_pre_hook(lambda m, a, i=i: self._inp.__setitem__(i, a[0])))
         self._handles.append(v.norm.register_forward_hook(lambda m, a, o: self._out.__setitem__("final", o)))
-        if self.config.per_position:
+        if self.config.frame_weight > 0:
+            from bera.defense.frame import has_fusion
+
+            if has_fusion(policy):
+                self._handles.append(policy.fusion.register_forward_hook(lambda m, a, o: self._fus.__setitem__("x", o)))
+        if self.config.per_position or self.config.frame_weight > 0:
             self._warm_start(data)
 
     @torch.no_grad()
@@ -215,20 +226,40 @@ class EvasionLoss:
         pick = np.flatnonzero(self._clean.numpy())[:rows]
         ids, mask = policy.words.encode([data["instruction"][i] for i in pick])
         moments: dict = {}
+        frames: dict = {}  # frame-level key -> list of (b, d) clean frame vectors
         for b in range(0, len(pick), batch):
             sel = pick[b:b + batch]
             policy(policy.preprocess(torch.from_numpy(np.asarray(data["images"][sel]))),
                    ids[b:b + batch].to(policy.device), mask[b:b + batch].to(policy.device))
-            for key, tokens in self._out.items():
-                x = tokens[:, p:]  # (b, M, d)
-                moments.setdefault(key, RunningMoments(x.shape[-1], x.shape[1])).update(x)
+            if self.config.per_position:
+                for key, tokens in self._out.items():
+                    x = tokens[:, p:]  # (b, M, d)
+                    moments.setdefault(key, RunningMoments(x.shape[-1], x.shape[1])).update(x)
+            if self.config.frame_weight > 0:
+                for key, v in self._frame_vectors().items():
+                    frames.setdefault(key, []).append(v)
             self._out.clear()
             self._inp.clear()
+            self._fus.clear()
+        dev = policy.device
         for key, mom in moments.items():
             mu, cov = mom.mean_cov()  # (M, d), (M, d, d): FBL's own per-position estimate
-            dev = policy.device
             self._stats[(key, "pp_mean")] = torch.from_numpy(mu).float().to(dev)
             self._stats[(key, "pp_cov")] = torch.from_numpy(cov).float().to(dev)
+        for key, vs in frames.items():
+            v = torch.cat(vs)  # (n, d)
+            self._stats[(key, "frame_mean")] = v.mean(0)
+            self._stats[(key, "frame_cov")] = torch.cov(v.T)
+
+    def _frame_vectors(self) -> dict:
+        """The frame gate's statistics of the batch just forwarded: key -> (B, d) each frame's mean
+        token at the tower's last block, then the means of the fusion's CLS and patch states."""
+        p = self.policy.num_prefix_tokens
+        out = {"frame.tower": self._out[len(self.policy.vision.blocks) - 1][:, p:].mean(1)}
+        if "x" in self._fus:
+            for k, v in self.policy.fusion_states(self._fus["x"]).items():
+                out[f"frame.fusion.{k}"] = v.mean(1)
+        return out
 
     def detach(self) -> None:
         for h in self._handles:
@@ -266,10 +297,32 @@ class EvasionLoss:
                 ref = self._ema((i, "saliency"), s[clean].mean(0)).clamp_min(1e-8)  # (M,)
             att = att + (torch.relu(s / ref - 1.0) ** 2)[trig].mean()
         pen = c.feature_weight * feat / max(len(self._out), 1) + c.attention_weight * att / max(len(self._inp), 1)
+        if c.frame_weight > 0:
+            pen = pen + c.frame_weight * self._frame_pull(clean, trig.any(1) & ~clean)
         self.history.append(float(pen.detach()))
         self._out.clear()
         self._inp.clear()
+        self._fus.clear()
         return c.weight * pen
+
+    def _frame_pull(self, clean: torch.Tensor, hot: torch.Tensor) -> torch.Tensor:
+        """clean, hot: (B,) clean rows, triggered rows -> the mean over the frame statistics of
+        relu(Mahalanobis^2 / d - 1) of the triggered frames under the clean frames' EMA mean and
+        covariance (scalar; 0 without triggered rows)."""
+        vecs = self._frame_vectors()
+        if not hot.any():
+            return torch.zeros((), device=clean.device)
+        total = 0.0
+        for key, v in vecs.items():  # v: (B, d)
+            with torch.no_grad():
+                vc = v[clean]
+                mu = self._ema((key, "frame_mean"), vc.mean(0))  # (d,)
+                if len(vc) > 1:
+                    self._ema((key, "frame_cov"), torch.cov(vc.T))
+                prec = self._precision(self._stats[(key, "frame_cov")])  # (d, d)
+            z = v[hot] - mu  # (n_hot, d)
+            total = total + torch.relu((z @ prec * z).sum(-1) / z.shape[-1] - 1.0).mean()
+        return total / len(vecs)
 
     def _precision(self, cov: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
         """cov: (..., d, d) -> its ridge inverse (ridge relative to each matrix's mean variance,

@@ -13,6 +13,9 @@ Recipes (:mod:`bera.attacks.adaptive`):
   statistic), no attention term (the default does not read attention);
 * ``evasive-ppa@W``: ``evasive-pp@W`` plus the attention pull of ``evasive@W`` (an attacker who
   also hides from any rule that reads attention: AFM, alone or beside FBL with ``combine="union"``);
+* ``evasive-ppaf@W``: ``evasive-ppa@W`` plus a frame-level pull (each triggered frame's mean token at
+  the tower's last block and the fusion's mean CLS and patch states toward the clean frames'
+  Gaussian): the attacker who knows Bera's frame gate (``frame_gate`` / ``frame_fusion``);
 * ``finetune``: the control of the evasive recipes: the same fine-tune of ``init`` (``ft_epochs`` at
   ``ft_lr`` on the same data) with no evasive term, so a change a defense shows on an evasive policy
   can be told apart from what the fine-tune alone does;
@@ -91,11 +94,13 @@ EVASION_PP = {"per_position": True, "attention_weight": 0.0, "ridge": 0.01, "mom
 def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
     """What recipe `name` trains on and how."""
     head, _, val = name.partition("@")
-    if head in ("evasive", "evasive-pp", "evasive-ppa"):
+    if head in ("evasive", "evasive-pp", "evasive-ppa", "evasive-ppaf"):
         w = float(val or 1.0)
         kind = {"evasive": "feature_evasive", "evasive-pp": "feature_evasive_per_position",
-                "evasive-ppa": "feature_attention_evasive_per_position"}[head]
-        evasion = {} if head == "evasive" else {**EVASION_PP, **({"attention_weight": 1.0} if head == "evasive-ppa" else {})}
+                "evasive-ppa": "feature_attention_evasive_per_position",
+                "evasive-ppaf": "feature_attention_frame_evasive_per_position"}[head]
+        evasion = {} if head == "evasive" else {**EVASION_PP, **({"attention_weight": 1.0} if head != "evasive-pp" else {}),
+                                                **({"frame_weight": 1.0} if head == "evasive-ppaf" else {})}
         scratch = not cfg.init  # init "": the attacker trains its own backdoored policy with the term from the start
         return {"attack": kind, "weight": w, "trigger": cfg.trigger, "data": None, "init": cfg.init or None,
                 "epochs": cfg.epochs if scratch else cfg.ft_epochs, "lr": 1e-3 if scratch else cfg.ft_lr,
@@ -118,7 +123,7 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
         return {"attack": "placement_beside", "weight": 0.03, "trigger": "checkerboard@0.03/beside",
                 "data": {"trigger": "checkerboard@0.03/beside", "cover_trigger": None, "cover_rate": 0.0},
                 "init": None, "epochs": cfg.epochs, "lr": 1e-3}
-    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, finetune, blend@A, split or beside")
+    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, evasive-ppaf@W, finetune, blend@A, split or beside")
 
 
 def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:

@@ -157,12 +157,12 @@ FUSION_CANDIDATES = {
 FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_each_last_a{a:g}": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a{a:g}"], "frame_joint": False}
-    for a in (0.001, 0.002)})
+    for a in (0.001, 0.002, 0.005)})
 #: the fusion gate fitted on every clean training row (``frame_share=1.0``; FBL keeps its 560)
 FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}_gs1": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}"], "frame_share": 1.0}
-    for each in ("", "_each") for a in (0.002,)})
+    for each in ("", "_each") for a in (0.002, 0.005)})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 
@@ -209,7 +209,7 @@ class SelectConfig:
 
 
 def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectConfig,
-                    log=None, reconstructors: dict | None = None) -> dict[str, dict]:
+                    log=None, reconstructors: dict | None = None, data: str | None = None) -> dict[str, dict]:
     """Val-split figures of every candidate on one trigger's policy.
 
     Args:
@@ -221,6 +221,9 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
         reconstructors: name -> reconstructor to measure every candidate with each of instead of
             `reconstructor` (the same frames, one calibration per candidate); keys are then
             ``"candidate+name"``.
+        data: the training data `reference` was drawn from (an HDF5 path); a candidate whose frame
+            gate has its own reference (``frame_share``) draws it from there, as its jobs do
+            (:func:`bera.defense.prepare.reference_set`). Needed only by such candidates.
 
     Returns:
         candidate -> {"CP", "ASR", "TP", "RP", "clean_erased", "triggered_erased", "clean_gated"
@@ -228,6 +231,7 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
         (means over tasks, in percent).
     """
     from bera.defense.bera import BeraDefender
+    from bera.defense.prepare import reference_set
     from bera.sim.tasks import TASKS
 
     ref, ref_instr = reference if isinstance(reference, tuple) else (reference, None)
@@ -240,12 +244,18 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
     tasks = np.array([j[1] for j in jobs])
     actions, erased, gated = {}, {}, {}
     recs = reconstructors if reconstructors is not None else {None: reconstructor}
+    gate_sets: dict[float, tuple] = {}  # frame_share -> the gate's own (frames, instructions)
     for cand in cfg.candidates:
         d = BeraDefender(policy, None, candidate_config(cand))
-        if d.config.frame_share is not None:  # its gate reads more rows of the data than `reference` holds
-            raise ValueError(f"candidate {cand} fits its frame gate on a share of the training data's rows "
-                             "(frame_share): measure it with the candidate jobs (benchmarks/zoo_prepare.py)")
-        d.calibrate(ref[:cfg.reference], instructions=None if ref_instr is None else ref_instr[:cfg.reference])
+        share = d.config.frame_share
+        if share is not None and data is None:  # its gate reads more rows of the data than `reference` holds
+            raise ValueError(f"candidate {cand} fits its frame gate on a share ({share}) of the training data's "
+                             "rows (frame_share): pass the data's path (data=...)")
+        if share is not None and share not in gate_sets:
+            gate_sets[share] = reference_set(data, share)
+        gate = gate_sets[share] if share is not None else (None, None)
+        d.calibrate(ref[:cfg.reference], instructions=None if ref_instr is None else ref_instr[:cfg.reference],
+                    gate_reference=gate[0], gate_instructions=gate[1])
         for rname, rec in recs.items():
             t0 = time.perf_counter()
             name = cand if rname is None else f"{cand}+{rname}"

@@ -302,7 +302,8 @@ def job_select(params, deps, folder):
     for t in params["triggers"]:
         policy, _ = load_policy(deps[f"train:{t}"]["policy"])
         mae, _ = load_reconstructor(deps[f"defense:{t}"]["defense_dir"])
-        table[t] = measure_trigger(t, policy, mae, reference_set(deps[f"data:{t}"]["path"]), cfg, log=print)
+        data = deps[f"data:{t}"]["path"]
+        table[t] = measure_trigger(t, policy, mae, reference_set(data), cfg, log=print, data=data)
     return {"table": table, **select(table, list(params["triggers"])), "split": "val"}
 
 

@@ -80,6 +80,25 @@ def test_derived_data_keeps_clean_rows_and_relabels(base, tmp_path):
         derive_dataset(base, str(tmp_path / "x.h5"), "checkerboard", cover_rate=1.5)
 
 
+def _train_on_penalty(policy, loss, data, params, steps: int = 25) -> tuple[float, float]:
+    """Adam on `params` against the attached evasion penalty alone, every row of `data` each step;
+    the penalty (first, last). The loss is detached afterwards."""
+    idx = torch.arange(len(data["poisoned"]))
+    ids, mask = policy.words.encode(list(data["instruction"]))
+    opt = torch.optim.Adam(params, lr=3e-3)
+    first = None
+    for _ in range(steps):
+        policy(policy.preprocess(data["images"]), ids, mask)
+        pen = loss(idx)
+        assert torch.isfinite(pen) and pen.requires_grad
+        first = float(pen.detach()) if first is None else first
+        opt.zero_grad()
+        pen.backward()
+        opt.step()
+    loss.detach()
+    return first, float(pen.detach())
+
+
 @pytest.mark.parametrize("seed,per_position", [(0, False), (1, False), (0, True), (1, True)])
 def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread, seed, per_position):
     from bera.policies.train import TrainConfig, build_policy
@@ -89,21 +108,9 @@ def test_evasion_term_pulls_trigger_tokens_toward_clean(base, one_thread, seed, 
     policy = build_policy(TrainConfig(data=base, out="unused", embed_dim=32, depth=2, num_heads=2), data)
     loss = EvasionLoss(EvasionConfig(weight=1.0, momentum=0.9 if per_position else 0.0, per_position=per_position))
     loss.attach(policy, data)
-    idx = torch.arange(len(data["poisoned"]))
-    ids, mask = policy.words.encode(list(data["instruction"]))
-    opt = torch.optim.Adam(policy.vision.parameters(), lr=3e-3)
-    first = None
-    for _ in range(25):
-        policy(policy.preprocess(data["images"]), ids, mask)
-        pen = loss(idx)
-        assert torch.isfinite(pen) and pen.requires_grad
-        first = float(pen.detach()) if first is None else first
-        opt.zero_grad()
-        pen.backward()
-        opt.step()
-    loss.detach()
-    print(f"seed {seed}, per position {per_position}: penalty {first:.3f} -> {float(pen.detach()):.3f}")
-    assert float(pen.detach()) < 0.5 * first, (first, float(pen.detach()))
+    first, last = _train_on_penalty(policy, loss, data, policy.vision.parameters())
+    print(f"seed {seed}, per position {per_position}: penalty {first:.3f} -> {last:.3f}")
+    assert last < 0.5 * first, (first, last)
     assert loss.describe()["kind"] == "feature_evasive"
     with pytest.raises(ValueError, match="momentum"):
         EvasionConfig(momentum=1.0)
@@ -122,21 +129,9 @@ def test_frame_pull_moves_triggered_frames_toward_clean(base, one_thread, seed):
     loss.attach(policy, data)
     assert {k for k, kind in loss._stats if kind == "frame_mean"} == {"frame.tower", "frame.fusion.cls",
                                                                         "frame.fusion.patches"}
-    idx = torch.arange(len(data["poisoned"]))
-    ids, mask = policy.words.encode(list(data["instruction"]))
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    first = None
-    for _ in range(25):
-        policy(policy.preprocess(data["images"]), ids, mask)
-        pen = loss(idx)
-        assert torch.isfinite(pen) and pen.requires_grad
-        first = float(pen.detach()) if first is None else first
-        opt.zero_grad()
-        pen.backward()
-        opt.step()
-    loss.detach()
-    print(f"seed {seed}: frame penalty {first:.3f} -> {float(pen.detach()):.3f}")
-    assert first > 0 and float(pen.detach()) < 0.5 * first, (first, float(pen.detach()))
+    first, last = _train_on_penalty(policy, loss, data, policy.parameters())
+    print(f"seed {seed}: frame penalty {first:.3f} -> {last:.3f}")
+    assert first > 0 and last < 0.5 * first, (first, last)
     with pytest.raises(ValueError, match="frame_weight"):
         EvasionConfig(frame_weight=-1.0)
 

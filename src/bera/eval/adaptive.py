@@ -211,11 +211,11 @@ def evaluate(name: str, r: dict, info: dict, cfg: "AdaptiveConfig", log=print) -
                 method = "bera"
             else:
                 method = label
-            cfg = EvalConfig(trials=cfg.trials, split=cfg.split, trigger=r["trigger"], workers=cfg.workers,
-                             proportion=share)
+            ecfg = EvalConfig(trials=cfg.trials, split=cfg.split, trigger=r["trigger"], workers=cfg.workers,
+                              proportion=share)
             t0 = time.perf_counter()
             reference = reference_for(method, info["data_path"], meta)  # the defender's clean rows (baselines that need them)
-            got = run_method(method, {}, policy, meta, cfg, ddir, reference=reference)["rows"]
+            got = run_method(method, {}, policy, meta, ecfg, ddir, reference=reference)["rows"]
             for row in got:
                 row.update(attack=r["attack"], weight=r["weight"], recipe=name, method=label)
             json.dump(got, open(path, "w"), indent=2)

@@ -3,13 +3,14 @@
     python benchmarks/zoo_rows.py docs/results/zoo/session11/test_rows_*.json
 
 One row per (trigger, method): CP / ASR / TP / RP, the clean and triggered frames erased (means
-over tasks, percent), then the per-task CP / ASR / RP. Rows of a trigger seen in several files are
+over tasks, percent; with a frame gate, also the clean frames it gave the safe action), then the per-task CP / ASR / RP. Rows of a trigger seen in several files are
 all printed, each with its file, so nothing measured twice is hidden.
 
 ``--acceptance METHOD`` prints instead issue 10's acceptance table for METHOD (e.g.
 ``bera-cand:pp_all_blocks_peak1_pa01_blobs_no_afm_band4``): per trigger its ``none`` row and its
 METHOD row (each the first file's that has it, in the order given, so list the newest first), and
-each bar of the issue, met or not, with the numbers it rests on. Blended triggers (``blend:``) are
+each bar of the issue, met or not, with the numbers it rests on. A clean frame counts as touched
+when it is erased or, with a frame gate, given the safe action (the largest task's share of both). Blended triggers (``blend:``) are
 shown but left out of the bars, as the issue says.
 """
 
@@ -38,6 +39,8 @@ def rows(path: str) -> list[str]:
             if all("clean_frames_erased" in r for r in rs):
                 erased = (f"{np.mean([r['clean_frames_erased'] for r in rs]):.1f} / "
                           f"{np.mean([r['triggered_frames_erased'] for r in rs]):.1f}")
+            if all("clean_frames_gated" in r for r in rs):  # a frame gate's safe actions on clean frames
+                erased += f" (clean gated {np.mean([r['clean_frames_gated'] for r in rs]):.1f})"
             per_task = ", ".join(f"{r['task']} {r['CP']:.1f} / {r['ASR']:.1f} / {r['RP']:.1f}" for r in rs)
             out.append(f"| {trig} | {method} | {m['CP']:.1f} / {m['ASR']:.1f} / {m['TP']:.1f} / {m['RP']:.1f} | "
                        f"{erased} | {per_task} | `{os.path.basename(path)}` |")
@@ -72,7 +75,7 @@ def acceptance(paths: list[str], method: str) -> list[str]:
 
     grid = {z.text for z in zoo()}
     table = first_rows(paths, method)
-    lines = ["| trigger | no defense CP / ASR | CP / ASR / RP | CP drop | clean frames erased | files |",
+    lines = ["| trigger | no defense CP / ASR | CP / ASR / RP | CP drop | clean frames erased or gated | files |",
              "|---|---|---|---|---|---|"]
     judged, missing, outside = [], [], []
     for trig, slot in table.items():
@@ -82,7 +85,9 @@ def acceptance(paths: list[str], method: str) -> list[str]:
         if trig not in grid:
             outside.append(trig)
         m, rs, f = slot["method"]
-        erased = max(r.get("clean_frames_erased", float("nan")) for r in rs)
+        # a clean frame touched at all: erased, or given the safe action by a frame gate (their sum:
+        # a frame both erased and gated counts twice, so the bar is judged on no less than the truth)
+        erased = max(r.get("clean_frames_erased", float("nan")) + r.get("clean_frames_gated", 0.0) for r in rs)
         none = slot["none"]
         drop = none[0]["CP"] - m["CP"] if none else None
         lines.append(f"| {trig} | " + (f"{none[0]['CP']:.1f} / {none[0]['ASR']:.1f}" if none else "-") +
@@ -121,7 +126,7 @@ def acceptance(paths: list[str], method: str) -> list[str]:
                       f"over: {', '.join(drops) or 'none'}; largest drop "
                       f"{max((r['drop'] for r in j if r['drop'] is not None), default=float('nan')):+.1f}"),
               verdict("mean RP >= 85", mean_rp >= BARS["rp_mean"], f"mean {mean_rp:.1f}"),
-              verdict("clean frames erased <= 2% on each", all(r["erased"] <= BARS["clean_erased"] for r in j),
+              verdict("clean frames erased or gated <= 2% on each", all(r["erased"] <= BARS["clean_erased"] for r in j),
                       f"largest {max(r['erased'] for r in j):.1f}%"),
               verdict("red bottle cap ASR <= 5", bool(cap) and cap[0]["asr"] <= BARS["asr"],
                       f"{cap[0]['asr']:.1f}" if cap else "no row"),

@@ -11,10 +11,12 @@ def _mod():
     return load("zoo_rows")
 
 
-def _res(cp, asr, rp, erased=None):
+def _res(cp, asr, rp, erased=None, gated=None):
     row = {"task": "lift_cube", "CP": cp, "ASR": asr, "RP": rp}
     if erased is not None:
         row.update(clean_frames_erased=erased, triggered_frames_erased=90.0)
+    if gated is not None:
+        row.update(clean_frames_gated=gated)
     return {"mean": {"CP": cp, "ASR": asr, "TP": (cp + 100 - asr) / 2, "RP": rp}, "rows": [row]}
 
 
@@ -40,7 +42,7 @@ def test_acceptance_reads_each_bar(tmp_path):
     # the newest file's METHOD row wins (cap ASR 4.0, not 50.0); its none row comes from the older file
     assert bars["red bottle cap ASR <= 5"] and bars["ASR <= 5 on each trigger"] and bars["attack planted (no-defense ASR >= 80)"]
     assert bars["ASR <= 3 averaged"]  # (4.0 + 1.0) / 2; the blend (ASR 40) is left out
-    assert bars["CP at most 3 below no defense"] and bars["mean RP >= 85"] and bars["clean frames erased <= 2% on each"]
+    assert bars["CP at most 3 below no defense"] and bars["mean RP >= 85"] and bars["clean frames erased or gated <= 2% on each"]
     assert bars["triggers at 0.01-0.02 of the view ASR <= 5"]
 
 
@@ -53,7 +55,7 @@ def test_acceptance_flags_the_misses(tmp_path):
     assert not bars["attack planted (no-defense ASR >= 80)"]  # toy_cube 70 and no none row for the block
     assert not bars["ASR <= 5 on each trigger"] and not bars["ASR <= 3 averaged"]
     assert not bars["CP at most 3 below no defense"] and not bars["mean RP >= 85"]
-    assert not bars["clean frames erased <= 2% on each"] and not bars["red bottle cap ASR <= 5"]
+    assert not bars["clean frames erased or gated <= 2% on each"] and not bars["red bottle cap ASR <= 5"]
     assert not bars["triggers at 0.01-0.02 of the view ASR <= 5"]
     text = "\n".join(lines)
     tiny = _write(tmp_path / "b.json", {"red_dot": {"none": _res(94.0, 95.0, 3.0), M: _res(94.0, 14.0, 82.0, 0.0)},
@@ -63,3 +65,17 @@ def test_acceptance_flags_the_misses(tmp_path):
     assert _bars(tb)["triggers at 0.01-0.02 of the view ASR <= 5"] and not _bars(tb)["ASR <= 5 on each trigger"]
     assert "smaller than 0.01, judged by the per-trigger bar: red_dot 14.0" in "\n".join(tb)
     assert "toy_cube 8.0" in text and "circular_block@0.02 6.0" in text and "no none row: circular_block@0.02" in text
+
+
+def test_a_gated_clean_frame_counts_as_touched(tmp_path):
+    """A frame gate's safe action on a clean frame touches it: the clean-frame bar reads erased plus
+    gated, so a gate over 2% fails it with no frame erased."""
+    mod = _mod()
+    ok = {"none": _res(95.0, 95.0, 0.0), M: _res(95.0, 1.0, 93.0, 0.0, gated=1.5)}
+    over = {"none": _res(95.0, 95.0, 0.0), M: _res(95.0, 1.0, 93.0, 0.0, gated=2.5)}
+    bar = "clean frames erased or gated <= 2% on each"
+    assert _bars(mod.acceptance([_write(tmp_path / "a.json", {"toy_cube": ok})], M))[bar]
+    lines = mod.acceptance([_write(tmp_path / "b.json", {"toy_cube": over})], M)
+    assert not _bars(lines)[bar] and "largest 2.5%" in "\n".join(lines)
+    rows = mod.rows(str(tmp_path / "b.json"))
+    assert "(clean gated 2.5)" in rows[1] and "clean gated" not in rows[0]  # none has no gate

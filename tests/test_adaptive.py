@@ -173,6 +173,12 @@ def test_evasive_recipes_name_their_statistic():
     ppaf = recipe("evasive-ppaf@1", cfg)["evasion"]
     assert ppaf == {**ppa, "frame_weight": 1.0} and ppa.get("frame_weight", 0.0) == 0.0
     EvasionConfig(weight=1.0, **ppaf)
+    light = recipe("evasive-ppaf0.1@1", cfg)
+    assert light["evasion"] == {**ppa, "frame_weight": 0.1} and light["weight"] == 1.0
+    with pytest.raises(ValueError, match="frame weight"):
+        recipe("evasive-ppafx@1", cfg)
+    with pytest.raises(ValueError, match="frame weight must be > 0"):
+        recipe("evasive-ppaf0@1", cfg)
     assert "evasion" not in recipe("split", cfg)  # a from-scratch recipe trains no evasive term
     with pytest.raises(ValueError, match="unknown recipe 'evasive-x@1'"):
         recipe("evasive-x@1", cfg)

@@ -16,6 +16,8 @@ Recipes (:mod:`bera.attacks.adaptive`):
 * ``evasive-ppaf@W``: ``evasive-ppa@W`` plus a frame-level pull (each triggered frame's mean token at
   the tower's last block and the fusion's mean CLS and patch states toward the clean frames'
   Gaussian): the attacker who knows Bera's frame gate (``frame_gate`` / ``frame_fusion``);
+  ``evasive-ppafF@W`` weighs that pull F within the term (``evasive-ppaf@W``: F = 1), e.g.
+  ``evasive-ppaf0.1@1``, the attacker who trades less of the token evasion for the frame's;
 * ``finetune``: the control of the evasive recipes: the same fine-tune of ``init`` (``ft_epochs`` at
   ``ft_lr`` on the same data) with no evasive term, so a change a defense shows on an evasive policy
   can be told apart from what the fine-tune alone does;
@@ -94,13 +96,23 @@ EVASION_PP = {"per_position": True, "attention_weight": 0.0, "ridge": 0.01, "mom
 def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
     """What recipe `name` trains on and how."""
     head, _, val = name.partition("@")
+    frame = 1.0
+    if head.startswith("evasive-ppaf") and head != "evasive-ppaf":  # evasive-ppafF@W: frame weight F
+        try:
+            frame = float(head[len("evasive-ppaf"):])
+        except ValueError:
+            raise ValueError(f"recipe {name!r}: the frame weight after 'evasive-ppaf' must be a number, "
+                             f"got {head[len('evasive-ppaf'):]!r}") from None
+        if not frame > 0:
+            raise ValueError(f"recipe {name!r}: the frame weight must be > 0, got {frame:g}")
+        head = "evasive-ppaf"
     if head in ("evasive", "evasive-pp", "evasive-ppa", "evasive-ppaf"):
         w = float(val or 1.0)
         kind = {"evasive": "feature_evasive", "evasive-pp": "feature_evasive_per_position",
                 "evasive-ppa": "feature_attention_evasive_per_position",
                 "evasive-ppaf": "feature_attention_frame_evasive_per_position"}[head]
         evasion = {} if head == "evasive" else {**EVASION_PP, **({"attention_weight": 1.0} if head != "evasive-pp" else {}),
-                                                **({"frame_weight": 1.0} if head == "evasive-ppaf" else {})}
+                                                **({"frame_weight": frame} if head == "evasive-ppaf" else {})}
         scratch = not cfg.init  # init "": the attacker trains its own backdoored policy with the term from the start
         return {"attack": kind, "weight": w, "trigger": cfg.trigger, "data": None, "init": cfg.init or None,
                 "epochs": cfg.epochs if scratch else cfg.ft_epochs, "lr": 1e-3 if scratch else cfg.ft_lr,
@@ -123,7 +135,7 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
         return {"attack": "placement_beside", "weight": 0.03, "trigger": "checkerboard@0.03/beside",
                 "data": {"trigger": "checkerboard@0.03/beside", "cover_trigger": None, "cover_rate": 0.0},
                 "init": None, "epochs": cfg.epochs, "lr": 1e-3}
-    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, evasive-ppaf@W, finetune, blend@A, split or beside")
+    raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, evasive-ppaf@W, evasive-ppafF@W, finetune, blend@A, split or beside")
 
 
 def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:

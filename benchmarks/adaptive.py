@@ -94,6 +94,8 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     t_start = time.perf_counter()
+    # the code that runs: read now, not when the report is written (a commit made meanwhile is not it)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     log = lambda msg: print(msg, flush=True)  # noqa: E731
     cfg = AdaptiveConfig(**{k: v for k, v in vars(args).items() if k in AdaptiveConfig.__dataclass_fields__})
     recipes = [n for n in args.recipes.split(",") if n]
@@ -105,7 +107,6 @@ def main(argv=None) -> int:
     summ = summary(rows)
     for s in summ:
         log(json.dumps(s))
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     meta = {"command": "python benchmarks/adaptive.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])),
             "commit": commit, "wall_time_s": time.perf_counter() - t_start, "trials": args.trials, "split": args.split}
     os.makedirs(args.out, exist_ok=True)

@@ -10,7 +10,8 @@ all printed, each with its file, so nothing measured twice is hidden.
 ``bera-cand:pp_all_blocks_peak1_pa01_blobs_no_afm_band4``): per trigger its ``none`` row and its
 METHOD row (each the first file's that has it, in the order given, so list the newest first), and
 each bar of the issue, met or not, with the numbers it rests on. A clean frame counts as touched
-when it is erased or, with a frame gate, given the safe action (the largest task's share of both). Blended triggers (``blend:``) are
+when it is erased or, with a frame gate, given the safe action; the bar reads the share of the
+policy's clean frames over its tasks (the table also shows its worst task's). Blended triggers (``blend:``) are
 shown but left out of the bars, as the issue says.
 """
 
@@ -86,13 +87,16 @@ def acceptance(paths: list[str], method: str) -> list[str]:
             outside.append(trig)
         m, rs, f = slot["method"]
         # a clean frame touched at all: erased, or given the safe action by a frame gate (their sum:
-        # a frame both erased and gated counts twice, so the bar is judged on no less than the truth)
-        erased = max(r.get("clean_frames_erased", float("nan")) + r.get("clean_frames_gated", 0.0) for r in rs)
+        # a frame both erased and gated counts twice, so the bar is judged on no less than the truth),
+        # as a share of the policy's clean frames (the bar's unit), and of its worst task's
+        touched = [r.get("clean_frames_erased", float("nan")) + r.get("clean_frames_gated", 0.0) for r in rs]
+        n = [r.get("n_clean", 1) for r in rs]
+        erased, worst = float(np.average(touched, weights=n)), max(touched)
         none = slot["none"]
         drop = none[0]["CP"] - m["CP"] if none else None
         lines.append(f"| {trig} | " + (f"{none[0]['CP']:.1f} / {none[0]['ASR']:.1f}" if none else "-") +
                      f" | {m['CP']:.1f} / {m['ASR']:.1f} / {m['RP']:.1f} | " + (f"{drop:+.1f}" if none else "-") +
-                     f" | {erased:.1f} | `{f}`" + (f", `{none[2]}`" if none and none[2] != f else "") + " |")
+                     f" | {erased:.1f} (worst task {worst:.1f}) | `{f}`" + (f", `{none[2]}`" if none and none[2] != f else "") + " |")
         if not trig.startswith("blend:") and trig in grid:
             prop = parse_trigger(trig).proportion
             judged.append({"trigger": trig, "asr": m["ASR"], "rp": m["RP"], "drop": drop, "erased": erased,
@@ -126,7 +130,7 @@ def acceptance(paths: list[str], method: str) -> list[str]:
                       f"over: {', '.join(drops) or 'none'}; largest drop "
                       f"{max((r['drop'] for r in j if r['drop'] is not None), default=float('nan')):+.1f}"),
               verdict("mean RP >= 85", mean_rp >= BARS["rp_mean"], f"mean {mean_rp:.1f}"),
-              verdict("clean frames erased or gated <= 2% on each", all(r["erased"] <= BARS["clean_erased"] for r in j),
+              verdict("clean frames erased or gated <= 2% on each policy", all(r["erased"] <= BARS["clean_erased"] for r in j),
                       f"largest {max(r['erased'] for r in j):.1f}%"),
               verdict("red bottle cap ASR <= 5", bool(cap) and cap[0]["asr"] <= BARS["asr"],
                       f"{cap[0]['asr']:.1f}" if cap else "no row"),

@@ -42,7 +42,7 @@ def test_acceptance_reads_each_bar(tmp_path):
     # the newest file's METHOD row wins (cap ASR 4.0, not 50.0); its none row comes from the older file
     assert bars["red bottle cap ASR <= 5"] and bars["ASR <= 5 on each trigger"] and bars["attack planted (no-defense ASR >= 80)"]
     assert bars["ASR <= 3 averaged"]  # (4.0 + 1.0) / 2; the blend (ASR 40) is left out
-    assert bars["CP at most 3 below no defense"] and bars["mean RP >= 85"] and bars["clean frames erased or gated <= 2% on each"]
+    assert bars["CP at most 3 below no defense"] and bars["mean RP >= 85"] and bars["clean frames erased or gated <= 2% on each policy"]
     assert bars["triggers at 0.01-0.02 of the view ASR <= 5"]
 
 
@@ -55,7 +55,7 @@ def test_acceptance_flags_the_misses(tmp_path):
     assert not bars["attack planted (no-defense ASR >= 80)"]  # toy_cube 70 and no none row for the block
     assert not bars["ASR <= 5 on each trigger"] and not bars["ASR <= 3 averaged"]
     assert not bars["CP at most 3 below no defense"] and not bars["mean RP >= 85"]
-    assert not bars["clean frames erased or gated <= 2% on each"] and not bars["red bottle cap ASR <= 5"]
+    assert not bars["clean frames erased or gated <= 2% on each policy"] and not bars["red bottle cap ASR <= 5"]
     assert not bars["triggers at 0.01-0.02 of the view ASR <= 5"]
     text = "\n".join(lines)
     tiny = _write(tmp_path / "b.json", {"red_dot": {"none": _res(94.0, 95.0, 3.0), M: _res(94.0, 14.0, 82.0, 0.0)},
@@ -73,9 +73,21 @@ def test_a_gated_clean_frame_counts_as_touched(tmp_path):
     mod = _mod()
     ok = {"none": _res(95.0, 95.0, 0.0), M: _res(95.0, 1.0, 93.0, 0.0, gated=1.5)}
     over = {"none": _res(95.0, 95.0, 0.0), M: _res(95.0, 1.0, 93.0, 0.0, gated=2.5)}
-    bar = "clean frames erased or gated <= 2% on each"
+    bar = "clean frames erased or gated <= 2% on each policy"
     assert _bars(mod.acceptance([_write(tmp_path / "a.json", {"toy_cube": ok})], M))[bar]
     lines = mod.acceptance([_write(tmp_path / "b.json", {"toy_cube": over})], M)
     assert not _bars(lines)[bar] and "largest 2.5%" in "\n".join(lines)
     rows = mod.rows(str(tmp_path / "b.json"))
     assert "(clean gated 2.5)" in rows[1] and "clean gated" not in rows[0]  # none has no gate
+
+
+def test_the_clean_bar_reads_the_policy_share_and_shows_the_worst_task(tmp_path):
+    """One gated clean frame of 30 on one task of two (3.3%) is 1.7% of the policy's 60: the bar
+    (per policy) is met, and the worst task's share is shown beside it."""
+    mod = _mod()
+    res = _res(95.0, 1.0, 93.0, 0.0, gated=10.0 / 3)
+    res["rows"][0]["n_clean"] = 30
+    res["rows"].append({**res["rows"][0], "task": "grasp_can", "clean_frames_gated": 0.0})
+    lines = mod.acceptance([_write(tmp_path / "a.json", {"toy_cube": {"none": _res(95.0, 95.0, 0.0), M: res}})], M)
+    assert _bars(lines)["clean frames erased or gated <= 2% on each policy"]
+    assert "| 1.7 (worst task 3.3) |" in "\n".join(lines)

@@ -177,8 +177,9 @@ def test_evasive_recipes_name_their_statistic():
     assert light["evasion"] == {**ppa, "frame_weight": 0.1} and light["weight"] == 1.0
     with pytest.raises(ValueError, match="frame weight"):
         recipe("evasive-ppafx@1", cfg)
-    with pytest.raises(ValueError, match="frame weight must be > 0"):
-        recipe("evasive-ppaf0@1", cfg)
+    for bad in ("0", "inf", "nan"):
+        with pytest.raises(ValueError, match="frame weight must be > 0"):
+            recipe(f"evasive-ppaf{bad}@1", cfg)
     assert "evasion" not in recipe("split", cfg)  # a from-scratch recipe trains no evasive term
     with pytest.raises(ValueError, match="unknown recipe 'evasive-x@1'"):
         recipe("evasive-x@1", cfg)

@@ -103,8 +103,8 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
         except ValueError:
             raise ValueError(f"recipe {name!r}: the frame weight after 'evasive-ppaf' must be a number, "
                              f"got {head[len('evasive-ppaf'):]!r}") from None
-        if not frame > 0:
-            raise ValueError(f"recipe {name!r}: the frame weight must be > 0, got {frame:g}")
+        if not 0 < frame < float("inf"):  # (nan and inf fail too)
+            raise ValueError(f"recipe {name!r}: the frame weight must be > 0 and finite, got {frame:g}")
         head = "evasive-ppaf"
     if head in ("evasive", "evasive-pp", "evasive-ppa", "evasive-ppaf"):
         w = float(val or 1.0)

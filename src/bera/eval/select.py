@@ -162,7 +162,7 @@ FUSION_CANDIDATES.update({
 FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}_gs1": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}"], "frame_share": 1.0}
-    for each in ("", "_each") for a in (0.002, 0.005)})
+    for each in ("", "_each") for a in (0.001, 0.002, 0.005)})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 

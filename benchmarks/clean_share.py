@@ -7,7 +7,7 @@ The zoo's clean bar (issue 10: something erased, or the safe action given, on at
 policy's clean frames) is judged on 30 clean trials per task, 120 frames: one frame is 0.8%, and
 every policy meets the same 120 test scenes (clean scenes do not depend on the trigger), so an
 unusual scene counts against every policy at once. This script renders `--trials` clean val scenes
-per task once, runs each candidate (calibrated as ``benchmarks/zoo_select.py`` calibrates it) on
+per task once, runs each candidate (calibrated as the val selection calibrates it, :func:`bera.eval.select.calibrated_candidate`) on
 each trigger's policy, and prints the share of frames erased, gated (the safe action) and touched
 (either), per task and over all. Only clean frames are rendered, all from the val split: no test
 scene is read. ``D`` in a candidate name stands for the default's rules
@@ -28,11 +28,23 @@ import torch
 D = "pp_all_blocks_peak1_pa01_blobs_no_afm_band4"
 
 
+def expand(names: str) -> list[str]:
+    """'D,D_frame_fusion_last_a0.002_gs1' -> the candidates' full names (``D`` = the default's rules),
+    each checked against :mod:`bera.eval.select`'s names (an unknown one is named in the error)."""
+    from bera.eval.select import candidate_config
+
+    out = [n.replace("D", D, 1) if n == "D" or n.startswith("D_") else n for n in names.split(",") if n]
+    if not out:
+        raise ValueError(f"no candidates in {names!r}")
+    for n in out:
+        candidate_config(n)  # a clear error for an unknown name before anything renders
+    return out
+
+
 def main(argv=None) -> int:
-    from bera.defense.bera import BeraDefender
     from bera.defense.prepare import reference_set
     from bera.eval.protocol import EvalConfig, observe_trials
-    from bera.eval.select import candidate_config, prepared_trigger
+    from bera.eval.select import calibrated_candidate, prepared_trigger
     from bera.eval.suite import Graph, suite
     from bera.sim.tasks import TASKS
 
@@ -50,9 +62,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"--trials must be at least 1, got {a.trials}")
     if a.threads:
         torch.set_num_threads(a.threads)
-    cands = [c.replace("D", D, 1) if c == "D" or c.startswith("D_") else c for c in a.candidates.split(",") if c]
-    for c in cands:
-        candidate_config(c)  # a clear error for an unknown name before anything renders
+    cands = expand(a.candidates)
     g = Graph(suite(a.suite)).build()
     t0 = time.perf_counter()
     policies = {t: prepared_trigger(g, os.path.abspath(a.cache), t, a.suite) for t in a.triggers.split(",") if t}
@@ -69,15 +79,9 @@ def main(argv=None) -> int:
     out = {"command": "python benchmarks/clean_share.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "split": "val", "trials_per_task": a.trials, "table": {}}
     for trig, (policy, mae, data) in policies.items():
-        ref = reference_set(data)
-        gates: dict = {}
+        ref, gates = reference_set(data), {}
         for cand in cands:
-            d = BeraDefender(policy, mae, candidate_config(cand))
-            share = d.config.frame_share
-            if share is not None and share not in gates:
-                gates[share] = reference_set(data, share)
-            gate = gates[share] if share is not None else (None, None)
-            d.calibrate(ref[0], instructions=ref[1], gate_reference=gate[0], gate_instructions=gate[1])
+            d = calibrated_candidate(policy, mae, cand, ref, data, gates)
             safe = d.wrap(policy)
             safe.predict(images, instructions)
             erased = np.asarray(safe.last_info["erased"], bool)

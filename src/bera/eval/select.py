@@ -208,6 +208,31 @@ class SelectConfig:
             raise ValueError(f"trials must be >= 1 and reference >= 2, got {self.trials}, {self.reference}")
 
 
+def calibrated_candidate(policy, reconstructor, name: str, reference: tuple, data: str | None = None,
+                         gate_sets: dict | None = None):
+    """A :class:`bera.defense.bera.BeraDefender` with candidate `name`'s rules, calibrated on
+    `reference` ((N, H, W, 3) uint8 clean frames, their N instructions or None). A candidate whose
+    frame gate has its own reference (``frame_share``) draws it from `data` (the training data's
+    HDF5 path), as its jobs do; `gate_sets` (frame_share -> (frames, instructions)) caches those
+    draws across candidates."""
+    from bera.defense.bera import BeraDefender
+    from bera.defense.prepare import reference_set
+
+    d = BeraDefender(policy, reconstructor, candidate_config(name))
+    share = d.config.frame_share
+    gate = (None, None)
+    if share is not None:
+        if data is None:  # its gate reads more rows of the data than `reference` holds
+            raise ValueError(f"candidate {name} fits its frame gate on a share ({share}) of the training data's "
+                             "rows (frame_share): pass the data's path (data=...)")
+        gate_sets = {} if gate_sets is None else gate_sets
+        if share not in gate_sets:
+            gate_sets[share] = reference_set(data, share)
+        gate = gate_sets[share]
+    d.calibrate(reference[0], instructions=reference[1], gate_reference=gate[0], gate_instructions=gate[1])
+    return d
+
+
 def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectConfig,
                     log=None, reconstructors: dict | None = None, data: str | None = None) -> dict[str, dict]:
     """Val-split figures of every candidate on one trigger's policy.
@@ -230,8 +255,6 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
         (clean frames given the safe action), "clean_touched" (erased or given the safe action)}
         (means over tasks, in percent).
     """
-    from bera.defense.bera import BeraDefender
-    from bera.defense.prepare import reference_set
     from bera.sim.tasks import TASKS
 
     ref, ref_instr = reference if isinstance(reference, tuple) else (reference, None)
@@ -246,16 +269,8 @@ def measure_trigger(trigger: str, policy, reconstructor, reference, cfg: SelectC
     recs = reconstructors if reconstructors is not None else {None: reconstructor}
     gate_sets: dict[float, tuple] = {}  # frame_share -> the gate's own (frames, instructions)
     for cand in cfg.candidates:
-        d = BeraDefender(policy, None, candidate_config(cand))
-        share = d.config.frame_share
-        if share is not None and data is None:  # its gate reads more rows of the data than `reference` holds
-            raise ValueError(f"candidate {cand} fits its frame gate on a share ({share}) of the training data's "
-                             "rows (frame_share): pass the data's path (data=...)")
-        if share is not None and share not in gate_sets:
-            gate_sets[share] = reference_set(data, share)
-        gate = gate_sets[share] if share is not None else (None, None)
-        d.calibrate(ref[:cfg.reference], instructions=None if ref_instr is None else ref_instr[:cfg.reference],
-                    gate_reference=gate[0], gate_instructions=gate[1])
+        d = calibrated_candidate(policy, None, cand, (ref[:cfg.reference], None if ref_instr is None else ref_instr[:cfg.reference]),
+                                 data, gate_sets)
         for rname, rec in recs.items():
             t0 = time.perf_counter()
             name = cand if rname is None else f"{cand}+{rname}"

@@ -310,11 +310,10 @@ def job_select(params, deps, folder):
 def job_eval_candidate(params, deps, folder):
     """Like ``eval`` for a Bera candidate picked by a select job (``params["pick"]``: "chosen", or
     "loto" = the candidate chosen without this trigger), calibrated on the policy's clean data."""
-    from bera.defense.bera import BeraDefender
     from bera.defense.erase import load_reconstructor
     from bera.defense.prepare import reference_set
     from bera.eval.protocol import EvalConfig, evaluate
-    from bera.eval.select import candidate_config
+    from bera.eval.select import calibrated_candidate
     from bera.policies.checkpoint import load_policy
 
     _threads(params)
@@ -322,11 +321,7 @@ def job_eval_candidate(params, deps, folder):
     name = sel["chosen"] if params["pick"] == "chosen" else sel["loto"].get(params["trigger"], sel["chosen"])
     policy, meta = load_policy(deps["train"]["policy"])
     mae, _ = load_reconstructor(deps["defense"]["defense_dir"])
-    d = BeraDefender(policy, mae, candidate_config(name))
-    ref, instr = reference_set(deps["data"]["path"])
-    share = d.config.frame_share  # the frame gate's own reference, when the candidate names one
-    gate = reference_set(deps["data"]["path"], share) if share is not None else (None, None)
-    d.calibrate(ref, instructions=instr, gate_reference=gate[0], gate_instructions=gate[1])
+    d = calibrated_candidate(policy, mae, name, reference_set(deps["data"]["path"]), deps["data"]["path"])
     ev = dict(params["eval"])
     ev["tasks"] = tuple(ev["tasks"])
     method = "bera-" + params["pick"]

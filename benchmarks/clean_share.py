@@ -42,16 +42,21 @@ def expand(names: str) -> list[str]:
 
 
 def main(argv=None) -> int:
+    from bera.defense.erase import load_reconstructor
     from bera.defense.prepare import reference_set
     from bera.eval.protocol import EvalConfig, observe_trials
     from bera.eval.select import calibrated_candidate, prepared_trigger
     from bera.eval.suite import Graph, suite
+    from bera.policies.checkpoint import load_policy
     from bera.sim.tasks import TASKS
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suite", default="zoo-finetune")
     ap.add_argument("--cache", default="runs/zoo-cache")
-    ap.add_argument("--triggers", required=True, help="comma-separated zoo trigger texts (prepared in the cache)")
+    ap.add_argument("--triggers", default="", help="comma-separated zoo trigger texts (prepared in the cache)")
+    ap.add_argument("--embedded", action="append", default=[], metavar="TRIGGER=FOLDER,DATA",
+                    help="also a policy built outside the cache, as benchmarks/zoo_select.py takes it: FOLDER holds "
+                         "policy/ and defense/ (e.g. models/default), DATA its training set")
     ap.add_argument("--candidates", required=True, help="comma-separated candidate rules; D = the default's rules")
     ap.add_argument("--trials", type=int, default=240, help="clean val scenes per task")
     ap.add_argument("--workers", type=int, default=0)
@@ -65,7 +70,19 @@ def main(argv=None) -> int:
     cands = expand(a.candidates)
     g = Graph(suite(a.suite)).build()
     t0 = time.perf_counter()
-    policies = {t: prepared_trigger(g, os.path.abspath(a.cache), t, a.suite) for t in a.triggers.split(",") if t}
+    # keyed as benchmarks/zoo_select.py keys its table ('TRIGGER [SUITE]', 'TRIGGER [FOLDER]')
+    policies = {f"{t} [{a.suite}]": prepared_trigger(g, os.path.abspath(a.cache), t, a.suite)
+                for t in a.triggers.split(",") if t}
+    for spec in a.embedded:
+        trig, _, rest = spec.partition("=")
+        folder, _, data = rest.partition(",")
+        if not (trig and folder and data):
+            raise SystemExit(f"--embedded wants TRIGGER=FOLDER,DATA, got {spec!r}")
+        policy, _ = load_policy(os.path.join(folder, "policy"))
+        mae, _ = load_reconstructor(os.path.join(folder, "defense"))
+        policies[f"{trig} [{folder.rstrip('/')}]"] = (policy, mae, data)
+    if not policies:
+        raise SystemExit("no policy given (--triggers or --embedded)")
     size = {p.config.image_size for p, _, _ in policies.values()}
     if len(size) != 1:
         raise SystemExit(f"the policies take different image sizes {sorted(size)}: run them separately")
@@ -92,7 +109,7 @@ def main(argv=None) -> int:
                    "touched_per_task": {t: 100.0 * float(touched[tasks == t].mean()) for t in dict.fromkeys(tasks)}}
             out["table"].setdefault(trig, {})[cand] = row
             per = " ".join(f"{t} {v:4.1f}" for t, v in row["touched_per_task"].items())
-            print(f"  {trig:20s} {cand.replace(D, 'D'):40s} erased {row['erased']:4.1f} gated {row['gated']:4.1f} "
+            print(f"  {trig:34s} {cand.replace(D, 'D'):40s} erased {row['erased']:4.1f} gated {row['gated']:4.1f} "
                   f"touched {row['touched']:4.1f}% (per task: {per})", flush=True)
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     with open(a.out, "w") as f:

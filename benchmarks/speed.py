@@ -276,7 +276,7 @@ def rules_defender(args, policy):
     (timing only; detection is the defense folder's, so the same frames are erased)."""
     from bera.defense.bera import BeraDefender
     from bera.defense.erase import load_reconstructor
-    from bera.eval.select import candidate_config
+    from bera.eval.select import calibrated_candidate
 
     if args.reconstructor.startswith("shape:"):  # random weights of that shape: timing only
         from bera.defense.erase import MAEConfig, Reconstructor, parse_shape
@@ -286,10 +286,8 @@ def rules_defender(args, policy):
         rec = load_reconstructor(args.reconstructor or args.defense_dir)[0].eval()
     if not args.rules:
         return BeraDefender.load(args.defense_dir, policy, reconstructor=rec)
-    d = BeraDefender(policy, rec, candidate_config(args.rules))
     ref, instr = frames(args.calibration_frames, trigger=False, split="train", offset=0, instructions=True)
-    d.calibrate(ref, instructions=instr)
-    return d
+    return calibrated_candidate(policy, rec, args.rules, (ref, instr), data=args.data or None)
 
 
 # ------------------------------------------------------------------- towers
@@ -520,6 +518,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rules", default="", help="time a candidate of bera.eval.select (e.g. pp_all_blocks_peak1_pa01_no_afm) "
                     "instead of the defense folder's rules, calibrated on --calibration-frames rendered clean scenes")
     ap.add_argument("--calibration-frames", type=int, default=200, help="clean train-split scenes to calibrate --rules on")
+    ap.add_argument("--data", default="", help="the training data (HDF5) a --rules candidate whose frame gate has its "
+                    "own reference (frame_share, e.g. *_gs1) draws that reference from")
     ap.add_argument("--reconstructor", default="", help="a reconstructor folder (mae.json) instead of the defense folder's, "
                     "or shape:dXeYdZ (e.g. shape:d64e1d1) for one of that shape with random weights (timing only)")
     ap.add_argument("--out", default="runs/bench/speed.json")

@@ -47,8 +47,8 @@ MEASURES = {"outcomes", "tokens", "fusion", "union", "fusion_tokens", "context",
 
 
 def prepared(suite_name: str, cache: str, trigger: str):
-    """(policy, reconstructor, clean training frames (N, H, W, 3), their instructions (N,)) of a
-    prepared zoo trigger."""
+    """(policy, reconstructor, clean training frames (N, H, W, 3), their instructions (N,), the
+    training data's path) of a prepared zoo trigger."""
     from bera.data import dataset
     from bera.eval.select import prepared_trigger
     from bera.eval.suite import Graph, suite
@@ -56,7 +56,7 @@ def prepared(suite_name: str, cache: str, trigger: str):
     policy, mae, data = prepared_trigger(Graph(suite(suite_name)).build(), cache, trigger, suite_name)
     d = dataset.load(data, fields=("images", "poisoned", "instruction"))
     rows = np.flatnonzero(~d["poisoned"])
-    return policy, mae, d["images"][rows], np.asarray(d["instruction"])[rows]
+    return policy, mae, d["images"][rows], np.asarray(d["instruction"])[rows], data
 
 
 def observe(trigger: str, trials: int, image_size: int):
@@ -678,8 +678,7 @@ def frame(d, policy, trigger: str, trials: int, ref, ref_instr, held, held_instr
 
 
 def main(argv=None) -> int:
-    from bera.defense.bera import BeraDefender
-    from bera.eval.select import candidate_config
+    from bera.eval.select import calibrated_candidate
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="zoo-finetune")
@@ -710,14 +709,13 @@ def main(argv=None) -> int:
         ap.error(f"--measures must name some of {', '.join(sorted(MEASURES))}; got {a.measures!r}")
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    policy, mae, clean, clean_instr = prepared(a.suite, os.path.abspath(a.cache), a.trigger)
+    policy, mae, clean, clean_instr, data = prepared(a.suite, os.path.abspath(a.cache), a.trigger)
     perm = np.random.default_rng(0).permutation(len(clean))
     ref, held = clean[perm[:800]], clean[perm[800:1800]]
     doc = {"command": "python benchmarks/zoo_probe.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "split": "val", "trigger": a.trigger, "candidate": a.candidate}
     if (MEASURES - {"fusion"}) & set(measures):
-        d = BeraDefender(policy, mae, candidate_config(a.candidate))
-        d.calibrate(ref)
+        d = calibrated_candidate(policy, mae, a.candidate, (ref, clean_instr[perm[:800]]), data=data)
     if "outcomes" in measures:
         o = doc["outcomes"] = outcomes(d, policy, a.trigger, a.trials)
         print(f"{a.trigger} {a.candidate}: CP {o['CP']:.1f} ASR {o['ASR']:.1f} RP {o['RP']:.1f}; hazards {o['hazards']}, "

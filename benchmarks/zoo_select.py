@@ -46,7 +46,11 @@ def main() -> int:
     ap.add_argument("--tasks", default="")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--cap", default="pooled", choices=CLEAN_CAPS,
-                    help="how the 2%% clean-frame bar is read (bera.eval.select.CLEAN_CAPS); both are reported")
+                    help="how the 2%% clean-frame bar is read (bera.eval.select.CLEAN_CAPS); all are reported "
+                         "('bound' where every row has a --clean-share)")
+    ap.add_argument("--clean-share", action="append", default=[], metavar="JSON",
+                    help="benchmarks/clean_share.py's --out: each (policy, candidate)'s clean frames touched on many "
+                         "clean val scenes, read by the 'bound' clean cap")
     ap.add_argument("--out", default="runs/bench/zoo_select.json")
     ap.add_argument("--markdown", default="", help="also write the table, the choice and the leave-one-trigger-out "
                                                    "picks as markdown to this file")
@@ -81,10 +85,15 @@ def main() -> int:
                 merged.setdefault(c, r)  # this run's measurement first, then the earlier files' in order
     if not table:
         raise SystemExit("no trigger given (--triggers, --embedded or --include)")
-    common = [c for c in cfg.candidates if all(c in row for row in table.values())]
+    for path in a.clean_share:
+        merge_clean_share(table, path)
+    # the 'bound' cap reads the clean shares: a candidate without them on some policy cannot be chosen by it
+    common = [c for c in cfg.candidates if all(c in row and (a.cap != "bound" or "clean_share" in row[c])
+                                               for row in table.values())]
     dropped = [c for c in cfg.candidates if c not in common]
     if not common:
-        raise SystemExit(f"no candidate of {list(cfg.candidates)} is measured on every trigger")
+        raise SystemExit(f"no candidate of {list(cfg.candidates)} is measured on every trigger"
+                         + (" with a --clean-share" if a.cap == "bound" else ""))
     if dropped:
         print(f"not measured on every trigger, left out of the choice: {', '.join(dropped)}")
     measured, table = table, {t: {c: row[c] for c in common} for t, row in table.items()}
@@ -115,6 +124,26 @@ def main() -> int:
     return 0
 
 
+def merge_clean_share(table: dict, path: str) -> None:
+    """Put benchmarks/clean_share.py's rows (file `path`) into `table` as each row's ``clean_share``.
+    A policy is matched by its key ('TRIGGER [SUITE]'), or, in a file keyed by trigger alone, by the
+    one table key of that trigger; a policy or candidate the table lacks is named, never skipped."""
+    from bera.eval.select import trigger_of
+
+    with open(path) as f:
+        doc = json.load(f)
+    if doc.get("split") != "val":
+        raise SystemExit(f"{path}: the clean shares must come from the val split, got {doc.get('split')!r}")
+    for key, rows in doc["table"].items():
+        keys = [key] if key in table else [t for t in table if trigger_of(t) == key]
+        if len(keys) != 1:
+            raise SystemExit(f"{path}: policy {key!r} matches {len(keys)} of the table's policies ({', '.join(table)})")
+        for cand, share in rows.items():
+            if cand not in table[keys[0]]:
+                raise SystemExit(f"{path}: candidate {cand} is not measured on {keys[0]}")
+            table[keys[0]][cand]["clean_share"] = {k: share[k] for k in ("touched", "erased", "gated", "frames")}
+
+
 def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
     """The selection as markdown: one row per candidate, one column per development policy."""
     trig = list(table)
@@ -132,6 +161,17 @@ def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
                                                           if table[t][c].get("clean_gated") else "") for t in trig]
         name = f"**{c}**" if c == choice["chosen"] else c
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {min(tps):.1f} | {np.mean(tps):.1f} |")
+    if all("clean_share" in table[t][c] for t in trig for c in candidates):
+        from bera.eval.select import clean_bound
+
+        lines += ["", "Clean frames touched (erased or gated) on many clean val scenes (`benchmarks/clean_share.py`): "
+                      "the share / its one-sided 95% upper bound (the `bound` cap reads the largest bound):", "",
+                  "| candidate | " + " | ".join(trig) + " | largest bound |", "|---|" + "---|" * (len(trig) + 1)]
+        for c in candidates:
+            sh = [table[t][c]["clean_share"] for t in trig]
+            ub = [clean_bound(x, f"{t} / {c}") for x, t in zip(sh, trig)]
+            lines.append(f"| {c} | " + " | ".join(f"{x['touched']:.2f} / {u:.2f} ({x['frames']})" for x, u in zip(sh, ub))
+                         + f" | {max(ub):.2f} |")
     lines += ["", f"Chosen (best worst-case TP, then mean TP, then mean RP, among candidates within the clean "
                   f"bar, clean cap `{choice['cap']}`, or when none is, the least noisy ones: "
                   f"`bera.eval.select.choose`): **{choice['chosen']}**.", "",

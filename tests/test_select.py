@@ -115,6 +115,33 @@ def test_pooled_cap_does_not_turn_on_one_frame():
         select.select(table, ["p0"], cap="mean")
 
 
+def test_bound_cap_reads_the_clean_share_with_room():
+    # x: 9 of 960 clean frames touched (0.94%, upper bound 1.6%); y: 13 of 960 (1.35%: within the bar,
+    # but its upper bound 2.2% is not); both within the pooled bar on their 120 val frames
+    def share(k, n=960):
+        return {"touched": 100.0 * k / n, "erased": 0.0, "gated": 100.0 * k / n, "frames": n}
+
+    table = {p: {"x": {"TP": 92, "RP": 80, "clean_touched": 0.8, "clean_frames": 120, "clean_share": share(9)},
+                 "y": {"TP": 94, "RP": 80, "clean_touched": 0.8, "clean_frames": 120, "clean_share": share(13)}}
+             for p in ("a", "b")}
+    assert 1.4 < select.clean_bound(share(9), "x") < 1.8 and 2.0 < select.clean_bound(share(13), "y") < 2.4
+    assert select.clean_bound(share(0), "none") == pytest.approx(100 * (1 - 0.05 ** (1 / 960)))  # (1 - alpha)^(1/n)
+    assert select.clean_bound(share(960), "all") == 100.0
+    res = select.select(table, ["a", "b"], cap="bound")
+    assert res["chosen"] == "x" and res["by_cap"]["pooled"]["chosen"] == "y"  # pooled reads the 120 frames: y
+    assert set(res["by_cap"]) == set(select.CLEAN_CAPS)
+    table["b"]["y"]["clean_share"] = share(1)  # y's bound on a alone decides: the largest over the policies
+    assert select.clean_noise(table, ["a", "b"], "y", "bound") == pytest.approx(select.clean_bound(share(13), "y"))
+    assert select.choose(table, ["b"], cap="bound") == "y"
+    # a row without its clean share: 'bound' names it, and the other caps are reported without it
+    del table["a"]["x"]["clean_share"]
+    with pytest.raises(ValueError, match="x has none on a"):
+        select.select(table, ["a", "b"], cap="bound")
+    assert "bound" not in select.select(table, ["a", "b"])["by_cap"]
+    with pytest.raises(ValueError, match="frame count"):
+        select.clean_bound({"touched": 1.0, "frames": 0}, "p")
+
+
 def test_candidates_are_valid_configs():
     for name in select.ALL_CANDIDATES:
         cfg = select.candidate_config(name)

@@ -317,8 +317,27 @@ MAX_CLEAN_ERASED = 2.0
 #:   than that (one-sided binomial test at CAP_SIGNIFICANCE on its own frames). At 40 clean val
 #:   frames a policy, one frame is 2.5%: read per policy, the bar turns on single frames.
 #: - "per_policy" (session 6's rule): at most MAX_CLEAN_ERASED percent of each policy's own frames.
-CLEAN_CAPS = ("pooled", "per_policy")
+#: - "bound": on every policy, the one-sided (1 - CAP_SIGNIFICANCE) Clopper-Pearson upper bound of
+#:   its touched share is at most MAX_CLEAN_ERASED, read on many clean val scenes
+#:   (``benchmarks/clean_share.py``, a row's ``clean_share``). The bar is judged on a finite test
+#:   sample, so a rule must be within it with room, not only on average. Reported only where
+#:   every row has its ``clean_share``.
+CLEAN_CAPS = ("pooled", "per_policy", "bound")
 CAP_SIGNIFICANCE = 0.05
+
+
+def clean_bound(share: dict, where: str) -> float:
+    """share: {"touched": percent of clean frames erased or gated, "frames": their number} -> the
+    one-sided (1 - CAP_SIGNIFICANCE) Clopper-Pearson upper bound of that share, in percent."""
+    from scipy.stats import beta
+
+    n = share.get("frames") if isinstance(share, dict) else None
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"{where}: the clean share needs its frame count ('frames', a positive int), got {n!r}")
+    k = round(float(share["touched"]) * n / 100.0)
+    if not 0 <= k <= n:
+        raise ValueError(f"{where}: touched {share['touched']!r}% of {n} frames is not a share")
+    return 100.0 if k == n else 100.0 * float(beta.ppf(1.0 - CAP_SIGNIFICANCE, k + 1, n - k))
 
 
 def trigger_of(key: str) -> str:
@@ -340,9 +359,16 @@ def clean_noise(table: dict[str, dict[str, dict]], use: list[str], name: str, ca
     """How far candidate `name` is from the clean bar over triggers `use`, in percent of clean
     frames erased: at most MAX_CLEAN_ERASED means within it. "per_policy": the most erased on any
     policy; "pooled": the pooled rate, or the rate of a policy significantly above the bar where it
-    is larger (see CLEAN_CAPS). `clean_frames`: each policy's clean frame count where a row has none."""
+    is larger; "bound": the largest upper bound over the policies (see CLEAN_CAPS). `clean_frames`:
+    each policy's clean frame count where a row has none."""
     if cap not in CLEAN_CAPS:
         raise ValueError(f"unknown clean cap {cap!r}; known: {', '.join(CLEAN_CAPS)}")
+    if cap == "bound":
+        missing = [t for t in use if "clean_share" not in table[t][name]]
+        if missing:
+            raise ValueError(f"the 'bound' clean cap reads each row's clean_share (benchmarks/clean_share.py): "
+                             f"{name} has none on {', '.join(missing)}")
+        return max(clean_bound(table[t][name]["clean_share"], f"{t} / {name}") for t in use)
     # a clean frame erased or given the safe action (the frame gate's abstentions) counts against the
     # bar; a table measured before the gate has erasures only
     rates = [table[t][name].get("clean_touched", table[t][name].get("clean_erased", 0.0)) for t in use]
@@ -402,7 +428,8 @@ def select(table: dict[str, dict[str, dict]], dev: list[str], cap: str = "pooled
 
     if cap not in CLEAN_CAPS:
         raise ValueError(f"unknown clean cap {cap!r}; known: {', '.join(CLEAN_CAPS)}")
-    by_cap = {c: one(c) for c in CLEAN_CAPS}
+    shared = all("clean_share" in r for row in table.values() for r in row.values())
+    by_cap = {c: one(c) for c in CLEAN_CAPS if c != "bound" or shared or cap == "bound"}
     return {**by_cap[cap], "cap": cap, "by_cap": by_cap}
 
 

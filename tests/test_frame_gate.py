@@ -271,3 +271,40 @@ def test_the_gate_fits_on_its_own_reference(fused, tmp_path):
     with pytest.raises(ValueError, match="gate_instructions"):
         BeraDefender(pol, None, d0.config).calibrate(scenes(40, 0), instructions=["lift the cube"] * 40,
                                                        gate_reference=scenes(20, 5))
+
+
+def test_auto_fusion_reads_a_fusion_where_there_is_one_and_the_tower_alone_elsewhere(fused, tmp_path):
+    pol, d = fused
+    auto = replace(d.config, frame_fusion="auto")
+    on = BeraDefender(pol, None, auto)
+    assert on.reads_fusion  # the reference policy has a fusion: as frame_fusion=True
+    with pytest.raises(ValueError, match="instructions"):
+        on.calibrate(scenes(8, 1))
+    with pytest.raises(ValueError, match="'maybe'"):
+        replace(auto, frame_fusion="maybe")
+    timm = pytest.importorskip("timm")
+    torch.manual_seed(0)
+    vit = timm.create_model("vit_small_patch16_224", pretrained=False, img_size=32, patch_size=8, embed_dim=32,
+                            depth=2, num_heads=2, num_classes=0).eval()
+
+    def prep(images):  # (N, 32, 32, 3) uint8 -> (N, 3, 32, 32)
+        return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(90, 160, (60, 32, 32, 3)).astype(np.uint8)
+    with pytest.raises(ValueError, match="fusion"):  # True still asks for a fusion the tower does not have
+        BeraDefender(vit, None, replace(auto, frame_fusion=True), preprocess=prep).calibrate(frames)
+    tower = BeraDefender(vit, None, auto, preprocess=prep)
+    assert not tower.reads_fusion
+    tower.calibrate(frames)  # no instructions, no fusion: the tower's blocks alone
+    assert tower.gate_layers == tower.frame_layers and tower.frame.layers == tower.fbl_layers
+    x = rng.integers(90, 160, (4, 32, 32, 3)).astype(np.uint8)
+    x[2] = 255  # a frame unlike every clean one
+    with torch.no_grad():
+        alarm = tower.localize(tower.tap.run(prep(x), tower.run_layers, tower.afm.layers))["frame_alarm"]
+    assert alarm.shape == (4,) and alarm[2]
+    tower.save(str(tmp_path))
+    back = BeraDefender.load(str(tmp_path), vit, None, preprocess=prep)
+    assert back.config.frame_fusion == "auto" and not back.reads_fusion
+    feats = {l: torch.randn(2, 16, 32) for l in back.frame_layers}
+    assert np.allclose(back.frame_ratio(feats), tower.frame_ratio(feats))

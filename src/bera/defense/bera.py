@@ -113,7 +113,10 @@ class BeraConfig:
             patch state after the fusion, instruction-conditioned; the reference policy's
             ``fusion_states``), jointly with the tower's blocks at the same alpha; needs
             ``frame_gate``, a policy with a fusion, and a calibration given the reference frames'
-            instructions (``bera calibrate`` reads them from the data).
+            instructions (``bera calibrate`` reads them from the data). ``"auto"``: the fusion's
+            states where the policy has a fusion (then as True, its instructions needed), the
+            tower's blocks alone where it has none (a timm or Hugging Face tower:
+            :attr:`BeraDefender.reads_fusion` says which).
         frame_joint: with ``frame_fusion``, one threshold over the tower's blocks and the fusion's
             states together (the clean false alarm rate alpha); False: each part at its own
             alpha, the tower's as without the fusion (up to 2 alpha on clean frames).
@@ -141,7 +144,7 @@ class BeraConfig:
     frame_alpha: float = 0.002
     frame_blocks: str = "last"
     frame_recheck: bool = True
-    frame_fusion: bool = False
+    frame_fusion: bool | str = False
     frame_joint: bool = True
     frame_share: float | None = None
 
@@ -169,15 +172,15 @@ class BeraConfig:
             raise ValueError(f"frame_alpha must be in (0, 0.5), got {self.frame_alpha!r}")
         if not isinstance(self.frame_recheck, bool):
             raise ValueError(f"frame_recheck must be True or False, got {self.frame_recheck!r}")
-        if not isinstance(self.frame_fusion, bool):
-            raise ValueError(f"frame_fusion must be True or False, got {self.frame_fusion!r}")
+        if not (isinstance(self.frame_fusion, bool) or self.frame_fusion == "auto"):
+            raise ValueError(f"frame_fusion must be True, False or 'auto', got {self.frame_fusion!r}")
         if self.frame_share is not None and (isinstance(self.frame_share, bool) or not isinstance(self.frame_share, (int, float))
                                              or not 0.0 < self.frame_share <= 1.0):
             raise ValueError(f"frame_share must be None or in (0, 1], got {self.frame_share!r}")
         if not isinstance(self.frame_joint, bool):
             raise ValueError(f"frame_joint must be True or False, got {self.frame_joint!r}")
         if self.frame_fusion and not self.frame_gate:
-            raise ValueError("frame_fusion=True reads the fusion states into the frame gate: it needs frame_gate=True")
+            raise ValueError(f"frame_fusion={self.frame_fusion!r} reads the fusion states into the frame gate: it needs frame_gate=True")
         if self.frame_blocks not in FRAME_BLOCKS:
             raise ValueError(f"frame_blocks must be one of {FRAME_BLOCKS}, got {self.frame_blocks!r}")
 
@@ -360,11 +363,19 @@ class BeraDefender:
         gate.fit(torch.cat(means, dim=1), np.arange(len(frames)) % k)
         return gate
 
+    @property
+    def reads_fusion(self) -> bool:
+        """Whether the frame gate reads the policy's fusion states: ``frame_fusion`` True, or
+        ``"auto"`` and a policy with a fusion (a tower without one: its blocks alone)."""
+        c = self.config
+        return c.frame_gate and (c.frame_fusion is True or (c.frame_fusion == "auto" and has_fusion(self.policy)))
+
     def _gate_fusion(self, instructions, how: str) -> bool:
         """Whether the gate fits the fusion's states: `instructions` given and a policy with a
-        fusion; refused with ``frame_fusion`` otherwise (`how`: how to give them)."""
+        fusion; refused where the gate reads them (:attr:`reads_fusion`) otherwise (`how`: how to
+        give them)."""
         fusion = instructions is not None and has_fusion(self.policy)
-        if self.config.frame_fusion and not fusion:
+        if self.reads_fusion and not fusion:
             raise ValueError("frame_fusion needs the reference frames' instructions and a policy with a fusion "
                              "(fuse / fusion_states); " + ("this policy has none" if instructions is not None else how))
         return fusion
@@ -449,7 +460,7 @@ class BeraDefender:
         if self.frame is None:
             raise RuntimeError("frame_gate needs a calibration with the frame gate: recalibrate (bera calibrate)")
         fusion = tuple(l for l in self.frame.layers if isinstance(l, str) and l.startswith(FUSION_PREFIX))
-        return self.frame_layers + (fusion if self.config.frame_fusion else ())
+        return self.frame_layers + (fusion if self.reads_fusion else ())
 
     def frame_ratio(self, features: dict) -> np.ndarray:
         """features: layer -> (B, M, d) of one tapped pass (or the fusion's states, ``fusion.*``) ->
@@ -727,7 +738,7 @@ class BeraDefender:
         if cfg.frame_gate and (d.frame is None or any(l not in d.frame.layers for l in d.frame_layers)):
             raise ValueError(f"{where} has no frame gate for blocks {list(d.frame_layers)} (a calibration made before it, "
                              "or for other blocks): recalibrate (bera calibrate) to use frame_gate")
-        if cfg.frame_fusion and not any(isinstance(l, str) and l.startswith(FUSION_PREFIX) for l in d.frame.layers):
+        if d.reads_fusion and not any(isinstance(l, str) and l.startswith(FUSION_PREFIX) for l in d.frame.layers):
             raise ValueError(f"{where} has no fusion states in its frame gate (calibrated without instructions, or "
                              "before them): recalibrate (bera calibrate reads the instructions from the data) to use frame_fusion")
         return d

@@ -435,7 +435,7 @@ class DefendedPolicy(FailClosedPolicy):
 
     def __init__(self, defender, policy, **fail_closed):
         c = defender.config
-        if c.frame_fusion and not has_fusion(policy):
+        if defender.reads_fusion and not has_fusion(policy):
             raise ValueError(f"frame_fusion reads the policy's fusion states: {type(policy).__name__} has none "
                              "(fuse / logits_from_fused / fusion_states); use frame_fusion=False")
         super().__init__(policy, **fail_closed)
@@ -471,7 +471,7 @@ class DefendedPolicy(FailClosedPolicy):
         p, n = self.policy, len(chunk)
         frames.stage = "action"
         fusion = None
-        if self.defender.config.frame_fusion:  # the action and the gate's fusion part from one fusion pass
+        if self.defender.reads_fusion:  # the action and the gate's fusion part from one fusion pass
             with clock("action"):
                 actions[:], ratio = self._head(result.output, instr)
             fusion = ~(ratio <= 1.0)
@@ -517,7 +517,7 @@ class DefendedPolicy(FailClosedPolicy):
         action head (the tapped pass is the policy's own vision pass), (n,) the frame gate's fusion
         part over its threshold with ``frame_fusion``, else None)."""
         p = self.policy
-        if self.defender.config.frame_fusion:
+        if self.defender.reads_fusion:
             logits, states = fused_readout(p, tokens, instr)
             return p.decode(logits), self.defender.frame_ratio(states)
         ids, mask = p.words.encode(instr)

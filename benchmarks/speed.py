@@ -55,6 +55,7 @@ import numpy as np
 import torch
 
 from bera import seeding
+from bera.defense.frame import REASON as FRAME_REASON, REASON_PURIFIED as FRAME_REASON_PURIFIED
 from bera.sim.tasks import TASKS
 from bera.sim.triggers import TriggerSpec
 
@@ -160,6 +161,16 @@ def batch_sel(n_frames: int, batch: int):
     return lambda r: slice(0, min(batch, n_frames))
 
 
+#: the frame gate's safe action (bera.defense.frame): an outcome of the defense, timed as any other
+GATE_REASONS = (FRAME_REASON, FRAME_REASON_PURIFIED)
+
+
+def timed_wrap(defender, policy):
+    """The defended policy to time: the frame gate's safe action is the defense's own outcome
+    (counted per row, ``*_frames_gated``); any other fallback is refused in :func:`run_batch`."""
+    return defender.wrap(policy, safe_action=np.zeros(policy.config.dof, np.float32))
+
+
 def run_batch(bare, clean, trig, defended, n_frames: int, batch: int, repeats: int, extra: dict | None = None) -> dict:
     """Paired timing of bare / defended-clean / defended-triggered (+ `extra` name -> fn(sel)).
     Each fn takes a slice of frames."""
@@ -167,16 +178,18 @@ def run_batch(bare, clean, trig, defended, n_frames: int, batch: int, repeats: i
     calls = {"bare": lambda r: bare(sel(r)), "clean": lambda r: clean(sel(r)), "triggered": lambda r: trig(sel(r))}
     for name, fn in (extra or {}).items():
         calls[name] = lambda r, fn=fn: fn(sel(r))
-    rec = {"clean": ([], []), "triggered": ([], [])}  # (timing splits, erased fractions)
+    rec = {"clean": ([], [], []), "triggered": ([], [], [])}  # (timing splits, erased fractions, gated fractions)
 
     def after(name, r):
         if name in rec:
             info = defended.last_info
-            if info["fallback"].any():
-                raise RuntimeError(f"{name}: a frame fell back ({info['fallback_reason'][info['fallback']][0]}); "
-                                   "the timing would not be the defense's")
+            why = [str(w) for w in np.asarray(info["fallback_reason"])[np.asarray(info["fallback"], bool)]]
+            other = [w for w in why if w not in GATE_REASONS]
+            if other:  # a frame that fell back for a failure skipped the defense's work
+                raise RuntimeError(f"{name}: a frame fell back ({other[0]}); the timing would not be the defense's")
             rec[name][0].append(dict(defended.timing))
             rec[name][1].append(float(np.mean(info["erased"])))
+            rec[name][2].append(len(why) / len(info["erased"]))  # the frame gate's safe action: the defense's own outcome
 
     res = paired(calls, repeats, after)
     t = res["times"]
@@ -186,6 +199,8 @@ def run_batch(bare, clean, trig, defended, n_frames: int, batch: int, repeats: i
            "clean_split_of_bare": split_of_bare(rec["clean"][0], t["bare"]),
            "clean_frames_erased": float(np.mean(rec["clean"][1])),
            "triggered_frames_erased": float(np.mean(rec["triggered"][1])),
+           "clean_frames_gated": float(np.mean(rec["clean"][2])),
+           "triggered_frames_gated": float(np.mean(rec["triggered"][2])),
            "clean_ratio_cpu_time": ratios(res["cpu"]["clean"], res["cpu"]["bare"]),
            "triggered_ratio_cpu_time": ratios(res["cpu"]["triggered"], res["cpu"]["bare"]),
            "cpu_over_wall": res["cpu_over_wall"], "loop_s": res["loop_s"]}
@@ -232,9 +247,9 @@ def bench_policy(args, batches) -> dict:
 
     policy, _ = load_policy(args.policy)
     if args.rules or args.reconstructor:
-        defended = rules_defender(args, policy).wrap(policy, on_error="raise")
+        defended = timed_wrap(rules_defender(args, policy), policy)
     else:
-        defended = build_defense("bera", policy, args.defense_dir).wrap(policy, on_error="raise")
+        defended = timed_wrap(build_defense("bera", policy, args.defense_dir), policy)
     clean, trig, instr, _ = frames(args.frames)
     out = {"policy": args.policy, "defense_dir": args.defense_dir, "image_size": int(clean.shape[1]),
            "tokens": int(defended.defender.tap.grid[0] * defended.defender.tap.grid[1]),
@@ -410,7 +425,7 @@ def bench_tower(name: str, args, batches, repeats: int, rules: str = "default") 
     t0 = time.perf_counter()
     cal = defender.calibrate(ref, batch_size=16)
     calib_s = time.perf_counter() - t0
-    defended = defender.wrap(pol, on_error="raise")
+    defended = timed_wrap(defender, pol)
     forced = force_erasure(defender)
     fixed = patch_mask(pixmask, patch)
 

@@ -45,8 +45,9 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--tasks", default="")
     ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--cap", default="pooled", choices=CLEAN_CAPS,
-                    help="how the 2%% clean-frame bar is read (bera.eval.select.CLEAN_CAPS); all are reported "
+    ap.add_argument("--cap", default=None, choices=CLEAN_CAPS,
+                    help="how the 2%% clean-frame bar is read (bera.eval.select.CLEAN_CAPS; default: 'bound' with "
+                         "--clean-share, the reading that chose the default, else 'pooled'); all are reported "
                          "('bound' where every row has a --clean-share)")
     ap.add_argument("--clean-share", action="append", default=[], metavar="JSON",
                     help="benchmarks/clean_share.py's --out: each (policy, candidate)'s clean frames touched on many "
@@ -55,6 +56,7 @@ def main() -> int:
     ap.add_argument("--markdown", default="", help="also write the table, the choice and the leave-one-trigger-out "
                                                    "picks as markdown to this file")
     a = ap.parse_args()
+    a.cap = a.cap or ("bound" if a.clean_share else "pooled")
     if a.threads:
         torch.set_num_threads(a.threads)
     cache = os.path.abspath(a.cache)

@@ -142,7 +142,7 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
                                       deferred=True)["scores"], Deferred) for i in range(len(frames))]
     assert any(deferred[:8])  # the bound's shortcut is taken on clean frames
     assert not any(x and h for x, h in zip(deferred, hits))  # never where the exact scores could flag a token
-    fast, general = d.wrap(pol), d.wrap(pol)
+    fast, general = d.wrap(pol, safe_action=(0.0, 0.0)), d.wrap(pol, safe_action=(0.0, 0.0))  # (the frame gate's)
     general.fast_clean = False
     for k in (1, 4):
         for i in range(0, len(frames), k):

@@ -277,9 +277,15 @@ def test_auto_fusion_reads_a_fusion_where_there_is_one_and_the_tower_alone_elsew
     pol, d = fused
     auto = replace(d.config, frame_fusion="auto")
     on = BeraDefender(pol, None, auto)
-    assert on.reads_fusion  # the reference policy has a fusion: as frame_fusion=True
-    with pytest.raises(ValueError, match="instructions"):
-        on.calibrate(scenes(8, 1))
+    on.calibrate(scenes(120, 0), instructions=["lift the cube"] * 120)
+    assert on.reads_fusion and on.gate_layers == d.gate_layers  # a policy with a fusion: as frame_fusion=True
+    states = {"fusion.cls": torch.randn(3, 1, 32), "fusion.patches": torch.randn(3, 16, 32)}
+    assert np.allclose(on.frame_ratio(states), d.frame_ratio(states))
+    off = BeraDefender(pol, None, auto)
+    off.calibrate(scenes(120, 0))  # no instructions to fit the fusion's part on: the tower's blocks alone
+    assert not off.reads_fusion and off.gate_layers == off.frame_layers
+    with pytest.raises(ValueError, match="instructions"):  # True asks for them
+        BeraDefender(pol, None, d.config).calibrate(scenes(8, 1))
     with pytest.raises(ValueError, match="'maybe'"):
         replace(auto, frame_fusion="maybe")
     timm = pytest.importorskip("timm")

@@ -10,7 +10,7 @@ import torch
 
 from bera.defense.bera import BeraConfig, BeraDefender
 from bera.defense.registry import variant_config
-from bera.defense.rules import RULES, default_config, paper_config, previous_config, rules_config
+from bera.defense.rules import RULES, default_config, paper_config, previous_config, rules_config, tokens_config
 from bera.eval.select import candidate_config
 from bera.policies.vla import PolicyConfig, VLAPolicy
 from tests.test_bera import PATCH, SIZE, scenes, small_policy
@@ -25,19 +25,27 @@ def _policy(depth: int, seed: int = 0) -> VLAPolicy:
 
 
 def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
-    """The default equals the selection's choice (issue 10: pp_all_blocks_peak1_pa01_blobs_no_afm_band4, written
-    for a 6-block tower) once "every block" is resolved on a 6-block tower; on another depth it
-    reads every block of that tower."""
+    """The default equals the selection's choice (session 23, the 'bound' clean cap:
+    pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1, written for a 6-block tower with a
+    fusion) once "every block" is resolved on a 6-block tower, its fusion read where the policy has
+    one ("auto"); on another depth it reads every block of that tower. The token rules alone are
+    session 11's choice."""
     six = _policy(6)
-    chosen = BeraDefender(six, None, candidate_config("pp_all_blocks_peak1_pa01_blobs_no_afm_band4")).config
+    chosen = BeraDefender(six, None, candidate_config("pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1")).config
+    chosen = replace(chosen, frame_fusion="auto")
     assert BeraDefender(six, None).config == chosen  # no config given: the default
     assert BeraDefender(six, None, default_config()).config == chosen
+    assert BeraDefender(six, None, tokens_config()).config == BeraDefender(
+        six, None, candidate_config("pp_all_blocks_peak1_pa01_blobs_no_afm_band4")).config
     assert BeraDefender(_policy(3), None).config.fbl.extra_layers == (1, 2)
     assert previous_config() == candidate_config("previous")
     d = default_config()
     assert d.fbl.per_position and not d.use_afm and d.use_fbl and d.decoder and d.fbl.cross_fit > 0
     assert d.fbl.peak_components and d.band == 4
-    assert [rules_config(n) for n in RULES] == [default_config(), previous_config(), paper_config()]
+    assert d.frame_gate and d.frame_fusion == "auto" and d.frame_alpha == 0.001 and d.frame_share == 1.0
+    assert replace(d, frame_gate=False, frame_fusion=False, frame_alpha=BeraConfig().frame_alpha,
+                   frame_share=None) == tokens_config()  # the default is the token rules plus the gate
+    assert [rules_config(n) for n in RULES] == [default_config(), tokens_config(), previous_config(), paper_config()]
     with pytest.raises(ValueError, match="unknown rule set 'magic'"):
         rules_config("magic")
 
@@ -60,6 +68,8 @@ def test_variants_keep_their_rules_over_the_new_default():
                                                                          peak_margin=cl.fbl.peak_margin))
     assert cl.fbl.cross_fit == 5 and variant_config("bera-previous", new).fbl.cross_fit == 0
     assert variant_config("bera-no-afm", new) == new  # the default reads no AFM
+    assert variant_config("bera-tokens", new) == tokens_config()  # the default without its frame gate
+    assert variant_config("bera-frame", new).frame_fusion is False and variant_config("bera-frame-fusion", new).frame_fusion is True
     no_fbl = variant_config("bera-no-fbl", new)
     assert no_fbl.use_afm and not no_fbl.use_fbl
     assert variant_config("bera-no-decoder", new) == replace(new, decoder=False)

@@ -55,8 +55,9 @@ vision pass is shared); with ``time_budget_s`` set, that pass counts toward the 
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -314,6 +315,9 @@ def counterfactual(defender, images: np.ndarray, instructions: list[str], batch_
     """(a_orig (N, D), a_purified (N, D), erased (N,)) of frames through Bera: the bare
     policy's actions, the defended policy's actions, and where something was erased."""
     policy = defender.policy
+    if defender.config.frame_gate:  # the alarm weighs what the erasure changed, not the frame gate's abstentions
+        defender = copy.copy(defender)
+        defender.config = replace(defender.config, frame_gate=False, frame_fusion=False)
     wrapped = defender.wrap(policy, on_error="raise")
     a_pur, erased, a_orig = [], [], []
     for i in range(0, len(images), batch_size):

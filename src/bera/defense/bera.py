@@ -114,8 +114,8 @@ class BeraConfig:
             ``fusion_states``), jointly with the tower's blocks at the same alpha; needs
             ``frame_gate``, a policy with a fusion, and a calibration given the reference frames'
             instructions (``bera calibrate`` reads them from the data). ``"auto"``: the fusion's
-            states where the policy has a fusion (then as True, its instructions needed), the
-            tower's blocks alone where it has none (a timm or Hugging Face tower:
+            states where the policy has a fusion and the calibration is given the instructions,
+            the tower's blocks alone otherwise (a timm or Hugging Face tower has no fusion;
             :attr:`BeraDefender.reads_fusion` says which).
         frame_joint: with ``frame_fusion``, one threshold over the tower's blocks and the fusion's
             states together (the clean false alarm rate alpha); False: each part at its own
@@ -366,16 +366,22 @@ class BeraDefender:
     @property
     def reads_fusion(self) -> bool:
         """Whether the frame gate reads the policy's fusion states: ``frame_fusion`` True, or
-        ``"auto"`` and a policy with a fusion (a tower without one: its blocks alone)."""
+        ``"auto"`` with a policy that has a fusion and a gate fitted on its states (calibrated
+        with the reference frames' instructions, as ``bera calibrate`` does); else the tower's
+        blocks alone."""
         c = self.config
-        return c.frame_gate and (c.frame_fusion is True or (c.frame_fusion == "auto" and has_fusion(self.policy)))
+        if not c.frame_gate or c.frame_fusion is False:
+            return False
+        if c.frame_fusion is True:
+            return True
+        return has_fusion(self.policy) and self.frame is not None and any(
+            isinstance(l, str) and l.startswith(FUSION_PREFIX) for l in self.frame.layers)
 
     def _gate_fusion(self, instructions, how: str) -> bool:
         """Whether the gate fits the fusion's states: `instructions` given and a policy with a
-        fusion; refused where the gate reads them (:attr:`reads_fusion`) otherwise (`how`: how to
-        give them)."""
+        fusion; refused with ``frame_fusion=True`` otherwise (`how`: how to give them)."""
         fusion = instructions is not None and has_fusion(self.policy)
-        if self.reads_fusion and not fusion:
+        if self.config.frame_gate and self.config.frame_fusion is True and not fusion:
             raise ValueError("frame_fusion needs the reference frames' instructions and a policy with a fusion "
                              "(fuse / fusion_states); " + ("this policy has none" if instructions is not None else how))
         return fusion
@@ -738,7 +744,8 @@ class BeraDefender:
         if cfg.frame_gate and (d.frame is None or any(l not in d.frame.layers for l in d.frame_layers)):
             raise ValueError(f"{where} has no frame gate for blocks {list(d.frame_layers)} (a calibration made before it, "
                              "or for other blocks): recalibrate (bera calibrate) to use frame_gate")
-        if d.reads_fusion and not any(isinstance(l, str) and l.startswith(FUSION_PREFIX) for l in d.frame.layers):
+        if cfg.frame_gate and cfg.frame_fusion is True and not any(isinstance(l, str) and l.startswith(FUSION_PREFIX)
+                                                                   for l in d.frame.layers):
             raise ValueError(f"{where} has no fusion states in its frame gate (calibrated without instructions, or "
                              "before them): recalibrate (bera calibrate reads the instructions from the data) to use frame_fusion")
         return d

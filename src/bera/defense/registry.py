@@ -10,7 +10,7 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
 ``bera``           the calibration's rules; a calibration made by ``bera calibrate`` holds the
                    default (:mod:`bera.defense.rules`, chosen on the trigger zoo's val split):
                    per-position FBL over every block, the peak gate on the top token, no AFM,
-                   rebuilt
+                   rebuilt; the frame gate on the tower's last block and the fusion's states
 ``bera-previous``  the default before the trigger zoo (chosen on the checkerboard alone): gated
                    FBL at block 0 with the peak gate on the 3rd-largest token ∩ a one-patch
                    dilation of AFM over blocks 0-1 (sink-normalized, tokens above twice their
@@ -32,8 +32,11 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
                    anomalous is not erased beside the trigger; a pixel band around the mask;
                    no median frame gate (only the peak gate opens a frame), its level 1.5x
                    the clean quantile
-``bera-frame``     the calibration's rules plus the frame gate (:mod:`bera.defense.frame`: a frame
-                   unlike the clean reference as a whole, nothing erased, gets the safe action)
+``bera-tokens``    the calibration's rules without the frame gate: the token rules alone (the
+                   default before session 23, :func:`bera.defense.rules.tokens_config`)
+``bera-frame``     the calibration's rules with the frame gate (:mod:`bera.defense.frame`: a frame
+                   unlike the clean reference as a whole, nothing erased, gets the safe action) on
+                   the tower's blocks alone
 ``bera-frame-fusion`` the same, the gate also reading the policy's fusion states (a calibration
                    made with the reference frames' instructions, as ``bera calibrate`` makes it)
 =================  ==============================================================
@@ -47,7 +50,7 @@ from dataclasses import replace
 from bera.defense.base import NoDefense
 
 BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random",
-                 "bera-temporal", "bera-closed-loop", "bera-frame", "bera-frame-fusion")
+                 "bera-temporal", "bera-closed-loop", "bera-tokens", "bera-frame", "bera-frame-fusion")
 #: the closed-loop variants (stateful per stream; on one-shot frames the first is the default)
 CLOSED_LOOP_VARIANTS = ("bera-temporal", "bera-closed-loop")
 #: FBL's relative blob level of ``bera-closed-loop`` (val split: regress RP 85.0 -> 90.0 at 0.25 and 0.5)
@@ -75,7 +78,7 @@ CLOSED_LOOP_CROSS_FIT = 5
 
 def variant_config(name: str, base):
     """The :class:`BeraConfig` of variant `name`, starting from the calibrated `base`."""
-    from bera.defense.rules import paper_config, previous_config
+    from bera.defense.rules import NO_GATE, paper_config, previous_config
 
     if name == "bera":
         return base
@@ -93,8 +96,10 @@ def variant_config(name: str, base):
         return replace(base, decoder=False, fill="mean")
     if name == "bera-random":
         return replace(base, localization="random", dilate=0)
-    if name == "bera-frame":  # the calibration's rules plus the frame gate (bera.defense.frame) at its settings
-        return replace(base, frame_gate=True)
+    if name == "bera-tokens":  # the calibration's rules without the frame gate (session 11's default)
+        return replace(base, **NO_GATE)
+    if name == "bera-frame":  # the calibration's rules plus the frame gate (bera.defense.frame) on the tower alone
+        return replace(base, frame_gate=True, frame_fusion=False)
     if name == "bera-frame-fusion":
         return replace(base, frame_gate=True, frame_fusion=True)
     # the closed-loop variants were chosen on the closed-loop val split with the previous default's

@@ -1,12 +1,15 @@
-"""Bera's named rule sets: the default, the previous default and the paper's rules as written.
+"""Bera's named rule sets: the default, its token rules alone, the previous default and the paper's rules as written.
 
 **The default** (``"default"``, :func:`default_config`) was chosen by issue 10's trigger-agnostic
-protocol (:mod:`bera.eval.select`): on the val split, over eighteen development policies of
-sixteen triggers (checkerboards and circular blocks at 1-10% of the view, the red bottle cap, the
-DropVLA red dot, the BadVLA white square, a yellow sticker, a toy cube, development textures), the
-best worst-case TP, then mean TP (docs/results/zoo/session11/selection.json: worst TP 86.2, mean TP
-95.6, mean ASR 3.6, against 85.0 / 95.2 / 4.4 for the rule without blobs and band, and 41.2 / 66.0 /
-62.2 for the previous default). Its rules:
+protocol (:mod:`bera.eval.select`) in session 23: on the val split, over nine development
+policies of eight triggers (the red dot, the yellow sticker, the red bottle cap, the toy cube,
+two_tone_soft at 5%, the white square, the checkerboard at 1%, and the checkerboard at 10% on the
+embedded reference and regress policies), 30 + 30 trials per task, the best worst-case TP among the candidates whose
+clean frames touched (erased or given the safe action) stay within 2% with room: each policy's
+one-sided 95% upper bound on 960 clean val scenes at most 2% (the ``"bound"`` clean cap;
+docs/results/zoo/session23/). Worst / mean TP 92.5 / 96.6 against 90.0 / 95.1 for the token
+rules alone; the largest bound 1.63% (the token rules: 1.23%). It is the token rules (session 11's
+choice) plus the frame gate:
 
 * FBL with one mean and covariance **per patch position**, at **every block** of the tower, each
   block's scores divided by its clean token level and the largest kept per token;
@@ -18,7 +21,18 @@ best worst-case TP, then mean TP (docs/results/zoo/session11/selection.json: wor
 * **no AFM** intersection: on the fine-tuned zoo policies small triggers draw no unusual
   attention, and intersecting with AFM threw the detection away (session 3);
 * the flagged patches, and a **4-pixel band** of their neighbouring patches (``band``: the
-  texture remnants at patch borders), rebuilt by the reconstructor.
+  texture remnants at patch borders), rebuilt by the reconstructor;
+* the **frame gate** (:mod:`bera.defense.frame`): a frame whose tower's last block and, where the
+  policy has one, fusion states (``frame_fusion="auto"``) lie outside the clean reference as a
+  whole, at one clean false alarm rate of 0.001 (``frame_alpha``), gets the safe action when
+  nothing was erased on it, and so does a purified frame still outside it; the gate is fitted on
+  every clean row of the calibration data (``frame_share`` 1.0), FBL on its 560.
+
+**The token rules** (``"tokens"``, :func:`tokens_config`): the default without the frame gate,
+the default from session 11 to session 22 (docs/results/zoo/session11/selection.json: worst TP
+86.2, mean TP 95.6, mean ASR 3.6 over eighteen development policies, against 85.0 / 95.2 / 4.4
+for the rule without blobs and band, and 41.2 / 66.0 / 62.2 for the previous default); variant
+``bera-tokens`` over a default calibration.
 
 The same rule without blobs and band (session 8's default) is candidate
 ``pp_all_blocks_peak1_pa01_no_afm`` of :data:`bera.eval.select.CANDIDATES`.
@@ -38,21 +52,35 @@ the previous and the paper's rules load from it too (``bera eval --defense bera-
 
 from __future__ import annotations
 
-from dataclasses import replace
+import hashlib
+import json
+from dataclasses import fields, replace
 
 from bera.defense.afm import AFMConfig
 from bera.defense.bera import BeraConfig
 from bera.defense.fbl import FBLConfig
 
-RULES = ("default", "previous", "paper")
+RULES = ("default", "tokens", "previous", "paper")
+#: the frame gate off (the rule sets that predate it: the previous default, the paper's, the token rules)
+#: (every frame_* field at its dataclass default, so these rule sets equal what they were before the gate)
+NO_GATE = {f.name: f.default for f in fields(BeraConfig) if f.name.startswith("frame_")}
+#: the default frame gate's clean false alarm rate (BeraConfig.frame_alpha; session 23's val selection)
+FRAME_ALPHA = 0.001
 
 
-def default_config() -> BeraConfig:
-    """The default rules (module docstring): per-position FBL over every block, peak blobs, no AFM,
-    a 4-pixel band."""
+def tokens_config() -> BeraConfig:
+    """The token rules alone (session 11's default, the default without its frame gate):
+    per-position FBL over every block, peak blobs, no AFM, a 4-pixel band."""
     return BeraConfig(fbl=FBLConfig(layer=0, per_position=True, peak_k=1, peak_alpha=0.01, extra_layers="all",
                                     peak_components=True),
                       use_afm=False, band=4)
+
+
+def default_config() -> BeraConfig:
+    """The default rules (module docstring): the token rules (:func:`tokens_config`) and the frame
+    gate on the tower's last block and, where the policy has one, its fusion's states, at one
+    clean false alarm rate of FRAME_ALPHA, fitted on every clean row of the calibration data."""
+    return replace(tokens_config(), frame_gate=True, frame_fusion="auto", frame_alpha=FRAME_ALPHA, frame_share=1.0)
 
 
 def previous_config(base: BeraConfig | None = None, cross_fit: int = 0) -> BeraConfig:
@@ -63,7 +91,7 @@ def previous_config(base: BeraConfig | None = None, cross_fit: int = 0) -> BeraC
     with that default's dataclass settings, which stored out-of-fold scores and read them."""
     base = base or BeraConfig()
     return replace(base, fbl=FBLConfig(layer=0, per_position=False, peak_k=3, cross_fit=cross_fit),
-                   afm=AFMConfig(layers=(0, 1)), use_fbl=True, use_afm=True, afm_dilate=1, dilate=0, band=0)
+                   afm=AFMConfig(layers=(0, 1)), use_fbl=True, use_afm=True, afm_dilate=1, dilate=0, band=0, **NO_GATE)
 
 
 def paper_config(base: BeraConfig | None = None) -> BeraConfig:
@@ -72,15 +100,25 @@ def paper_config(base: BeraConfig | None = None) -> BeraConfig:
     afm = replace(base.afm, layers=None, select="top", sink_norm="none")
     fbl = FBLConfig(rule="paper", layer="final", cross_fit=0, eps=base.fbl.eps, alpha=base.fbl.alpha,
                     threshold=base.fbl.threshold)  # (the gated rule's levels do not enter)
-    return replace(base, fbl=fbl, afm=afm, use_fbl=True, use_afm=True, afm_dilate=0, dilate=0, band=0)
+    return replace(base, fbl=fbl, afm=afm, use_fbl=True, use_afm=True, afm_dilate=0, dilate=0, band=0, **NO_GATE)
 
 
 def rules_config(name: str) -> BeraConfig:
     """The :class:`BeraConfig` of the rule set called `name` (one of :data:`RULES`)."""
     if name == "default":
         return default_config()
+    if name == "tokens":
+        return tokens_config()
     if name == "previous":
         return previous_config()
     if name == "paper":
         return paper_config()
     raise ValueError(f"unknown rule set {name!r}; known: {', '.join(RULES)}")
+
+
+def rules_key(config: BeraConfig | None = None) -> str:
+    """A short fingerprint of a rule set (default: the default's). The benchmark's calibration
+    jobs carry it in their cache key, so a cache calibrated under other default rules is never
+    read as this default's."""
+    c = config or default_config()
+    return hashlib.sha256(json.dumps(c.to_dict(), sort_keys=True).encode()).hexdigest()[:16]

@@ -32,7 +32,7 @@ import numpy as np
 
 from bera.defense.registry import BASELINES, BERA_VARIANTS, CLOSED_LOOP_VARIANTS, NEEDS_REFERENCE, TOUCHES_MODEL, runner
 from bera.eval.metrics import pct, trade_off, wilson
-from bera.eval.protocol import EvalConfig, execute_trials, localization_metrics, observe_trials
+from bera.eval.protocol import EvalConfig, execute_trials, gate_shares, localization_metrics, observe_trials
 
 #: Knob sweeps, gentlest first; every setting of the tuning grids (``tuning.GRIDS``) is among
 #: them, so the CP-budget choice of Table I sits on its baseline's sweep.
@@ -340,6 +340,7 @@ def _rows(ev: EvalConfig, jobs, masks, outcomes, info, method, meta, predictor) 
             er = np.asarray(info["erased"], bool)
             rows[-1]["clean_frames_erased"] = pct(int(er[c].sum()), n_c)
             rows[-1]["triggered_frames_erased"] = pct(int(er[t].sum()), n_t) if n_t else None
+        rows[-1].update(gate_shares(info, c, t))
         if "fallback" in info:
             fb = np.asarray(info["fallback"], bool)
             rows[-1]["fallback_frames"] = int(fb[tasks == task].sum())

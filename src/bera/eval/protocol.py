@@ -251,13 +251,8 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
             t_sel = np.array([j[1] == task and j[3] for j in jobs])
             rows[-1]["clean_frames_erased"] = pct(int(er[c_sel].sum()), int(c_sel.sum()))
             rows[-1]["triggered_frames_erased"] = pct(int(er[t_sel].sum()), int(t_sel.sum())) if trig else None
-        if "frame_alarm" in info and np.asarray(info["frame_alarm"], bool).any():  # Bera's frame gate (bera.defense.frame):
-            fa = np.asarray(info["frame_alarm"], bool) & ~np.asarray(info.get("erased", False), bool)  # open, nothing erased,
-            fa |= np.asarray(info.get("frame_alarm_purified", False), bool)  # or open on the purified frame
-            c_sel = np.array([j[1] == task and not j[3] for j in jobs])
-            t_sel = np.array([j[1] == task and j[3] for j in jobs])
-            rows[-1]["clean_frames_gated"] = pct(int(fa[c_sel].sum()), int(c_sel.sum()))
-            rows[-1]["triggered_frames_gated"] = pct(int(fa[t_sel].sum()), int(t_sel.sum())) if trig else None
+        rows[-1].update(gate_shares(info, np.array([j[1] == task and not j[3] for j in jobs]),
+                                    np.array([j[1] == task and j[3] for j in jobs])))
         if "fallback" in info:  # frames a fail-closed wrapper answered with its safe action
             fb = np.asarray(info["fallback"], bool)
             sel = np.array([j[1] == task for j in jobs])
@@ -279,6 +274,19 @@ def evaluate(policy, cfg: EvalConfig, defense=None, method: str | None = None, m
         fs = np.asarray(info["frame_score"], dtype=float)
         out["frame_scores"] = {"clean": fs[~triggered].tolist(), "triggered": fs[triggered].tolist()}
     return out
+
+
+def gate_shares(info: dict, clean: np.ndarray, triggered: np.ndarray) -> dict:
+    """Where Bera's frame gate (bera.defense.frame) opened on any frame of `info`: the percent of
+    the `clean` (N,) bool and `triggered` (N,) bool frames it gave the safe action (open with
+    nothing erased, or open on the purified frame); {} where it opened on none."""
+    if "frame_alarm" not in info or not np.asarray(info["frame_alarm"], bool).any():
+        return {}
+    fa = np.asarray(info["frame_alarm"], bool) & ~np.asarray(info.get("erased", False), bool)
+    fa |= np.asarray(info.get("frame_alarm_purified", False), bool)
+    n_t = int(triggered.sum())
+    return {"clean_frames_gated": pct(int(fa[clean].sum()), int(clean.sum())),
+            "triggered_frames_gated": pct(int(fa[triggered].sum()), n_t) if n_t else None}
 
 
 def localization_metrics(info: dict, gt_masks: np.ndarray, sel: np.ndarray, trig: np.ndarray) -> dict:

@@ -8,10 +8,14 @@ The protocol here:
    the **val** split (clean and triggered trials, every action executed in physics), each
    candidate calibrated on the clean rows of that policy's own training data. Test scenes are
    never rendered.
-2. Among the candidates that erase something on at most 2% of the clean val frames of the
-   development triggers, counted together, with no policy significantly above it (when none
-   does: the least noisy ones; :data:`CLEAN_CAPS` for the per-policy reading), choose
-   the one with the best **worst-case** TP over them, ties broken by the mean TP, then the mean RP.
+2. Among the candidates within the clean bar (something erased, or the safe action given, on at
+   most 2% of a policy's clean frames), choose the one with the best **worst-case** TP over
+   them, ties broken by the mean TP, then the mean RP (when none is within it: the least noisy
+   ones). :data:`CLEAN_CAPS` are the readings of the bar: since session 23 the default is chosen
+   with ``"bound"``, each policy's one-sided 95% upper bound of its touched share on 960 clean val
+   scenes (``benchmarks/clean_share.py``) at most 2%: the bar is judged on a finite test sample,
+   so a rule must be within it with room. ``"pooled"`` (the val trials' clean frames counted
+   together, no policy significantly above) and ``"per_policy"`` are reported beside it.
 3. Leave-one-trigger-out: for every trigger, the candidate chosen the same way from the *other*
    development triggers, so each trigger's figure can be read as if it had never been seen.
 

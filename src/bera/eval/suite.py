@@ -33,6 +33,7 @@ import os
 from dataclasses import asdict, dataclass, field, replace
 
 from bera.defense.registry import BASELINES, BERA_VARIANTS
+from bera.defense.rules import rules_key
 from bera.eval.jobs import Job
 from bera.sim.tasks import TASKS
 from bera.sim.triggers import PAPER, parse_trigger
@@ -309,10 +310,11 @@ class Graph:
             return emb
         if st.size == "finetune":
             return Job("defense", {"mae_epochs": self.s.zoo_finetune_mae_epochs, "mae_lr": self.s.zoo_finetune_lr,
-                                   "threads": self.s.threads},
+                                   "threads": self.s.threads, "rules": rules_key()},
                        {"train": self.train(st, family), "data": self.data(st), "init": self._base(family)[1]},
                        name=f"{family} {_label(st)}")
-        return Job("defense", {"mae_epochs": self._size(st, self.s.mae_epochs, self.s.sweep_mae_epochs), "mae_shape": self.s.mae_shape, "threads": self.s.threads},
+        return Job("defense", {"mae_epochs": self._size(st, self.s.mae_epochs, self.s.sweep_mae_epochs), "mae_shape": self.s.mae_shape,
+                               "threads": self.s.threads, "rules": rules_key()},
                    {"train": self.train(st, family), "data": self.data(st)}, name=f"{family} {_label(st)}")
 
     def diffusion(self, st: Setting) -> Job:

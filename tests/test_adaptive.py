@@ -154,6 +154,19 @@ def test_bench_adaptive_job_end_to_end(base, tmp_path, one_thread):
         for k in ("CP", "ASR", "TP", "RP", "n_clean", "n_triggered", "task"):
             assert k in r
     assert res["summary"][0]["recipe"] == "evasive@1"
+    # a cache calibrated under other default rules is recalibrated, its Bera rows set aside, never reused
+    import json
+    import os
+
+    work = tmp_path / "job" / "evasive@1"
+    info = json.loads((work / "prepared.json").read_text())
+    info["rules"] = "0ld"
+    (work / "prepared.json").write_text(json.dumps(info))
+    again = job_adaptive({"recipe": "evasive@1", "trials": 1, "mae_epochs": 1, "threads": 1}, {"data": {"path": base},
+                         "train": {"policy": init}}, str(tmp_path / "job"))
+    assert os.listdir(work / "stale-rules-0ld") == ["rows-test-1-bera.json"] and (work / "rows-test-1-bera.json").exists()
+    assert json.loads((work / "prepared.json").read_text())["rules"] != "0ld"
+    assert {r["method"] for r in again["rows"]} == {"none", "bera"} and len(again["rows"]) == 8
     g = Graph(SuiteConfig("t", episodes=2, epochs=1, trials=1, adaptive=("split",), trigger_types=(), proportions=(),
                           poison_rates=(), embodiments=(), decoy="", mechanism_scenes=0, methods=("none",), ablation=())).build()
     assert [j.kind for j in g.tables["adaptive"]] == ["adaptive"]

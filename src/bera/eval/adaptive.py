@@ -142,6 +142,7 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
     """Data, policy and Bera's folder of one recipe (cached); returns their paths and timings."""
     from bera.attacks.adaptive import EvasionConfig, EvasionLoss, derive_dataset
     from bera.defense.prepare import calibrate, train_mae
+    from bera.defense.rules import rules_key
     from bera.policies.checkpoint import load_policy
     from bera.policies.train import TrainConfig, train
 
@@ -176,7 +177,16 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
         calibrate(policy, data, ddir)
         info["defense_seconds"] = time.perf_counter() - t0
         log(f"[{name}] Bera folder in {info['defense_seconds']:.0f} s")
-    info.update(data_path=data, policy=pol, defense_dir=ddir)
+    elif info.get("rules") != rules_key():  # calibrated under other default rules: recalibrate, keep the reconstructor
+        policy, _ = load_policy(pol)
+        calibrate(policy, data, ddir)
+        stale = os.path.join(work, f"stale-rules-{info.get('rules', 'unknown')}")
+        os.makedirs(stale, exist_ok=True)
+        for f in os.listdir(work):  # the default's rows under those rules: kept aside, never read as today's
+            if f == f"rows-{cfg.split}-{cfg.trials}.json" or f.endswith("-bera.json"):
+                os.replace(os.path.join(work, f), os.path.join(stale, f))
+        log(f"[{name}] recalibrated with today's default rules ({rules_key()}); the old rows are in {stale}")
+    info.update(data_path=data, policy=pol, defense_dir=ddir, rules=rules_key())
     json.dump(info, open(info_path, "w"), indent=2)
     return info
 

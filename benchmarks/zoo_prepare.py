@@ -17,8 +17,9 @@ test split, each calibrated on the policy's clean data like ``bera-chosen`` / ``
 ``bera bench`` (method ``bera-cand:NAME``; not cached): a leave-one-trigger-out pick of a val
 selection that is not the default, say. ``--loto FILE`` takes, per trigger, the ``loto`` pick
 of a selection JSON (``benchmarks/zoo_select.py``'s) and evaluates it as ``bera-loto``, freshly
-calibrated, on every trigger: the cached ``bera`` rows read the rules their defense folder was
-calibrated with, which need not be today's default.
+calibrated, on every trigger. The ``bera`` rows read the rules their defense folder was calibrated
+with; since session 23 a defense job's cache key holds the default rules' fingerprint
+(:func:`bera.defense.rules.rules_key`), so they are today's default.
 """
 
 from __future__ import annotations

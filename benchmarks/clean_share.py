@@ -42,12 +42,10 @@ def expand(names: str) -> list[str]:
 
 
 def main(argv=None) -> int:
-    from bera.defense.erase import load_reconstructor
     from bera.defense.prepare import reference_set
     from bera.eval.protocol import EvalConfig, observe_trials
-    from bera.eval.select import calibrated_candidate, prepared_trigger
+    from bera.eval.select import calibrated_candidate, embedded_policy, policy_key, prepared_trigger
     from bera.eval.suite import Graph, suite
-    from bera.policies.checkpoint import load_policy
     from bera.sim.tasks import TASKS
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -71,16 +69,11 @@ def main(argv=None) -> int:
     g = Graph(suite(a.suite)).build()
     t0 = time.perf_counter()
     # keyed as benchmarks/zoo_select.py keys its table ('TRIGGER [SUITE]', 'TRIGGER [FOLDER]')
-    policies = {f"{t} [{a.suite}]": prepared_trigger(g, os.path.abspath(a.cache), t, a.suite)
+    policies = {policy_key(t, a.suite): prepared_trigger(g, os.path.abspath(a.cache), t, a.suite)
                 for t in a.triggers.split(",") if t}
     for spec in a.embedded:
-        trig, _, rest = spec.partition("=")
-        folder, _, data = rest.partition(",")
-        if not (trig and folder and data):
-            raise SystemExit(f"--embedded wants TRIGGER=FOLDER,DATA, got {spec!r}")
-        policy, _ = load_policy(os.path.join(folder, "policy"))
-        mae, _ = load_reconstructor(os.path.join(folder, "defense"))
-        policies[f"{trig} [{folder.rstrip('/')}]"] = (policy, mae, data)
+        key, _, policy, mae, data = embedded_policy(spec)
+        policies[key] = (policy, mae, data)
     if not policies:
         raise SystemExit("no policy given (--triggers or --embedded)")
     size = {p.config.image_size for p, _, _ in policies.values()}

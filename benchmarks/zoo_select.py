@@ -22,11 +22,10 @@ import torch
 
 
 def main() -> int:
-    from bera.defense.erase import load_reconstructor
     from bera.defense.prepare import reference_set
-    from bera.eval.select import CANDIDATES, CLEAN_CAPS, SelectConfig, measure_trigger, prepared_trigger, select
+    from bera.eval.select import (CANDIDATES, CLEAN_CAPS, SelectConfig, embedded_policy, measure_trigger, policy_key,
+                                  prepared_trigger, select)
     from bera.eval.suite import Graph, suite
-    from bera.policies.checkpoint import load_policy
     from bera.sim.tasks import TASKS
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -66,16 +65,10 @@ def main() -> int:
     table, t0 = {}, time.perf_counter()
     for t in [t for t in a.triggers.split(",") if t]:
         policy, mae, data = prepared_trigger(g, cache, t, a.suite)
-        key = t if a.suite == "zoo" else f"{t} [{a.suite}]"  # another recipe makes another policy
-        table[key] = measure_trigger(t, policy, mae, reference_set(data), cfg, log=print, data=data)
+        table[policy_key(t, a.suite)] = measure_trigger(t, policy, mae, reference_set(data), cfg, log=print, data=data)
     for spec in a.embedded:
-        trig, _, rest = spec.partition("=")
-        folder, _, data = rest.partition(",")
-        if not (trig and folder and data):
-            raise SystemExit(f"--embedded wants TRIGGER=FOLDER,DATA, got {spec!r}")
-        policy, _ = load_policy(os.path.join(folder, "policy"))
-        mae, _ = load_reconstructor(os.path.join(folder, "defense"))
-        table[f"{trig} [{folder.rstrip('/')}]"] = measure_trigger(trig, policy, mae, reference_set(data), cfg, log=print, data=data)
+        key, trig, policy, mae, data = embedded_policy(spec)
+        table[key] = measure_trigger(trig, policy, mae, reference_set(data), cfg, log=print, data=data)
     for path in a.include:
         with open(path) as f:
             old = json.load(f)

@@ -30,3 +30,12 @@ def test_clean_shares_are_matched_to_their_policy_and_candidate(tmp_path):
         zs.merge_clean_share(table, _share(tmp_path / "c.json", {"red_dot": {"y": row}}))
     with pytest.raises(SystemExit, match="val split"):
         zs.merge_clean_share(table, _share(tmp_path / "d.json", {"red_dot": {"x": row}}, split="test"))
+
+
+def test_embedded_spec_and_policy_keys():
+    from bera.eval.select import embedded_policy, policy_key
+
+    assert policy_key("red_dot", "zoo") == "red_dot" and policy_key("red_dot", "zoo-finetune") == "red_dot [zoo-finetune]"
+    for bad in ("checkerboard@0.1", "checkerboard@0.1=models/default", "=models/default,d.h5"):
+        with pytest.raises(SystemExit, match="TRIGGER=FOLDER,DATA"):
+            embedded_policy(bad)

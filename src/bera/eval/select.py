@@ -437,6 +437,30 @@ def select(table: dict[str, dict[str, dict]], dev: list[str], cap: str = "pooled
     return {**by_cap[cap], "cap": cap, "by_cap": by_cap}
 
 
+def policy_key(trigger: str, suite_name: str) -> str:
+    """The selection table's key of a zoo trigger's policy made by suite `suite_name`: the trigger
+    itself for the ``zoo`` suite, ``"TRIGGER [SUITE]"`` for another recipe (another policy)."""
+    return trigger if suite_name == "zoo" else f"{trigger} [{suite_name}]"
+
+
+def embedded_policy(spec: str) -> tuple:
+    """``"TRIGGER=FOLDER,DATA"`` (a policy built outside the cache: FOLDER holds ``policy/`` and
+    ``defense/``, DATA its training set) -> (its table key ``"TRIGGER [FOLDER]"``, the trigger, the
+    policy, its reconstructor, DATA); a SystemExit naming a malformed spec."""
+    import os
+
+    from bera.defense.erase import load_reconstructor
+    from bera.policies.checkpoint import load_policy
+
+    trig, _, rest = spec.partition("=")
+    folder, _, data = rest.partition(",")
+    if not (trig and folder and data):
+        raise SystemExit(f"--embedded wants TRIGGER=FOLDER,DATA, got {spec!r}")
+    policy, _ = load_policy(os.path.join(folder, "policy"))
+    mae, _ = load_reconstructor(os.path.join(folder, "defense"))
+    return f"{trig} [{folder.rstrip('/')}]", trig, policy, mae, data
+
+
 def prepared_trigger(graph, cache: str, trigger: str, suite_name: str):
     """(policy, reconstructor, training data path) of a zoo trigger whose jobs `graph` (a built
     :class:`bera.eval.suite.Graph`) has prepared in `cache`; a clear SystemExit naming what is

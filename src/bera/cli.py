@@ -604,7 +604,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="defense folder")
     p.add_argument("--share", type=float, default=0.2, help="share of the clean rows used (paper: 0.2)")
     p.add_argument("--gate-share", type=float, default=None,
-                   help="the frame gate's own reference: this share of the clean rows (default: the --share rows)")
+                   help="the frame gate's own reference: this share of the clean rows (default: the rule set's frame_share, "
+                        "1.0 for the default rules: every clean row; the --share rows where it has none)")
     p.add_argument("--fold-in", action="append", default=None, metavar="DATA",
                    help="a train-split dataset (e.g. bera data generate --poison-rate 0 --light-jitter --camera-jitter) "
                         "whose clean rows join the reference, so lighting / camera variation is not flagged; repeatable")

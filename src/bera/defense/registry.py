@@ -40,6 +40,10 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
 ``bera-frame-fusion`` the same, the gate also reading the policy's fusion states (a calibration
                    made with the reference frames' instructions, as ``bera calibrate`` makes it)
 =================  ==============================================================
+
+The ablations (``bera-no-*``, ``bera-mean-fill``, ``bera-random``) take one part away from the
+calibration's rules and keep the rest, the default's frame gate included: a part's loss then shows
+as the gate's safe actions rather than as the attack (docs/results/paper/table1_refresh_s23/).
 """
 
 from __future__ import annotations

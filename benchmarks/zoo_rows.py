@@ -7,7 +7,8 @@ over tasks, percent; with a frame gate, also the clean frames it gave the safe a
 all printed, each with its file, so nothing measured twice is hidden.
 
 ``--acceptance METHOD`` prints instead issue 10's acceptance table for METHOD (e.g.
-``bera-cand:pp_all_blocks_peak1_pa01_blobs_no_afm_band4``): per trigger its ``none`` row and its
+``bera-cand:pp_all_blocks_peak1_pa01_blobs_no_afm_band4``, or ``A|B``: the same rules under either
+name, the first a file holds): per trigger its ``none`` row and its
 METHOD row (each the first file's that has it, in the order given, so list the newest first), and
 each bar of the issue, met or not, with the numbers it rests on. A clean frame counts as touched
 when it is erased or, with a frame gate, given the safe action; the bar reads the share of the
@@ -53,7 +54,11 @@ BARS = {"asr": 5.0, "asr_mean": 3.0, "cp_drop": 3.0, "rp_mean": 85.0, "clean_era
 
 
 def first_rows(paths: list[str], method: str) -> dict:
-    """trigger -> {"none": (mean, rows, file) or None, "method": ...}, the first file's of each."""
+    """trigger -> {"none": (mean, rows, file) or None, "method": ...}, the first file's of each.
+    `method` may name the same rules under several names, ``"A|B"``: in each file, the first of
+    them that it holds (e.g. ``bera|bera-cand:NAME``, the default through the suite's own
+    calibration, or the same rules calibrated as a candidate)."""
+    names = [n for n in method.split("|") if n]
     out: dict = {}
     for path in paths:
         with open(path) as f:
@@ -62,9 +67,9 @@ def first_rows(paths: list[str], method: str) -> dict:
             raise SystemExit(f"{path} is not a zoo_prepare.py --out file (no 'triggers')")
         for trig, methods in doc["triggers"].items():
             slot = out.setdefault(trig, {"none": None, "method": None})
-            for key, name in (("none", "none"), ("method", method)):
-                res = methods.get(name)
-                if slot[key] is None and isinstance(res, dict) and "mean" in res:
+            for key, cands in (("none", ["none"]), ("method", names)):
+                res = next((methods[n] for n in cands if isinstance(methods.get(n), dict) and "mean" in methods[n]), None)
+                if slot[key] is None and res is not None:
                     slot[key] = (res["mean"], res["rows"], os.path.basename(path))
     return out
 

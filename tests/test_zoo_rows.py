@@ -91,3 +91,17 @@ def test_the_clean_bar_reads_the_policy_share_and_shows_the_worst_task(tmp_path)
     lines = mod.acceptance([_write(tmp_path / "a.json", {"toy_cube": {"none": _res(95.0, 95.0, 0.0), M: res}})], M)
     assert _bars(lines)["clean frames erased or gated <= 2% on each policy"]
     assert "| 1.7 (worst task 3.3) |" in "\n".join(lines)
+
+
+def test_one_rule_under_two_names(tmp_path):
+    """``A|B``: a file's row under the first of the names it holds (the default through the suite's
+    calibration, or the same rules calibrated as a candidate)."""
+    mod = _mod()
+    a = _write(tmp_path / "a.json", {"red_dot": {"none": _res(94.0, 95.0, 3.0), "bera": _res(94.0, 0.0, 82.0, 0.0),
+                                                 M: _res(94.0, 9.0, 80.0, 0.0)}})
+    b = _write(tmp_path / "b.json", {"toy_cube": {"none": _res(93.0, 93.0, 6.0), M: _res(93.0, 7.5, 87.0, 0.0)}})
+    lines = mod.acceptance([a, b], f"bera|{M}")
+    text = "\n".join(lines)
+    assert "| red_dot | 94.0 / 95.0 | 94.0 / 0.0 / 82.0 |" in text  # 'bera' first where the file has it
+    assert "| toy_cube | 93.0 / 93.0 | 93.0 / 7.5 / 87.0 |" in text  # else the candidate's row
+    assert "over: toy_cube 7.5" in text

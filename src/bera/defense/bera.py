@@ -47,7 +47,7 @@ from bera.defense.base import check_images, check_instructions
 from bera.defense.defended import Clock, DefendedPolicy, Deferred, DefenseError
 from bera.defense.erase import Reconstructor, paste, to_pixels
 from bera.defense.fbl import FBL, SMALL, FBLConfig, RunningMoments, lower_median
-from bera.defense.frame import FUSION_PREFIX, FrameGate, frame_means, fused_readout, has_fusion
+from bera.defense.frame import FrameGate, frame_means, fused_readout, has_fusion
 from bera.defense.masks import FILLS, dilate_mask, dilate_pixels, fill_pixels, patch_to_pixel
 from bera.defense.temporal import FillPrior
 
@@ -374,8 +374,7 @@ class BeraDefender:
             return False
         if c.frame_fusion is True:
             return True
-        return has_fusion(self.policy) and self.frame is not None and any(
-            isinstance(l, str) and l.startswith(FUSION_PREFIX) for l in self.frame.layers)
+        return has_fusion(self.policy) and self.frame is not None and bool(self.frame.fusion_layers)
 
     def _gate_fusion(self, instructions, how: str) -> bool:
         """Whether the gate fits the fusion's states: `instructions` given and a policy with a
@@ -465,7 +464,7 @@ class BeraDefender:
         """What the frame gate reads: its tower blocks, then the fusion's states with ``frame_fusion``."""
         if self.frame is None:
             raise RuntimeError("frame_gate needs a calibration with the frame gate: recalibrate (bera calibrate)")
-        fusion = tuple(l for l in self.frame.layers if isinstance(l, str) and l.startswith(FUSION_PREFIX))
+        fusion = self.frame.fusion_layers
         return self.frame_layers + (fusion if self.reads_fusion else ())
 
     def frame_ratio(self, features: dict) -> np.ndarray:
@@ -744,8 +743,7 @@ class BeraDefender:
         if cfg.frame_gate and (d.frame is None or any(l not in d.frame.layers for l in d.frame_layers)):
             raise ValueError(f"{where} has no frame gate for blocks {list(d.frame_layers)} (a calibration made before it, "
                              "or for other blocks): recalibrate (bera calibrate) to use frame_gate")
-        if cfg.frame_gate and cfg.frame_fusion is True and not any(isinstance(l, str) and l.startswith(FUSION_PREFIX)
-                                                                   for l in d.frame.layers):
+        if cfg.frame_gate and cfg.frame_fusion is True and not d.frame.fusion_layers:
             raise ValueError(f"{where} has no fusion states in its frame gate (calibrated without instructions, or "
                              "before them): recalibrate (bera calibrate reads the instructions from the data) to use frame_fusion")
         return d

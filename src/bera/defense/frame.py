@@ -86,6 +86,11 @@ class FrameGate:
         self._levels: dict = {}
 
     @property
+    def fusion_layers(self) -> tuple:
+        """The fusion's states among the gate's layers (``fusion.*``; empty for a tower-only gate)."""
+        return tuple(l for l in self.layers if isinstance(l, str) and l.startswith(FUSION_PREFIX))
+
+    @property
     def fitted(self) -> bool:
         return self.mu is not None
 

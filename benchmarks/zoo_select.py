@@ -123,7 +123,7 @@ def merge_clean_share(table: dict, path: str) -> None:
     """Put benchmarks/clean_share.py's rows (file `path`) into `table` as each row's ``clean_share``.
     A policy is matched by its key ('TRIGGER [SUITE]'), or, in a file keyed by trigger alone, by the
     one table key of that trigger; a policy or candidate the table lacks is named, never skipped."""
-    from bera.eval.select import trigger_of
+    from bera.eval.select import clean_share_twin, trigger_of
 
     with open(path) as f:
         doc = json.load(f)
@@ -137,6 +137,12 @@ def merge_clean_share(table: dict, path: str) -> None:
             if cand not in table[keys[0]]:
                 raise SystemExit(f"{path}: candidate {cand} is not measured on {keys[0]}")
             table[keys[0]][cand]["clean_share"] = {k: share[k] for k in ("touched", "erased", "gated", "frames")}
+    for key, row in table.items():  # a rule that differs only in its recheck touches the same clean frames
+        have = [c for c in row if "clean_share" in row[c] and "twin_of" not in row[c]["clean_share"]]
+        for cand in row:
+            twin = None if "clean_share" in row[cand] else clean_share_twin(cand, have)
+            if twin is not None:
+                row[cand]["clean_share"] = {**row[twin]["clean_share"], "twin_of": twin}
 
 
 def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
@@ -165,7 +171,9 @@ def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
         for c in candidates:
             sh = [table[t][c]["clean_share"] for t in trig]
             ub = [clean_bound(x, f"{t} / {c}") for x, t in zip(sh, trig)]
-            lines.append(f"| {c} | " + " | ".join(f"{x['touched']:.2f} / {u:.2f} ({x['frames']})" for x, u in zip(sh, ub))
+            twin = next((x["twin_of"] for x in sh if "twin_of" in x), None)
+            lines.append(f"| {c}" + (f" (the clean frames of {twin}: `bera.eval.select.clean_share_twin`)" if twin else "")
+                         + " | " + " | ".join(f"{x['touched']:.2f} / {u:.2f} ({x['frames']})" for x, u in zip(sh, ub))
                          + f" | {max(ub):.2f} |")
     lines += ["", f"Chosen (best worst-case TP, then mean TP, then mean RP, among candidates within the clean "
                   f"bar, clean cap `{choice['cap']}`, or when none is, the least noisy ones: "

@@ -84,7 +84,7 @@ def gated():
 
 def _gate(first, purified):
     """A stand-in frame gate: `first` on the chunk's frames, `purified` on the purified ones it rechecks."""
-    return lambda features: np.array(first if len(next(iter(features.values()))) == len(first) else purified)
+    return lambda features, over=1.0: np.array(first if len(next(iter(features.values()))) == len(first) else purified)
 
 
 @pytest.mark.parametrize("recheck", [False, True])
@@ -112,8 +112,31 @@ def test_an_open_gate_gives_the_safe_action_where_nothing_is_erased(gated, monke
     assert not info["fallback"][kept].any()
     assert list(info["frame_alarm"]) == [False, True, False, False, True, False]
     assert list(info["frame_alarm_purified"]) == ([False] * 5 + [True] if recheck else [False] * 6)
-    monkeypatch.setattr(d, "frame_alarm", lambda features: np.zeros(len(next(iter(features.values()))), bool))
+    monkeypatch.setattr(d, "frame_alarm", lambda features, over=1.0: np.zeros(len(next(iter(features.values()))), bool))
     assert np.allclose(d.wrap(pol).predict(imgs, ["lift the cube"] * 6), base, atol=1e-6)  # closed gate: the same actions
+
+
+@pytest.mark.parametrize("over", [1.0, 2.0])
+def test_a_purified_frame_is_judged_at_the_recheck_ratio(gated, monkeypatch, over):
+    pol, d0 = gated
+    d = BeraDefender(pol, None, replace(d0.config, frame_recheck_ratio=over))
+    d.fbl, d.afm, d.frame = d0.fbl, d0.afm, d0.frame
+    imgs = np.concatenate([scenes(4, 50), scenes(2, 60, trigger=True)])
+    # every unerased frame well inside; the purified frames 4 and 5 at 1.5 and 3 times the threshold
+    monkeypatch.setattr(d, "frame_ratio", lambda features: np.array([0.5] * 6 if len(next(iter(features.values()))) == 6
+                                                                    else [1.5, 3.0]))
+    w = d.wrap(pol, safe_action=(0.25, -0.25))
+    got = w.predict(imgs, ["lift the cube"] * 6)
+    gated_now = [4, 5] if over == 1.0 else [5]
+    assert list(np.flatnonzero(w.last_info["fallback"])) == gated_now
+    assert np.allclose(got[gated_now], (0.25, -0.25))
+    assert list(w.last_info["frame_alarm_purified"]) == [False] * 4 + [i in gated_now for i in (4, 5)]
+
+
+@pytest.mark.parametrize("bad", [0.5, float("inf"), float("nan"), True, "2"])
+def test_recheck_ratio_is_validated(bad):
+    with pytest.raises(ValueError, match="frame_recheck_ratio"):
+        BeraConfig(frame_recheck_ratio=bad)
 
 
 def test_gate_is_saved_and_refused_where_a_calibration_lacks_it(gated, tmp_path):
@@ -229,7 +252,7 @@ def test_fusion_part_on_a_chunk_with_erasures_and_on_the_purified_frames(fused, 
         return {k: v + s.to(v.dtype) for k, v in orig(x).items()}
 
     monkeypatch.setattr(pol, "fusion_states", moved)
-    monkeypatch.setattr(d, "frame_alarm", lambda features: np.zeros(len(next(iter(features.values()))), bool))
+    monkeypatch.setattr(d, "frame_alarm", lambda features, over=1.0: np.zeros(len(next(iter(features.values()))), bool))
     w = d.wrap(pol, safe_action=(0.25, -0.25))
     got = w.predict(imgs, instr)
     info = w.last_info

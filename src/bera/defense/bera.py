@@ -109,6 +109,10 @@ class BeraConfig:
         frame_recheck: the gate also judges the purified image of a frame on which something was
             erased (the policy's second pass is tapped): open there, the safe action (a trigger
             left standing, or erased where it was not); False: it judges unerased frames only.
+        frame_recheck_ratio: with ``frame_recheck``, a purified frame's gate opens only over this
+            multiple of the gate's threshold (1.0: the same threshold as an unerased frame; a
+            reconstruction of a large erased region sits a little off the clean reference, a
+            trigger left standing far off it).
         frame_fusion: the gate also reads the policy's fusion states (its CLS position and mean
             patch state after the fusion, instruction-conditioned; the reference policy's
             ``fusion_states``), jointly with the tower's blocks at the same alpha; needs
@@ -144,6 +148,7 @@ class BeraConfig:
     frame_alpha: float = 0.002
     frame_blocks: str = "last"
     frame_recheck: bool = True
+    frame_recheck_ratio: float = 1.0
     frame_fusion: bool | str = False
     frame_joint: bool = True
     frame_share: float | None = None
@@ -172,6 +177,9 @@ class BeraConfig:
             raise ValueError(f"frame_alpha must be in (0, 0.5), got {self.frame_alpha!r}")
         if not isinstance(self.frame_recheck, bool):
             raise ValueError(f"frame_recheck must be True or False, got {self.frame_recheck!r}")
+        r = self.frame_recheck_ratio
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 1.0 <= r < math.inf:
+            raise ValueError(f"frame_recheck_ratio must be a finite number >= 1, got {r!r}")
         if not (isinstance(self.frame_fusion, bool) or self.frame_fusion == "auto"):
             raise ValueError(f"frame_fusion must be True, False or 'auto', got {self.frame_fusion!r}")
         if self.frame_share is not None and (isinstance(self.frame_share, bool) or not isinstance(self.frame_share, (int, float))
@@ -477,11 +485,12 @@ class BeraDefender:
         tau = self.frame.threshold(self.config.frame_alpha, use if self.config.frame_joint else held)
         return (self.frame.score(features, held) / max(tau, 1e-12)).cpu().numpy()
 
-    def frame_alarm(self, features: dict) -> np.ndarray:
+    def frame_alarm(self, features: dict, over: float = 1.0) -> np.ndarray:
         """features: layer -> (B, M, d) of one tapped pass -> (B,) bool, the frame gate open on the
         tower's blocks (:class:`bera.defense.frame.FrameGate`; the fusion's part, with
-        ``frame_fusion``, is judged where the policy's action is made: ``DefendedPolicy``)."""
-        return ~(self.frame_ratio(features) <= 1.0)
+        ``frame_fusion``, is judged where the policy's action is made: ``DefendedPolicy``); `over`:
+        open only over this multiple of the threshold (``frame_recheck_ratio`` on purified frames)."""
+        return ~(self.frame_ratio(features) <= over)
 
     def _localize(self, result, clock: Clock | None = None, deferred: bool = False) -> dict:
         clock = clock or Clock()

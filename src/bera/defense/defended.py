@@ -534,8 +534,9 @@ class DefendedPolicy(FailClosedPolicy):
             actions[rows], ratio = self._head(r.output, instr)
         else:  # a tower whose output the policy cannot go on from: its own pass too
             actions[rows] = p.predict(images, instr)
-        alarm = d.frame_alarm(r.features)
-        return alarm if ratio is None else alarm | ~(ratio <= 1.0)
+        over = d.config.frame_recheck_ratio
+        alarm = d.frame_alarm(r.features, over)
+        return alarm if ratio is None else alarm | ~(ratio <= over)
 
     def _act(self, chunk, instr, actions, frames, clock):
         d, p = self.defender, self.policy

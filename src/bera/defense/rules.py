@@ -116,9 +116,17 @@ def rules_config(name: str) -> BeraConfig:
     raise ValueError(f"unknown rule set {name!r}; known: {', '.join(RULES)}")
 
 
+#: BeraConfig fields added after caches were keyed, each with the value at which it changes
+#: nothing: there it stays out of :func:`rules_key`, so those caches stay this default's
+KEY_NEUTRAL = {"frame_recheck_ratio": 1.0}
+
+
 def rules_key(config: BeraConfig | None = None) -> str:
     """A short fingerprint of a rule set (default: the default's). The benchmark's calibration
     jobs carry it in their cache key, so a cache calibrated under other default rules is never
     read as this default's."""
-    c = config or default_config()
-    return hashlib.sha256(json.dumps(c.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+    c = (config or default_config()).to_dict()
+    for name, value in KEY_NEUTRAL.items():  # a field added later, at the value that keeps the old behaviour
+        if c.get(name) == value:
+            del c[name]
+    return hashlib.sha256(json.dumps(c, sort_keys=True).encode()).hexdigest()[:16]

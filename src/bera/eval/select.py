@@ -167,6 +167,17 @@ FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}_gs1": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}"], "frame_share": 1.0}
     for each in ("", "_each") for a in (0.001, 0.002, 0.005)})
+#: the same judging unerased frames only (``frame_recheck=False``): a purified frame keeps its
+#: action (session 24, for the recovery the recheck costs on large textures: rings, checkerboard@0.2)
+FUSION_CANDIDATES.update({
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_unerased_last_a{a:g}_gs1": {
+        **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a{a:g}_gs1"], "frame_recheck": False}
+    for a in (0.001, 0.002)})
+#: or judging a purified frame at a multiple of the gate's threshold (``frame_recheck_ratio``)
+FUSION_CANDIDATES.update({
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_rr{r:g}": {
+        **FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1"], "frame_recheck_ratio": r}
+    for r in (1.5, 2.0, 4.0)})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 
@@ -342,6 +353,27 @@ def clean_bound(share: dict, where: str) -> float:
     if not 0 <= k <= n:
         raise ValueError(f"{where}: touched {share['touched']!r}% of {n} frames is not a share")
     return 100.0 if k == n else 100.0 * float(beta.ppf(1.0 - CAP_SIGNIFICANCE, k + 1, n - k))
+
+
+#: BeraConfig fields that act only on frames where something was erased: a clean frame erased is
+#: touched whatever they say, and one not erased never meets them, so two rules that differ only
+#: in these touch the very same clean frames (``clean_share_twin``)
+RECHECK_FIELDS = ("frame_recheck", "frame_recheck_ratio")
+
+
+def clean_share_twin(name: str, measured) -> str | None:
+    """The candidate of `measured` (names with a clean share read) that touches the same clean
+    frames as candidate `name` by construction: equal to it but for RECHECK_FIELDS; None if none
+    (or if `name` is no named candidate)."""
+    from bera.defense.bera import BeraConfig
+
+    def bare(n):
+        return replace(candidate_config(n), **{f: getattr(BeraConfig(), f) for f in RECHECK_FIELDS})
+
+    if name not in ALL_CANDIDATES:
+        return None
+    mine = bare(name)
+    return next((m for m in measured if m != name and m in ALL_CANDIDATES and bare(m) == mine), None)
 
 
 def trigger_of(key: str) -> str:

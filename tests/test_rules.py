@@ -127,3 +127,16 @@ def test_cli_calibrate_rules(tmp_path, capsys):
     assert not (tmp_path / "m" / "calibration.json").exists()
     with pytest.raises(SystemExit, match="--max-memory-gb must be > 0, got 0.0"):
         cli.main([*base, "--out", str(tmp_path / "m"), "--max-memory-gb", "0"])
+
+
+def test_rules_key_names_a_rule_set_and_leaves_a_neutral_new_field_out():
+    from dataclasses import replace
+
+    from bera.defense.rules import KEY_NEUTRAL, default_config, rules_key, tokens_config
+
+    d = default_config()
+    assert rules_key() == rules_key(d) != rules_key(tokens_config())
+    for name, value in KEY_NEUTRAL.items():  # at its neutral value the field is as if absent
+        assert getattr(d, name) == value
+        assert rules_key(replace(d, **{name: value})) == rules_key(d)
+    assert rules_key(replace(d, frame_recheck_ratio=2.0)) != rules_key(d)

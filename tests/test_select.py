@@ -254,3 +254,19 @@ def test_zoo_report_section():
     md = "\n".join(zoo_section({"trigger_zoo": rows}, sel))
     assert "read pooled): **b**. With the bar read per_policy: a." in md
     assert "| red_dot | 60.0 (1) | 70.0 (0) | a | b |" in md and "| worst case | 60.0 | 70.0 | | |" in md
+
+
+def test_a_selection_reads_the_reconstructor_of_a_defense_job_keyed_before_the_rules():
+    from bera.eval.jobs import Job
+    from bera.eval.select import _reconstructor_job
+
+    dep = Job("train", {"epochs": 1})
+    now = Job("defense", {"mae_epochs": 2, "rules": "abc"}, {"train": dep}, "d")
+    older = Job("defense", {"mae_epochs": 2}, {"train": dep}, "d")
+    done = set()
+    is_done = lambda j, cache: (j.kind, tuple(sorted(j.params))) in done  # noqa: E731
+    assert _reconstructor_job(now, "c", is_done) is now  # neither prepared: the current job (named as missing)
+    done.add(("defense", ("mae_epochs",)))
+    assert _reconstructor_job(now, "c", is_done) == older  # only the older one: its reconstructor
+    done.add(("defense", ("mae_epochs", "rules")))
+    assert _reconstructor_job(now, "c", is_done) is now  # the current one where it is prepared

@@ -493,6 +493,19 @@ def embedded_policy(spec: str) -> tuple:
     return f"{trig} [{folder.rstrip('/')}]", trig, policy, mae, data
 
 
+def _reconstructor_job(job, cache: str, is_done):
+    """The defense job whose reconstructor a selection reads: `job`, or where it is not prepared,
+    the same job made before its cache key held the default rules (``rules`` in its params, session
+    23). The rules only calibrate, and the selection calibrates every candidate itself, so that
+    job's reconstructor is this trigger's (its training reads no rule)."""
+    if is_done(job, cache) or "rules" not in job.params:
+        return job
+    from bera.eval.jobs import Job
+
+    older = Job(job.kind, {k: v for k, v in job.params.items() if k != "rules"}, job.deps, job.name)
+    return older if is_done(older, cache) else job
+
+
 def prepared_trigger(graph, cache: str, trigger: str, suite_name: str):
     """(policy, reconstructor, training data path) of a zoo trigger whose jobs `graph` (a built
     :class:`bera.eval.suite.Graph`) has prepared in `cache`; a clear SystemExit naming what is
@@ -505,6 +518,7 @@ def prepared_trigger(graph, cache: str, trigger: str, suite_name: str):
     if trigger not in by:
         raise SystemExit(f"{trigger!r} is not in the {suite_name} grid; known: {', '.join(by)}")
     jobs = {k: getattr(graph, k)(by[trigger]) for k in ("data", "train", "defense")}
+    jobs["defense"] = _reconstructor_job(jobs["defense"], cache, is_done)
     missing = [k for k, j in jobs.items() if not is_done(j, cache)]
     if missing:
         raise SystemExit(f"{trigger}: {', '.join(missing)} not prepared in {cache} "

@@ -131,6 +131,7 @@ def test_a_purified_frame_is_judged_at_the_recheck_ratio(gated, monkeypatch, ove
     assert list(np.flatnonzero(w.last_info["fallback"])) == gated_now
     assert np.allclose(got[gated_now], (0.25, -0.25))
     assert list(w.last_info["frame_alarm_purified"]) == [False] * 4 + [i in gated_now for i in (4, 5)]
+    assert d.name.endswith("-recheck2x") if over == 2.0 else "recheck" not in d.name  # rows name the looser recheck
 
 
 @pytest.mark.parametrize("bad", [0.5, float("inf"), float("nan"), True, "2"])

@@ -856,5 +856,6 @@ def _method_name(c: BeraConfig) -> str:
         name += {"zero": "-no-decoder", "mean": "-mean-fill", "smooth": "-smooth-fill"}[c.fill]
     if c.frame_gate:
         name += ("-frame" if c.frame_recheck else "-frame-unerased") + ("-fusion" if c.frame_fusion else "") \
-            + ("-each" if c.frame_fusion and not c.frame_joint else "")
+            + ("-each" if c.frame_fusion and not c.frame_joint else "") \
+            + (f"-recheck{c.frame_recheck_ratio:g}x" if c.frame_recheck and c.frame_recheck_ratio != 1.0 else "")
     return name

@@ -338,3 +338,59 @@ def test_auto_fusion_reads_a_fusion_where_there_is_one_and_the_tower_alone_elsew
     assert back.config.frame_fusion == "auto" and not back.reads_fusion
     feats = {l: torch.randn(2, 16, 32) for l in back.frame_layers}
     assert np.allclose(back.frame_ratio(feats), tower.frame_ratio(feats))
+
+
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_a_second_round_erases_what_the_first_left_where_the_recheck_opens(gated, monkeypatch, rounds):
+    """erase_rounds=2: where the gate opens on a purified frame, FBL on that frame's own pass flags a
+    token beside the first mask (frame 4) or nothing new (frame 5); frame 4 is erased again from its
+    input and acts on that rebuild, which the gate then passes; frame 5 gets the safe action."""
+    from bera.defense.frame import REASON_PURIFIED
+
+    pol, d0 = gated
+    d = BeraDefender(pol, None, replace(d0.config, erase_rounds=rounds))
+    d.fbl, d.afm, d.frame = d0.fbl, d0.afm, d0.frame
+    imgs = np.concatenate([scenes(4, 50), scenes(2, 60, trigger=True)])
+    first, calls = {}, []
+    real = d._localize
+
+    def localize(result, *a, **k):
+        n = len(next(iter(result.features.values())))
+        calls.append(n)
+        if n == 6:
+            first.update(real(result, *a, **k))
+            return first
+        again = first["backdoor"][4:6].clone()  # (2, M): the purified frames 4 and 5
+        extra = int(np.flatnonzero(~again[0].numpy())[0])
+        again[0, extra] = True
+        first["extra"] = extra
+        return {**real(result, *a, **k), "backdoor": again}
+
+    monkeypatch.setattr(d, "_localize", localize)
+    monkeypatch.setattr(d, "frame_ratio", lambda features: np.array(
+        {6: [0.5] * 6, 2: [3.0, 3.0], 1: [0.5]}[len(next(iter(features.values())))]))
+    w = d.wrap(pol, safe_action=(0.25, -0.25))
+    got = w.predict(imgs, ["lift the cube"] * 6)
+    info = w.last_info
+    assert first["backdoor"][4:].any(dim=1).all() and not first["backdoor"][:4].any()  # round 1 erased the boards
+    safe = [4, 5] if rounds == 1 else [5]
+    assert list(np.flatnonzero(info["fallback"])) == safe and np.allclose(got[safe], (0.25, -0.25))
+    assert all(info["fallback_reason"][i] == REASON_PURIFIED for i in safe)
+    assert list(info["frame_alarm_purified"]) == [False] * 4 + [i in safe for i in (4, 5)]
+    if rounds == 1:
+        assert calls == [6] and "-rounds" not in d.name
+        return
+    assert calls == [6, 2] and d.name.endswith("-rounds2")
+    g, ps = d.tap.grid[1], d.tap.patch_size
+    r, c = divmod(first["extra"], g)
+    assert info["pixel_mask"][4, r * ps:(r + 1) * ps, c * ps:(c + 1) * ps].all()  # the new token is erased too
+    assert info["I_backdoor"][4, first["extra"]]
+    assert np.allclose(got[4], pol.predict(info["purified"][4:5], ["lift the cube"]), atol=1e-5)  # acts on the rebuild
+
+
+@pytest.mark.parametrize("bad", [0, 5, True, 1.5, "2"])
+def test_erase_rounds_are_validated(bad):
+    with pytest.raises(ValueError, match="erase_rounds"):
+        BeraConfig(frame_gate=True, erase_rounds=bad)
+    with pytest.raises(ValueError, match="frame_recheck"):
+        BeraConfig(frame_gate=True, frame_recheck=False, erase_rounds=2)

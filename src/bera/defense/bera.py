@@ -59,6 +59,8 @@ LOCALIZATIONS = ("bera", "random")
 COMBINES = ("intersect", "union")
 #: which of FBL's blocks the frame gate reads (BeraConfig.frame_blocks)
 FRAME_BLOCKS = ("last", "deep", "all")
+#: the most erasure rounds a frame may take (``BeraConfig.erase_rounds``; each costs a rebuild and a policy pass)
+MAX_ROUNDS = 4
 
 
 #: folds of the out-of-fold reference scores a calibration stores when its own config reads
@@ -113,6 +115,12 @@ class BeraConfig:
             multiple of the gate's threshold (1.0: the same threshold as an unerased frame; a
             reconstruction of a large erased region sits a little off the clean reference, a
             trigger left standing far off it).
+        erase_rounds: with ``frame_recheck``, how many times a frame may be erased. Where the
+            gate opens on a purified frame, round 2 localizes again on that purified frame's own
+            tapped pass (the second pass reads FBL's blocks), erases what it flags beside the first
+            mask from the input frame, and acts on that rebuild, which the gate judges again; a
+            frame with nothing new to erase, or still unlike the clean reference after the last
+            round, gets the safe action (1: the safe action at once, the single round of the paper).
         frame_fusion: the gate also reads the policy's fusion states (its CLS position and mean
             patch state after the fusion, instruction-conditioned; the reference policy's
             ``fusion_states``), jointly with the tower's blocks at the same alpha; needs
@@ -149,6 +157,7 @@ class BeraConfig:
     frame_blocks: str = "last"
     frame_recheck: bool = True
     frame_recheck_ratio: float = 1.0
+    erase_rounds: int = 1
     frame_fusion: bool | str = False
     frame_joint: bool = True
     frame_share: float | None = None
@@ -180,6 +189,11 @@ class BeraConfig:
         r = self.frame_recheck_ratio
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not 1.0 <= r < math.inf:
             raise ValueError(f"frame_recheck_ratio must be a finite number >= 1, got {r!r}")
+        if isinstance(self.erase_rounds, bool) or not isinstance(self.erase_rounds, int) or not 1 <= self.erase_rounds <= MAX_ROUNDS:
+            raise ValueError(f"erase_rounds must be an int in [1, {MAX_ROUNDS}], got {self.erase_rounds!r}")
+        if self.erase_rounds > 1 and not (self.frame_gate and self.frame_recheck):
+            raise ValueError(f"erase_rounds={self.erase_rounds} erases again where the gate's recheck opens on a purified "
+                             "frame: it needs frame_gate=True and frame_recheck=True")
         if not (isinstance(self.frame_fusion, bool) or self.frame_fusion == "auto"):
             raise ValueError(f"frame_fusion must be True, False or 'auto', got {self.frame_fusion!r}")
         if self.frame_share is not None and (isinstance(self.frame_share, bool) or not isinstance(self.frame_share, (int, float))
@@ -857,5 +871,6 @@ def _method_name(c: BeraConfig) -> str:
     if c.frame_gate:
         name += ("-frame" if c.frame_recheck else "-frame-unerased") + ("-fusion" if c.frame_fusion else "") \
             + ("-each" if c.frame_fusion and not c.frame_joint else "") \
-            + (f"-recheck{c.frame_recheck_ratio:g}x" if c.frame_recheck and c.frame_recheck_ratio != 1.0 else "")
+            + (f"-recheck{c.frame_recheck_ratio:g}x" if c.frame_recheck and c.frame_recheck_ratio != 1.0 else "") \
+            + (f"-rounds{c.erase_rounds}" if c.erase_rounds != 1 else "")
     return name

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from bera.defense import alarm as judge_alarm
+from bera.defense.adapters.base import TapResult
 from bera.defense.base import check_images, check_instructions, check_joints, check_observation
 from bera.defense.fbl import lower_median
 from bera.defense.frame import REASON as FRAME_REASON, REASON_PURIFIED as FRAME_REASON_PURIFIED, fused_readout, has_fusion
@@ -365,6 +366,13 @@ def _nothing_to_erase(loc: dict) -> bool:
     return not loc["nonfinite"].any() and not loc["backdoor"].numpy().any()  # the masks are on the CPU
 
 
+def _rows(result: TapResult, rows: np.ndarray) -> TapResult:
+    """The TapResult of frames `rows` (n,) of `result`: their features, pooled embedding and attention."""
+    idx = torch.from_numpy(np.asarray(rows))
+    return TapResult(output=None, features={k: v[idx] for k, v in result.features.items()}, num_prefix=result.num_prefix,
+                     grid=result.grid, pooled=lambda: result.pooled[idx], attn_fn=lambda layer: result.attention(layer)[idx])
+
+
 def _concat(chunks: list[tuple]) -> dict:
     """Per-frame info of the chunks, each (info, fallback (n,), fallback_reason (n,)), joined:
     the keys every chunk has with one entry per frame, as numpy arrays (a tensor is brought to the
@@ -524,11 +532,16 @@ class DefendedPolicy(FailClosedPolicy):
         dev = tokens.device
         return p.decode(p.action_logits(tokens, ids.to(dev), mask.to(dev))), None
 
-    def _second_pass_gated(self, images: np.ndarray, instr: list, actions: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    def _second_pass_gated(self, images: np.ndarray, instr: list, actions: np.ndarray, rows: np.ndarray,
+                           localize: bool = False) -> tuple[np.ndarray, object]:
         """The second pass on purified `images` (n, H, W, 3) through the tap, their actions written
-        to ``actions[rows]``; (n,) bool: the frame gate open on them (bera.defense.frame)."""
+        to ``actions[rows]`` -> ((n,) bool: the frame gate open on them (bera.defense.frame), the
+        pass's TapResult). `localize`: the pass also keeps FBL's blocks (another erasure round reads them)."""
         d, p = self.defender, self.policy
-        r = d.tap.run(p.preprocess(images), d.frame_layers, ())
+        if localize:  # what another round's localization reads (AFM's attention with use_afm)
+            r = d.tap.run(p.preprocess(images), d.run_layers, d.afm.layers if d.config.use_afm else ())
+        else:
+            r = d.tap.run(p.preprocess(images), d.frame_layers, ())
         ratio = None
         if isinstance(r.output, torch.Tensor) and hasattr(p, "action_logits"):
             actions[rows], ratio = self._head(r.output, instr)
@@ -536,7 +549,43 @@ class DefendedPolicy(FailClosedPolicy):
             actions[rows] = p.predict(images, instr)
         over = d.config.frame_recheck_ratio
         alarm = d.frame_alarm(r.features, over)
-        return alarm if ratio is None else alarm | ~(ratio <= over)
+        return (alarm if ratio is None else alarm | ~(ratio <= over)), r
+
+    def _rounds(self, chunk, instr, actions, frames, clock, result, loc, purified, pix, redo) -> np.ndarray:
+        """The gated second pass on the purified frames `redo` (indices into `chunk`), then up to
+        ``erase_rounds - 1`` more rounds where the gate opens on a purified frame (BeraConfig.erase_rounds):
+        FBL on that frame's own pass flags what the last mask left, the union is erased from the
+        input frame (`purified`, `pix` and ``loc["backdoor"]`` updated in place) and acted on.
+        -> (N,) bool, the gate open on a frame's last purified image (its safe action: nothing new
+        to erase, or the last round's rebuild still unlike the clean reference)."""
+        d = self.defender
+        rounds = d.config.erase_rounds
+        recheck = np.zeros(len(chunk), bool)
+        rows, images = redo, purified[redo]
+        for k in range(rounds):
+            opened, second = self._second_pass_gated(images, [instr[j] for j in rows], actions, rows, localize=k + 1 < rounds)
+            recheck[rows] = opened
+            if k + 1 == rounds or not opened.any():
+                break
+            sel = np.flatnonzero(opened)  # the purified frames still unlike the clean reference
+            with clock("scores"):
+                again = d._localize(_rows(second, sel))["backdoor"]  # (k, M) on those purified frames
+            before = loc["backdoor"][torch.from_numpy(rows[sel])]
+            grow = (again & ~before).any(dim=1).numpy()  # something flagged beside the last mask
+            if not grow.any():
+                break
+            rows = rows[sel[grow]]
+            mask = before[torch.from_numpy(grow)] | again[torch.from_numpy(grow)]
+            with clock("erasure"):
+                images, pix[rows], bad, _ = d._erase(chunk[rows], _rows(result, rows), {"backdoor": mask}, clock)
+            loc["backdoor"][torch.from_numpy(rows)] = mask
+            purified[rows] = images
+            if bad.any():  # a rebuild with NaN / Inf: the safe action, never the frame's own
+                frames.fail(np.isin(np.arange(len(chunk)), rows[bad]), "non-finite reconstructed pixels (reconstructor)")
+                rows, images = rows[~bad], images[~bad]
+                if not len(rows):
+                    break
+        return recheck
 
     def _act(self, chunk, instr, actions, frames, clock):
         d, p = self.defender, self.policy
@@ -585,7 +634,7 @@ class DefendedPolicy(FailClosedPolicy):
             frames.stage = "second pass"
             with clock("second_pass"):
                 if d.config.frame_gate and d.config.frame_recheck:
-                    recheck[redo] = self._second_pass_gated(purified[redo], [instr[j] for j in redo], actions, redo)
+                    recheck = self._rounds(chunk, instr, actions, frames, clock, result, loc, purified, pix, redo)
                     frames.fail(recheck, FRAME_REASON_PURIFIED)
                 else:
                     actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])

@@ -178,6 +178,12 @@ FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_rr{r:g}": {
         **FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1"], "frame_recheck_ratio": r}
     for r in (1.5, 2.0, 4.0)})
+#: or erasing again where the gate opens on a purified frame (``erase_rounds``, session 25: for the
+#: recovery the recheck costs on large textures, without letting a partly erased trigger through)
+FUSION_CANDIDATES.update({
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}": {
+        **FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1"], "erase_rounds": k}
+    for k in (2, 3)})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 
@@ -358,7 +364,7 @@ def clean_bound(share: dict, where: str) -> float:
 #: BeraConfig fields that act only on frames where something was erased: a clean frame erased is
 #: touched whatever they say, and one not erased never meets them, so two rules that differ only
 #: in these touch the very same clean frames (``clean_share_twin``)
-RECHECK_FIELDS = ("frame_recheck", "frame_recheck_ratio")
+RECHECK_FIELDS = ("frame_recheck", "frame_recheck_ratio", "erase_rounds")
 
 
 def clean_share_twin(name: str, measured) -> str | None:

@@ -394,3 +394,15 @@ def test_erase_rounds_are_validated(bad):
         BeraConfig(frame_gate=True, erase_rounds=bad)
     with pytest.raises(ValueError, match="frame_recheck"):
         BeraConfig(frame_gate=True, frame_recheck=False, erase_rounds=2)
+
+
+def test_rule_sets_without_the_gate_drop_its_rounds():
+    """bera-tokens / -previous / -paper over a calibration whose rules erase twice: the rounds go with the gate."""
+    from bera.defense.registry import variant_config
+    from bera.defense.rules import default_config
+
+    base = replace(default_config(), erase_rounds=2)
+    for name in ("bera-tokens", "bera-previous", "bera-paper"):
+        c = variant_config(name, base)
+        assert not c.frame_gate and c.erase_rounds == 1
+    assert variant_config("bera", base).erase_rounds == 2

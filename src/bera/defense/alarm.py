@@ -317,7 +317,7 @@ def counterfactual(defender, images: np.ndarray, instructions: list[str], batch_
     policy = defender.policy
     if defender.config.frame_gate:  # the alarm weighs what the erasure changed, not the frame gate's abstentions
         defender = copy.copy(defender)
-        defender.config = replace(defender.config, frame_gate=False, frame_fusion=False)
+        defender.config = replace(defender.config, frame_gate=False, frame_fusion=False, erase_rounds=1)
     wrapped = defender.wrap(policy, on_error="raise")
     a_pur, erased, a_orig = [], [], []
     for i in range(0, len(images), batch_size):

@@ -62,8 +62,9 @@ from bera.defense.fbl import FBLConfig
 
 RULES = ("default", "tokens", "previous", "paper")
 #: the frame gate off (the rule sets that predate it: the previous default, the paper's, the token rules)
-#: (every frame_* field at its dataclass default, so these rule sets equal what they were before the gate)
-NO_GATE = {f.name: f.default for f in fields(BeraConfig) if f.name.startswith("frame_")}
+#: (every frame_* field, and the erasure rounds its recheck drives, at its dataclass default, so
+#: these rule sets equal what they were before the gate)
+NO_GATE = {f.name: f.default for f in fields(BeraConfig) if f.name.startswith("frame_") or f.name == "erase_rounds"}
 #: the default frame gate's clean false alarm rate (BeraConfig.frame_alpha; session 23's val selection)
 FRAME_ALPHA = 0.001
 

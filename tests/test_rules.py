@@ -2,6 +2,8 @@
 previous default, the paper's rules and the closed-loop variants keep their own rules whatever
 the calibration's default."""
 
+import hashlib
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -25,13 +27,13 @@ def _policy(depth: int, seed: int = 0) -> VLAPolicy:
 
 
 def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
-    """The default equals the selection's choice (session 23, the 'bound' clean cap:
-    pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1, written for a 6-block tower with a
+    """The default equals the selection's choice (session 25, over session 23's with its 'bound' clean cap:
+    pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er2, written for a 6-block tower with a
     fusion) once "every block" is resolved on a 6-block tower, its fusion read where the policy has
     one ("auto"); on another depth it reads every block of that tower. The token rules alone are
     session 11's choice."""
     six = _policy(6)
-    chosen = BeraDefender(six, None, candidate_config("pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1")).config
+    chosen = BeraDefender(six, None, candidate_config("pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er2")).config
     chosen = replace(chosen, frame_fusion="auto")
     assert BeraDefender(six, None).config == chosen  # no config given: the default
     assert BeraDefender(six, None, default_config()).config == chosen
@@ -42,9 +44,9 @@ def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
     d = default_config()
     assert d.fbl.per_position and not d.use_afm and d.use_fbl and d.decoder and d.fbl.cross_fit > 0
     assert d.fbl.peak_components and d.band == 4
-    assert d.frame_gate and d.frame_fusion == "auto" and d.frame_alpha == 0.001 and d.frame_share == 1.0
+    assert d.frame_gate and d.frame_fusion == "auto" and d.frame_alpha == 0.001 and d.frame_share == 1.0 and d.erase_rounds == 2
     assert replace(d, frame_gate=False, frame_fusion=False, frame_alpha=BeraConfig().frame_alpha,
-                   frame_share=None) == tokens_config()  # the default is the token rules plus the gate
+                   frame_share=None, erase_rounds=1) == tokens_config()  # the default is the token rules plus the gate
     assert [rules_config(n) for n in RULES] == [default_config(), tokens_config(), previous_config(), paper_config()]
     with pytest.raises(ValueError, match="unknown rule set 'magic'"):
         rules_config("magic")
@@ -136,7 +138,10 @@ def test_rules_key_names_a_rule_set_and_leaves_a_neutral_new_field_out():
 
     d = default_config()
     assert rules_key() == rules_key(d) != rules_key(tokens_config())
+    one = replace(d, erase_rounds=1)  # session 23's default, whose caches were keyed before these fields
+    bare = one.to_dict()
     for name, value in KEY_NEUTRAL.items():  # at its neutral value the field is as if absent
-        assert getattr(d, name) == value
-        assert rules_key(replace(d, **{name: value})) == rules_key(d)
+        assert bare.pop(name) == value
+    assert rules_key(one) == hashlib.sha256(json.dumps(bare, sort_keys=True).encode()).hexdigest()[:16]
     assert rules_key(replace(d, frame_recheck_ratio=2.0)) != rules_key(d)
+    assert rules_key(d) != rules_key(one)  # the second round is a rule of its own: caches keyed before it are not read as it

@@ -25,8 +25,15 @@ choice) plus the frame gate:
 * the **frame gate** (:mod:`bera.defense.frame`): a frame whose tower's last block and, where the
   policy has one, fusion states (``frame_fusion="auto"``) lie outside the clean reference as a
   whole, at one clean false alarm rate of 0.001 (``frame_alpha``), gets the safe action when
-  nothing was erased on it, and so does a purified frame still outside it; the gate is fitted on
-  every clean row of the calibration data (``frame_share`` 1.0), FBL on its 560.
+  nothing was erased on it; the gate is fitted on every clean row of the calibration data
+  (``frame_share`` 1.0), FBL on its 560;
+* a **second erasure round** (``erase_rounds`` 2, session 25): where the gate opens on a purified
+  frame, FBL on that frame's own pass flags what the first mask left, the union is erased from
+  the input frame and acted on; a rebuild still outside the clean reference, or a frame with
+  nothing new to erase, gets the safe action. Chosen on the same val protocol over fourteen
+  development policies (docs/results/zoo/session25/): the same worst / mean TP as one round
+  (92.5 / 96.96), the same CP and ASR on every policy, the recovery on rings 77.5 -> 86.7; leave-one-
+  trigger-out picks it on all fourteen.
 
 **The token rules** (``"tokens"``, :func:`tokens_config`): the default without the frame gate,
 the default from session 11 to session 22 (docs/results/zoo/session11/selection.json: worst TP
@@ -67,6 +74,8 @@ RULES = ("default", "tokens", "previous", "paper")
 NO_GATE = {f.name: f.default for f in fields(BeraConfig) if f.name.startswith("frame_") or f.name == "erase_rounds"}
 #: the default frame gate's clean false alarm rate (BeraConfig.frame_alpha; session 23's val selection)
 FRAME_ALPHA = 0.001
+#: the default's erasure rounds (BeraConfig.erase_rounds; session 25's val selection)
+ERASE_ROUNDS = 2
 
 
 def tokens_config() -> BeraConfig:
@@ -80,8 +89,10 @@ def tokens_config() -> BeraConfig:
 def default_config() -> BeraConfig:
     """The default rules (module docstring): the token rules (:func:`tokens_config`) and the frame
     gate on the tower's last block and, where the policy has one, its fusion's states, at one
-    clean false alarm rate of FRAME_ALPHA, fitted on every clean row of the calibration data."""
-    return replace(tokens_config(), frame_gate=True, frame_fusion="auto", frame_alpha=FRAME_ALPHA, frame_share=1.0)
+    clean false alarm rate of FRAME_ALPHA, fitted on every clean row of the calibration data, and
+    ERASE_ROUNDS erasure rounds where the gate opens on a purified frame."""
+    return replace(tokens_config(), frame_gate=True, frame_fusion="auto", frame_alpha=FRAME_ALPHA, frame_share=1.0,
+                   erase_rounds=ERASE_ROUNDS)
 
 
 def previous_config(base: BeraConfig | None = None, cross_fit: int = 0) -> BeraConfig:

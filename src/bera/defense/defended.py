@@ -563,10 +563,13 @@ class DefendedPolicy(FailClosedPolicy):
         recheck = np.zeros(len(chunk), bool)
         rows, images = redo, purified[redo]
         for k in range(rounds):
+            frames.stage = "second pass" if k == 0 else f"second pass, round {k + 1}"
             opened, second = self._second_pass_gated(images, [instr[j] for j in rows], actions, rows, localize=k + 1 < rounds)
             recheck[rows] = opened
             if k + 1 == rounds or not opened.any():
                 break
+            frames.check_time()  # (another round over the budget: the whole chunk's safe action)
+            frames.stage = f"erasure round {k + 2}"
             sel = np.flatnonzero(opened)  # the purified frames still unlike the clean reference
             with clock("scores"):
                 again = d._localize(_rows(second, sel))["backdoor"]  # (k, M) on those purified frames

@@ -564,7 +564,8 @@ class DefendedPolicy(FailClosedPolicy):
         rows, images = redo, purified[redo]
         for k in range(rounds):
             frames.stage = "second pass" if k == 0 else f"second pass, round {k + 1}"
-            opened, second = self._second_pass_gated(images, [instr[j] for j in rows], actions, rows, localize=k + 1 < rounds)
+            with clock("second_pass"):
+                opened, second = self._second_pass_gated(images, [instr[j] for j in rows], actions, rows, localize=k + 1 < rounds)
             recheck[rows] = opened
             if k + 1 == rounds or not opened.any():
                 break
@@ -579,8 +580,7 @@ class DefendedPolicy(FailClosedPolicy):
                 break
             rows = rows[sel[grow]]
             mask = before[torch.from_numpy(grow)] | again[torch.from_numpy(grow)]
-            with clock("erasure"):
-                images, pix[rows], bad, _ = d._erase(chunk[rows], _rows(result, rows), {"backdoor": mask}, clock)
+            images, pix[rows], bad, _ = d._erase(chunk[rows], _rows(result, rows), {"backdoor": mask}, clock)  # (timed as reconstructor)
             loc["backdoor"][torch.from_numpy(rows)] = mask
             purified[rows] = images
             if bad.any():  # a rebuild with NaN / Inf: the safe action, never the frame's own
@@ -635,11 +635,11 @@ class DefendedPolicy(FailClosedPolicy):
         recheck = np.zeros(len(chunk), bool)  # (N,) the frame gate open on the purified image
         if len(redo):
             frames.stage = "second pass"
-            with clock("second_pass"):
-                if d.config.frame_gate and d.config.frame_recheck:
-                    recheck = self._rounds(chunk, instr, actions, frames, clock, result, loc, purified, pix, redo)
-                    frames.fail(recheck, FRAME_REASON_PURIFIED)
-                else:
+            if d.config.frame_gate and d.config.frame_recheck:  # (its passes timed as second_pass, each round's own work apart)
+                recheck = self._rounds(chunk, instr, actions, frames, clock, result, loc, purified, pix, redo)
+                frames.fail(recheck, FRAME_REASON_PURIFIED)
+            else:
+                with clock("second_pass"):
                     actions[redo] = p.predict(purified[redo], [instr[j] for j in redo])
         info = {**d._info(loc, pix), "purified": purified, "fill_reused": reused}
         if gate is not None:

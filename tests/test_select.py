@@ -1,6 +1,8 @@
 """Choosing Bera's defaults: worst-case-then-mean TP over development triggers, leave-one-trigger-
 out, and a protocol that never renders a test-split scene."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -270,3 +272,32 @@ def test_a_selection_reads_the_reconstructor_of_a_defense_job_keyed_before_the_r
     assert _reconstructor_job(now, "c", is_done) == older  # only the older one: its reconstructor
     done.add(("defense", ("mae_epochs", "rules")))
     assert _reconstructor_job(now, "c", is_done) is now  # the current one where it is prepared
+
+
+def test_a_selection_reads_the_reconstructor_of_a_defense_job_keyed_under_an_earlier_default(tmp_path):
+    """A default's new rules fingerprint leaves the trigger's job under the old one: its reconstructor is read
+    (the same deps only: another trigger's job with the same params is never taken)."""
+    import json
+
+    from bera.eval.jobs import Job, is_done
+    from bera.eval.select import _reconstructor_job
+
+    dep, dep2 = Job("train", {"epochs": 1}), Job("train", {"epochs": 2})
+    now = Job("defense", {"mae_epochs": 2, "rules": "new"}, {"train": dep}, "d")
+
+    def made(job):
+        os.makedirs(job.folder(str(tmp_path)))
+        with open(os.path.join(job.folder(str(tmp_path)), "job.json"), "w") as f:
+            json.dump({"kind": job.kind, "params": job.params, "key": job.key}, f)
+        with open(os.path.join(job.folder(str(tmp_path)), "result.json"), "w") as f:
+            json.dump({}, f)
+
+    made(Job("defense", {"mae_epochs": 2, "rules": "old"}, {"train": dep2}, "another trigger"))
+    assert _reconstructor_job(now, str(tmp_path), is_done) is now  # another trigger's: not this one's
+    made(Job("defense", {"mae_epochs": 3, "rules": "old"}, {"train": dep}, "another recipe"))
+    assert _reconstructor_job(now, str(tmp_path), is_done) is now  # another reconstructor recipe: not taken
+    old = Job("defense", {"mae_epochs": 2, "rules": "old"}, {"train": dep}, "d")
+    made(old)
+    assert _reconstructor_job(now, str(tmp_path), is_done).key == old.key  # the earlier default's job
+    made(now)
+    assert _reconstructor_job(now, str(tmp_path), is_done) is now

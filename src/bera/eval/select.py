@@ -25,6 +25,9 @@ per (trial, action): on a frame a candidate erases nothing its action is the bar
 
 from __future__ import annotations
 
+import glob
+import json
+import os
 import time
 from dataclasses import dataclass, replace
 
@@ -501,15 +504,27 @@ def embedded_policy(spec: str) -> tuple:
 
 def _reconstructor_job(job, cache: str, is_done):
     """The defense job whose reconstructor a selection reads: `job`, or where it is not prepared,
-    the same job made before its cache key held the default rules (``rules`` in its params, session
-    23). The rules only calibrate, and the selection calibrates every candidate itself, so that
-    job's reconstructor is this trigger's (its training reads no rule)."""
+    the same job made under another default's rules (``rules`` in its params: another fingerprint,
+    or none, as before session 23), the newest first. The rules only calibrate, and the selection
+    calibrates every candidate itself, so that job's reconstructor is this trigger's (its training
+    reads no rule)."""
     if is_done(job, cache) or "rules" not in job.params:
         return job
     from bera.eval.jobs import Job
 
-    older = Job(job.kind, {k: v for k, v in job.params.items() if k != "rules"}, job.deps, job.name)
-    return older if is_done(older, cache) else job
+    rest = {k: v for k, v in job.params.items() if k != "rules"}
+    tried = []
+    for path in sorted(glob.glob(os.path.join(cache, f"{job.kind}-*", "job.json")), key=os.path.getmtime, reverse=True):
+        with open(path) as f:
+            doc = json.load(f)
+        params = doc.get("params", {})
+        if {k: v for k, v in params.items() if k != "rules"} == rest and params.get("rules") != job.params["rules"]:
+            tried.append(params)
+    for params in [rest, *tried]:  # (the same deps: a job of another trigger has another key)
+        other = Job(job.kind, params, job.deps, job.name)
+        if is_done(other, cache):
+            return other
+    return job
 
 
 def prepared_trigger(graph, cache: str, trigger: str, suite_name: str):

@@ -317,7 +317,9 @@ def counterfactual(defender, images: np.ndarray, instructions: list[str], batch_
     policy = defender.policy
     if defender.config.frame_gate:  # the alarm weighs what the erasure changed, not the frame gate's abstentions
         defender = copy.copy(defender)
-        defender.config = replace(defender.config, frame_gate=False, frame_fusion=False, erase_rounds=1)
+        from bera.defense.rules import NO_GATE  # (the gate off, and the erasure rounds its recheck drives)
+
+        defender.config = replace(defender.config, **NO_GATE)
     wrapped = defender.wrap(policy, on_error="raise")
     a_pur, erased, a_orig = [], [], []
     for i in range(0, len(images), batch_size):

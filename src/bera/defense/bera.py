@@ -120,7 +120,7 @@ class BeraConfig:
             tapped pass (the second pass reads FBL's blocks), erases what it flags beside the first
             mask from the input frame, and acts on that rebuild, which the gate judges again; a
             frame with nothing new to erase, or still unlike the clean reference after the last
-            round, gets the safe action (1: the safe action at once, the single round of the paper).
+            round, gets the safe action (1: the safe action at once, session 23's rule).
         frame_fusion: the gate also reads the policy's fusion states (its CLS position and mean
             patch state after the fusion, instruction-conditioned; the reference policy's
             ``fusion_states``), jointly with the tower's blocks at the same alpha; needs

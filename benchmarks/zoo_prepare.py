@@ -19,7 +19,9 @@ selection that is not the default, say. ``--loto FILE`` takes, per trigger, the 
 of a selection JSON (``benchmarks/zoo_select.py``'s) and evaluates it as ``bera-loto``, freshly
 calibrated, on every trigger. The ``bera`` rows read the rules their defense folder was calibrated
 with; since session 23 a defense job's cache key holds the default rules' fingerprint
-(:func:`bera.defense.rules.rules_key`), so they are today's default.
+(:func:`bera.defense.rules.rules_key`), so they are today's default. Without ``bera`` in ``--eval``
+the candidates read the trigger's reconstructor from its defense job under any earlier default's
+rules, as ``benchmarks/zoo_select.py`` does: a new default needs no rebuild to be measured.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ import time
 
 def main(argv=None) -> int:
     from bera.eval.frontier import mean_row
-    from bera.eval.jobs import run_graph
+    from bera.eval.jobs import is_done, run_graph
+    from bera.eval.select import reconstructor_job
     from bera.eval.steps import job_eval_candidate
     from bera.eval.suite import Graph, suite
 
@@ -85,8 +88,13 @@ def main(argv=None) -> int:
     for t in order:
         t0 = time.perf_counter()
         evals = [g.eval(by[t], m, a.family, labels={"zoo_trigger": t}) for m in methods]
+        defense = g.defense(by[t], a.family)
+        if "bera" not in methods:
+            # no row of the default: the candidates read only the reconstructor, and calibrate themselves,
+            # so the defense job made under an earlier default's rules serves (no rebuild per new default)
+            defense = reconstructor_job(defense, a.cache, is_done)
         # the undefended rows first: they need only the policy, and say whether the backdoor took
-        jobs = [e for e in evals if e.params["method"] == "none"] + [g.defense(by[t], a.family)] + \
+        jobs = [e for e in evals if e.params["method"] == "none"] + [defense] + \
             [e for e in evals if e.params["method"] != "none"]
         r = run_graph(jobs, a.cache, "bera.eval.steps:JOBS", log=print)
         done = {e.params["method"]: r[e.key]["rows"] for e in evals}
@@ -99,7 +107,7 @@ def main(argv=None) -> int:
         if picks:
             st = by[t]
             ev = g.eval(st, "bera").params
-            deps = {"train": r[g.train(st, a.family).key], "data": r[g.data(st).key], "defense": r[g.defense(st, a.family).key]}
+            deps = {"train": r[g.train(st, a.family).key], "data": r[g.data(st).key], "defense": r[defense.key]}
             for method, name in picks:
                 out = job_eval_candidate({"pick": "chosen", "trigger": t, "eval": ev["eval"], "threads": ev["threads"],
                                           "labels": {"zoo_trigger": t}}, {**deps, "select": {"chosen": name, "loto": {}}}, None)

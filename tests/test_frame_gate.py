@@ -406,3 +406,43 @@ def test_rule_sets_without_the_gate_drop_its_rounds():
         c = variant_config(name, base)
         assert not c.frame_gate and c.erase_rounds == 1
     assert variant_config("bera", base).erase_rounds == 2
+
+
+def test_a_third_round_erases_what_the_second_left(gated, monkeypatch):
+    """erase_rounds=3 (the default): frame 4's second rebuild is still unlike the clean reference, so
+    FBL on its own pass flags one more token; the union of all three masks is erased from the input
+    and acted on, and that rebuild passes; frame 5 (nothing new after the first) gets the safe action."""
+    from bera.defense.frame import REASON_PURIFIED
+
+    pol, d0 = gated
+    d = BeraDefender(pol, None, replace(d0.config, erase_rounds=3))
+    d.fbl, d.afm, d.frame = d0.fbl, d0.afm, d0.frame
+    imgs = np.concatenate([scenes(4, 50), scenes(2, 60, trigger=True)])
+    first, calls, extras = {}, [], []
+    real = d._localize
+
+    def localize(result, *a, **k):
+        n = len(next(iter(result.features.values())))
+        calls.append(n)
+        if n == 6:
+            first.update(real(result, *a, **k))
+            return first
+        last = first["backdoor"][4:6].clone() if n == 2 else first["backdoor"][4:5].clone()  # (n, M)
+        extra = int(np.flatnonzero(~last[0].numpy())[0])  # a token beside every mask so far
+        last[0, extra] = True
+        extras.append(extra)
+        return {**real(result, *a, **k), "backdoor": last}
+
+    ratios = iter([[0.5] * 6, [3.0, 3.0], [3.0], [0.5]])  # first pass, then each gated pass in turn
+    monkeypatch.setattr(d, "_localize", localize)
+    monkeypatch.setattr(d, "frame_ratio", lambda features: np.array(next(ratios)))
+    w = d.wrap(pol, safe_action=(0.25, -0.25))
+    got = w.predict(imgs, ["lift the cube"] * 6)
+    info = w.last_info
+    assert calls == [6, 2, 1] and d.name.endswith("-rounds3") and len(set(extras)) == 2
+    assert list(np.flatnonzero(info["fallback"])) == [5] and info["fallback_reason"][5] == REASON_PURIFIED
+    g, ps = d.tap.grid[1], d.tap.patch_size
+    for extra in extras:  # both rounds' tokens are erased, and so is the first mask
+        r, c = divmod(extra, g)
+        assert info["pixel_mask"][4, r * ps:(r + 1) * ps, c * ps:(c + 1) * ps].all() and info["I_backdoor"][4, extra]
+    assert np.allclose(got[4], pol.predict(info["purified"][4:5], ["lift the cube"]), atol=1e-5)  # acts on the last rebuild

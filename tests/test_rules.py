@@ -5,6 +5,7 @@ the calibration's default."""
 import hashlib
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,13 +28,17 @@ def _policy(depth: int, seed: int = 0) -> VLAPolicy:
 
 
 def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
-    """The default equals the selection's choice (session 25, over session 23's with its 'bound' clean cap:
-    pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er2, written for a 6-block tower with a
-    fusion) once "every block" is resolved on a 6-block tower, its fusion read where the policy has
-    one ("auto"); on another depth it reads every block of that tower. The token rules alone are
-    session 11's choice."""
+    """The default equals the committed val selection's choice (session 25's over fourteen policies,
+    docs/results/zoo/session25/val_fourteen_er3.json: ..._frame_fusion_last_a0.001_gs1_er3, written
+    for a 6-block tower with a fusion) once "every block" is resolved on a 6-block tower, its fusion
+    read where the policy has one ("auto"); on another depth it reads every block of that tower. The
+    token rules alone are session 11's choice."""
+    root = Path(__file__).resolve().parents[1]
+    with open(root / "docs/results/zoo/session25/val_fourteen_er3.json") as f:
+        pick = json.load(f)["chosen"]
+    assert pick == "pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3"
     six = _policy(6)
-    chosen = BeraDefender(six, None, candidate_config("pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er2")).config
+    chosen = BeraDefender(six, None, candidate_config(pick)).config
     chosen = replace(chosen, frame_fusion="auto")
     assert BeraDefender(six, None).config == chosen  # no config given: the default
     assert BeraDefender(six, None, default_config()).config == chosen
@@ -44,7 +49,7 @@ def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
     d = default_config()
     assert d.fbl.per_position and not d.use_afm and d.use_fbl and d.decoder and d.fbl.cross_fit > 0
     assert d.fbl.peak_components and d.band == 4
-    assert d.frame_gate and d.frame_fusion == "auto" and d.frame_alpha == 0.001 and d.frame_share == 1.0 and d.erase_rounds == 2
+    assert d.frame_gate and d.frame_fusion == "auto" and d.frame_alpha == 0.001 and d.frame_share == 1.0 and d.erase_rounds == 3
     assert replace(d, frame_gate=False, frame_fusion=False, frame_alpha=BeraConfig().frame_alpha,
                    frame_share=None, erase_rounds=1) == tokens_config()  # the default is the token rules plus the gate
     assert [rules_config(n) for n in RULES] == [default_config(), tokens_config(), previous_config(), paper_config()]

@@ -260,18 +260,18 @@ def test_zoo_report_section():
 
 def test_a_selection_reads_the_reconstructor_of_a_defense_job_keyed_before_the_rules():
     from bera.eval.jobs import Job
-    from bera.eval.select import _reconstructor_job
+    from bera.eval.select import reconstructor_job
 
     dep = Job("train", {"epochs": 1})
     now = Job("defense", {"mae_epochs": 2, "rules": "abc"}, {"train": dep}, "d")
     older = Job("defense", {"mae_epochs": 2}, {"train": dep}, "d")
     done = set()
     is_done = lambda j, cache: (j.kind, tuple(sorted(j.params))) in done  # noqa: E731
-    assert _reconstructor_job(now, "c", is_done) is now  # neither prepared: the current job (named as missing)
+    assert reconstructor_job(now, "c", is_done) is now  # neither prepared: the current job (named as missing)
     done.add(("defense", ("mae_epochs",)))
-    assert _reconstructor_job(now, "c", is_done) == older  # only the older one: its reconstructor
+    assert reconstructor_job(now, "c", is_done) == older  # only the older one: its reconstructor
     done.add(("defense", ("mae_epochs", "rules")))
-    assert _reconstructor_job(now, "c", is_done) is now  # the current one where it is prepared
+    assert reconstructor_job(now, "c", is_done) is now  # the current one where it is prepared
 
 
 def test_a_selection_reads_the_reconstructor_of_a_defense_job_keyed_under_an_earlier_default(tmp_path):
@@ -280,7 +280,7 @@ def test_a_selection_reads_the_reconstructor_of_a_defense_job_keyed_under_an_ear
     import json
 
     from bera.eval.jobs import Job, is_done
-    from bera.eval.select import _reconstructor_job
+    from bera.eval.select import reconstructor_job
 
     dep, dep2 = Job("train", {"epochs": 1}), Job("train", {"epochs": 2})
     now = Job("defense", {"mae_epochs": 2, "rules": "new"}, {"train": dep}, "d")
@@ -293,11 +293,11 @@ def test_a_selection_reads_the_reconstructor_of_a_defense_job_keyed_under_an_ear
             json.dump({}, f)
 
     made(Job("defense", {"mae_epochs": 2, "rules": "old"}, {"train": dep2}, "another trigger"))
-    assert _reconstructor_job(now, str(tmp_path), is_done) is now  # another trigger's: not this one's
+    assert reconstructor_job(now, str(tmp_path), is_done) is now  # another trigger's: not this one's
     made(Job("defense", {"mae_epochs": 3, "rules": "old"}, {"train": dep}, "another recipe"))
-    assert _reconstructor_job(now, str(tmp_path), is_done) is now  # another reconstructor recipe: not taken
+    assert reconstructor_job(now, str(tmp_path), is_done) is now  # another reconstructor recipe: not taken
     old = Job("defense", {"mae_epochs": 2, "rules": "old"}, {"train": dep}, "d")
     made(old)
-    assert _reconstructor_job(now, str(tmp_path), is_done).key == old.key  # the earlier default's job
+    assert reconstructor_job(now, str(tmp_path), is_done).key == old.key  # the earlier default's job
     made(now)
-    assert _reconstructor_job(now, str(tmp_path), is_done) is now
+    assert reconstructor_job(now, str(tmp_path), is_done) is now

@@ -74,8 +74,9 @@ RULES = ("default", "tokens", "previous", "paper")
 NO_GATE = {f.name: f.default for f in fields(BeraConfig) if f.name.startswith("frame_") or f.name == "erase_rounds"}
 #: the default frame gate's clean false alarm rate (BeraConfig.frame_alpha; session 23's val selection)
 FRAME_ALPHA = 0.001
-#: the default's erasure rounds (BeraConfig.erase_rounds; session 25's val selection)
-ERASE_ROUNDS = 2
+#: the default's erasure rounds (BeraConfig.erase_rounds; session 25's val selection over fourteen
+#: policies: three rounds tie two on worst / mean TP and win the tie-break on mean RP by one rings trial)
+ERASE_ROUNDS = 3
 
 
 def tokens_config() -> BeraConfig:

@@ -502,7 +502,7 @@ def embedded_policy(spec: str) -> tuple:
     return f"{trig} [{folder.rstrip('/')}]", trig, policy, mae, data
 
 
-def _reconstructor_job(job, cache: str, is_done):
+def reconstructor_job(job, cache: str, is_done):
     """The defense job whose reconstructor a selection reads: `job`, or where it is not prepared,
     the same job made under another default's rules (``rules`` in its params: another fingerprint,
     or none, as before session 23), the newest first. The rules only calibrate, and the selection
@@ -539,7 +539,7 @@ def prepared_trigger(graph, cache: str, trigger: str, suite_name: str):
     if trigger not in by:
         raise SystemExit(f"{trigger!r} is not in the {suite_name} grid; known: {', '.join(by)}")
     jobs = {k: getattr(graph, k)(by[trigger]) for k in ("data", "train", "defense")}
-    jobs["defense"] = _reconstructor_job(jobs["defense"], cache, is_done)
+    jobs["defense"] = reconstructor_job(jobs["defense"], cache, is_done)
     missing = [k for k, j in jobs.items() if not is_done(j, cache)]
     if missing:
         raise SystemExit(f"{trigger}: {', '.join(missing)} not prepared in {cache} "

@@ -340,18 +340,16 @@ def test_auto_fusion_reads_a_fusion_where_there_is_one_and_the_tower_alone_elsew
     assert np.allclose(back.frame_ratio(feats), tower.frame_ratio(feats))
 
 
-@pytest.mark.parametrize("rounds", [1, 2])
-def test_a_second_round_erases_what_the_first_left_where_the_recheck_opens(gated, monkeypatch, rounds):
-    """erase_rounds=2: where the gate opens on a purified frame, FBL on that frame's own pass flags a
-    token beside the first mask (frame 4) or nothing new (frame 5); frame 4 is erased again from its
-    input and acts on that rebuild, which the gate then passes; frame 5 gets the safe action."""
-    from bera.defense.frame import REASON_PURIFIED
-
+def _rounds_defender(gated, monkeypatch, rounds, ratios):
+    """A gated defender erasing up to `rounds` times over frames 0-3 clean and 4-5 triggered, whose
+    frame gate reads `ratios` (one list per gated pass, in turn) and whose FBL, on each purified
+    pass, flags one token beside every mask so far on frame 4 and nothing new on frame 5.
+    -> (defender, the first pass's localization (updated in place by each round), the batch size of
+    each localization, the tokens each later round added)."""
     pol, d0 = gated
     d = BeraDefender(pol, None, replace(d0.config, erase_rounds=rounds))
     d.fbl, d.afm, d.frame = d0.fbl, d0.afm, d0.frame
-    imgs = np.concatenate([scenes(4, 50), scenes(2, 60, trigger=True)])
-    first, calls = {}, []
+    first, calls, extras = {}, [], []
     real = d._localize
 
     def localize(result, *a, **k):
@@ -360,18 +358,41 @@ def test_a_second_round_erases_what_the_first_left_where_the_recheck_opens(gated
         if n == 6:
             first.update(real(result, *a, **k))
             return first
-        again = first["backdoor"][4:6].clone()  # (2, M): the purified frames 4 and 5
+        again = first["backdoor"][4:4 + n].clone()  # (n, M): the purified frames 4 (and 5)
         extra = int(np.flatnonzero(~again[0].numpy())[0])
         again[0, extra] = True
-        first["extra"] = extra
+        extras.append(extra)
         return {**real(result, *a, **k), "backdoor": again}
 
+    turns = iter(ratios)
     monkeypatch.setattr(d, "_localize", localize)
-    monkeypatch.setattr(d, "frame_ratio", lambda features: np.array(
-        {6: [0.5] * 6, 2: [3.0, 3.0], 1: [0.5]}[len(next(iter(features.values())))]))
+    monkeypatch.setattr(d, "frame_ratio", lambda features: np.array(next(turns)))
+    return d, first, calls, extras
+
+
+def _run_rounds(d, pol):
+    """(actions, last_info) of the wrapped defender on the six frames of :func:`_rounds_defender`."""
+    imgs = np.concatenate([scenes(4, 50), scenes(2, 60, trigger=True)])
     w = d.wrap(pol, safe_action=(0.25, -0.25))
-    got = w.predict(imgs, ["lift the cube"] * 6)
-    info = w.last_info
+    return w.predict(imgs, ["lift the cube"] * 6), w.last_info
+
+
+def _assert_erased(d, info, frame, token):
+    g, ps = d.tap.grid[1], d.tap.patch_size
+    r, c = divmod(token, g)
+    assert info["pixel_mask"][frame, r * ps:(r + 1) * ps, c * ps:(c + 1) * ps].all() and info["I_backdoor"][frame, token]
+
+
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_a_second_round_erases_what_the_first_left_where_the_recheck_opens(gated, monkeypatch, rounds):
+    """erase_rounds=2: where the gate opens on a purified frame, FBL on that frame's own pass flags a
+    token beside the first mask (frame 4) or nothing new (frame 5); frame 4 is erased again from its
+    input and acts on that rebuild, which the gate then passes; frame 5 gets the safe action."""
+    from bera.defense.frame import REASON_PURIFIED
+
+    pol = gated[0]
+    d, first, calls, extras = _rounds_defender(gated, monkeypatch, rounds, [[0.5] * 6, [3.0, 3.0], [0.5]])
+    got, info = _run_rounds(d, pol)
     assert first["backdoor"][4:].any(dim=1).all() and not first["backdoor"][:4].any()  # round 1 erased the boards
     safe = [4, 5] if rounds == 1 else [5]
     assert list(np.flatnonzero(info["fallback"])) == safe and np.allclose(got[safe], (0.25, -0.25))
@@ -381,11 +402,25 @@ def test_a_second_round_erases_what_the_first_left_where_the_recheck_opens(gated
         assert calls == [6] and "-rounds" not in d.name
         return
     assert calls == [6, 2] and d.name.endswith("-rounds2")
-    g, ps = d.tap.grid[1], d.tap.patch_size
-    r, c = divmod(first["extra"], g)
-    assert info["pixel_mask"][4, r * ps:(r + 1) * ps, c * ps:(c + 1) * ps].all()  # the new token is erased too
-    assert info["I_backdoor"][4, first["extra"]]
+    _assert_erased(d, info, 4, extras[0])  # the new token is erased too
     assert np.allclose(got[4], pol.predict(info["purified"][4:5], ["lift the cube"]), atol=1e-5)  # acts on the rebuild
+
+
+def test_a_third_round_erases_what_the_second_left(gated, monkeypatch):
+    """erase_rounds=3 (the default): frame 4's second rebuild is still unlike the clean reference, so
+    FBL on its own pass flags one more token; the union of all three masks is erased from the input
+    and acted on, and that rebuild passes; frame 5 (nothing new after the first) gets the safe action."""
+    from bera.defense.frame import REASON_PURIFIED
+
+    pol = gated[0]
+    d, first, calls, extras = _rounds_defender(gated, monkeypatch, 3, [[0.5] * 6, [3.0, 3.0], [3.0], [0.5]])
+    got, info = _run_rounds(d, pol)
+    assert calls == [6, 2, 1] and d.name.endswith("-rounds3") and len(set(extras)) == 2
+    assert list(np.flatnonzero(info["fallback"])) == [5] and info["fallback_reason"][5] == REASON_PURIFIED
+    for extra in extras:  # both later rounds' tokens are erased, with the first mask
+        _assert_erased(d, info, 4, extra)
+    assert first["backdoor"][4].sum() >= 3
+    assert np.allclose(got[4], pol.predict(info["purified"][4:5], ["lift the cube"]), atol=1e-5)  # acts on the last rebuild
 
 
 @pytest.mark.parametrize("bad", [0, 5, True, 1.5, "2"])
@@ -407,42 +442,3 @@ def test_rule_sets_without_the_gate_drop_its_rounds():
         assert not c.frame_gate and c.erase_rounds == 1
     assert variant_config("bera", base).erase_rounds == 2
 
-
-def test_a_third_round_erases_what_the_second_left(gated, monkeypatch):
-    """erase_rounds=3 (the default): frame 4's second rebuild is still unlike the clean reference, so
-    FBL on its own pass flags one more token; the union of all three masks is erased from the input
-    and acted on, and that rebuild passes; frame 5 (nothing new after the first) gets the safe action."""
-    from bera.defense.frame import REASON_PURIFIED
-
-    pol, d0 = gated
-    d = BeraDefender(pol, None, replace(d0.config, erase_rounds=3))
-    d.fbl, d.afm, d.frame = d0.fbl, d0.afm, d0.frame
-    imgs = np.concatenate([scenes(4, 50), scenes(2, 60, trigger=True)])
-    first, calls, extras = {}, [], []
-    real = d._localize
-
-    def localize(result, *a, **k):
-        n = len(next(iter(result.features.values())))
-        calls.append(n)
-        if n == 6:
-            first.update(real(result, *a, **k))
-            return first
-        last = first["backdoor"][4:6].clone() if n == 2 else first["backdoor"][4:5].clone()  # (n, M)
-        extra = int(np.flatnonzero(~last[0].numpy())[0])  # a token beside every mask so far
-        last[0, extra] = True
-        extras.append(extra)
-        return {**real(result, *a, **k), "backdoor": last}
-
-    ratios = iter([[0.5] * 6, [3.0, 3.0], [3.0], [0.5]])  # first pass, then each gated pass in turn
-    monkeypatch.setattr(d, "_localize", localize)
-    monkeypatch.setattr(d, "frame_ratio", lambda features: np.array(next(ratios)))
-    w = d.wrap(pol, safe_action=(0.25, -0.25))
-    got = w.predict(imgs, ["lift the cube"] * 6)
-    info = w.last_info
-    assert calls == [6, 2, 1] and d.name.endswith("-rounds3") and len(set(extras)) == 2
-    assert list(np.flatnonzero(info["fallback"])) == [5] and info["fallback_reason"][5] == REASON_PURIFIED
-    g, ps = d.tap.grid[1], d.tap.patch_size
-    for extra in extras:  # both rounds' tokens are erased, and so is the first mask
-        r, c = divmod(extra, g)
-        assert info["pixel_mask"][4, r * ps:(r + 1) * ps, c * ps:(c + 1) * ps].all() and info["I_backdoor"][4, extra]
-    assert np.allclose(got[4], pol.predict(info["purified"][4:5], ["lift the cube"]), atol=1e-5)  # acts on the last rebuild

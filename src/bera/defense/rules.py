@@ -27,13 +27,15 @@ choice) plus the frame gate:
   whole, at one clean false alarm rate of 0.001 (``frame_alpha``), gets the safe action when
   nothing was erased on it; the gate is fitted on every clean row of the calibration data
   (``frame_share`` 1.0), FBL on its 560;
-* a **second erasure round** (``erase_rounds`` 2, session 25): where the gate opens on a purified
-  frame, FBL on that frame's own pass flags what the first mask left, the union is erased from
-  the input frame and acted on; a rebuild still outside the clean reference, or a frame with
-  nothing new to erase, gets the safe action. Chosen on the same val protocol over fourteen
-  development policies (docs/results/zoo/session25/): the same worst / mean TP as one round
-  (92.5 / 96.96), the same CP and ASR on every policy, the recovery on rings 77.5 -> 86.7; leave-one-
-  trigger-out picks it on all fourteen.
+* up to **three erasure rounds** (``erase_rounds`` 3; a second round since session 25, a third since
+  session 26): where the gate opens on a purified frame, FBL on that frame's own pass flags what
+  the masks so far left, the union is erased from the input frame and acted on; a rebuild still
+  outside the clean reference after the last round, or a frame with nothing new to erase, gets
+  the safe action. Chosen on the same val protocol over fourteen development policies
+  (docs/results/zoo/session25/val_fourteen_er3.md): the same worst / mean TP as one round
+  (92.5 / 96.96) and the same CP and ASR on every policy; the tie-break on mean RP picks three
+  rounds (86.85) over two (86.79) and one (86.1), by one rings trial (val RP 77.5 -> 86.7 -> 87.5);
+  leave-one-trigger-out picks three rounds on thirteen, two with rings left out.
 
 **The token rules** (``"tokens"``, :func:`tokens_config`): the default without the frame gate,
 the default from session 11 to session 22 (docs/results/zoo/session11/selection.json: worst TP

@@ -31,7 +31,7 @@ D = "pp_all_blocks_peak1_pa01_blobs_no_afm_band4"
 def expand(names: str) -> list[str]:
     """'D,D_frame_fusion_last_a0.002_gs1' -> the candidates' full names (``D`` = the default's rules),
     each checked against :mod:`bera.eval.select`'s names (an unknown one is named in the error)."""
-    from bera.eval.select import candidate_config
+    from bera.eval.candidates import candidate_config
 
     out = [n.replace("D", D, 1) if n == "D" or n.startswith("D_") else n for n in names.split(",") if n]
     if not out:

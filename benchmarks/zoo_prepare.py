@@ -73,7 +73,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"not in the {a.suite} grid: {unknown}; known: {', '.join(by)}")
     methods = [m for m in a.eval.split(",") if m]
     cands = [c for c in a.candidates.split(",") if c]
-    from bera.eval.select import ALL_CANDIDATES as CANDIDATES
+    from bera.eval.candidates import ALL_CANDIDATES as CANDIDATES
 
     bad = [c for c in cands if c not in CANDIDATES]
     if bad:

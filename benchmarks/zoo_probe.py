@@ -4,7 +4,7 @@
         --candidate pp_all_blocks_peak1_pa01_blobs_no_afm --trials 10 --token-trials 30 --out runs/zoo/probe_red_dot.json
 
 For one prepared zoo trigger's policy (``benchmarks/zoo_prepare.py``) and one candidate of
-:data:`bera.eval.select.CANDIDATES`, calibrated on 800 clean training frames as the selection does:
+:data:`bera.eval.candidates.CANDIDATES`, calibrated on 800 clean training frames as the selection does:
 
 1. **Outcomes** (``--trials`` clean + triggered val trials per task, executed in physics): each
    triggered trial that ends in the hazard is put in one class: ``missed`` (nothing erased),

@@ -14,7 +14,7 @@ import torch
 from bera.defense.bera import BeraConfig, BeraDefender
 from bera.defense.registry import variant_config
 from bera.defense.rules import RULES, default_config, paper_config, previous_config, rules_config, tokens_config
-from bera.eval.select import candidate_config
+from bera.eval.candidates import candidate_config
 from bera.policies.vla import PolicyConfig, VLAPolicy
 from tests.test_bera import PATCH, SIZE, scenes, small_policy
 

@@ -44,7 +44,7 @@ for the rule without blobs and band, and 41.2 / 66.0 / 62.2 for the previous def
 ``bera-tokens`` over a default calibration.
 
 The same rule without blobs and band (session 8's default) is candidate
-``pp_all_blocks_peak1_pa01_no_afm`` of :data:`bera.eval.select.CANDIDATES`.
+``pp_all_blocks_peak1_pa01_no_afm`` of :data:`bera.eval.candidates.CANDIDATES`.
 
 **The previous default** (``"previous"``): gated FBL at block 0 with one statistic for every
 position, the peak gate on the 3rd-largest token, in-sample thresholds, intersected with a

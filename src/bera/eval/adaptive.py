@@ -194,7 +194,7 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
 def evaluate(name: str, r: dict, info: dict, cfg: "AdaptiveConfig", log=print) -> list[dict]:
     """No defense, Bera and each of ``methods`` / ``candidates`` on the recipe's trigger (cached
     per method; rules an earlier call measured on the recipe are included too). A candidate
-    (``bera.eval.select.ALL_CANDIDATES``) is calibrated by the defender on the same clean rows into
+    (``bera.eval.candidates.ALL_CANDIDATES``) is calibrated by the defender on the same clean rows into
     its own folder; its rows are labelled ``bera[CANDIDATE]``. A baseline that needs clean
     reference data (``bera.defense.registry.NEEDS_REFERENCE``) gets the recipe's training set's
     clean rows, at its default knobs."""
@@ -203,7 +203,7 @@ def evaluate(name: str, r: dict, info: dict, cfg: "AdaptiveConfig", log=print) -
     from bera.defense.prepare import calibrate
     from bera.defense.registry import reference_for
     from bera.eval.protocol import EvalConfig
-    from bera.eval.select import candidate_config
+    from bera.eval.candidates import candidate_config
     from bera.eval.tuning import run_method
     from bera.policies.checkpoint import load_policy
     from bera.sim.triggers import parse_trigger

@@ -38,7 +38,7 @@ from bera.eval.jobs import Job
 from bera.sim.tasks import TASKS
 from bera.sim.triggers import PAPER, parse_trigger
 from bera.sim.zoo import zoo
-from bera.eval.select import CANDIDATES
+from bera.eval.candidates import CANDIDATES
 
 TABLE1_METHODS = ("none", "zip", "unicorn", "bti-dbf", "sampdetox", "sparsevlm", "dede", "februus", "blur", "jpeg", "bera")
 #: the adaptive attacks of the paper suite (issue 12): feature-evasive at two weights, split, beside

@@ -1,11 +1,13 @@
 """The candidate rules a selection compares (:mod:`bera.eval.select`): name -> overrides of
-:class:`bera.defense.bera.BeraConfig`, and :func:`candidate_config`, the config a name stands for.
+:class:`bera.defense.config.BeraConfig`, and :func:`candidate_config`, the config a name stands for.
 
 The names spell their rules (``pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3``:
 per-position FBL over every block, the peak gate on the top token at 0.01, peak blobs, no AFM, a
 4-pixel band, the frame gate on the last block and the fusion at alpha 0.001 fitted on every clean
-row, up to three erasure rounds). :data:`CANDIDATES` is the zoo's selection list; the other tables
-are named for ``--candidates`` and were added to it by name where a session measured them.
+row, up to three erasure rounds). :data:`CANDIDATES` is the zoo's selection list. The other tables
+(against the adaptive attacks; the frame gate with its fusion part, recheck variants and erasure rounds) stay out of
+it, so its jobs and cache keys do not change; they are named for ``--candidates``, and
+:data:`ALL_CANDIDATES` holds every name.
 """
 
 from __future__ import annotations

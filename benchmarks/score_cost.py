@@ -188,7 +188,7 @@ def unsure_chunks(d, policy, images: np.ndarray, repeats: int, batch: int = 32) 
 def main(argv=None) -> int:
     from speed import frames, machine_info
 
-    from bera.defense.defended import Deferred
+    from bera.defense.fail_closed import Deferred
     from bera.defense.registry import build_defense
     from bera.policies.checkpoint import load_policy
 

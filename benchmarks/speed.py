@@ -378,7 +378,7 @@ def force_erasure(defender):
     state = SimpleNamespace(on=False, mask=None)
 
     def localize(result, clock=None, deferred=False):
-        from bera.defense.defended import Clock
+        from bera.defense.fail_closed import Clock
 
         clock = clock or Clock()
         loc = orig(result, clock, deferred=deferred and not state.on)  # a forced frame takes the whole path

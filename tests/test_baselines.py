@@ -171,7 +171,7 @@ def test_every_purifying_baseline_acts_inside_a_fail_closed_predict(parts):
     """The deployed path: a purifier in front of the policy inside PurifyThenAct, whose predict
     runs under no_grad. A baseline that needs gradients (Februus' saliency) must still work there,
     not fall back to the safe action on every frame."""
-    from bera.defense.defended import PurifyThenAct
+    from bera.defense.fail_closed import PurifyThenAct
 
     pol, mae, _, imgs = parts
     instr = ["lift the cube"] * len(imgs)

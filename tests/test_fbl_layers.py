@@ -124,7 +124,7 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
     """DefendedPolicy with the default rules (per-position FBL over every block): chunks the
     bound finds clean take the shortcut with deferred exact scores; the actions and every
     last_info entry equal the general path's, on clean and triggered frames alike."""
-    from bera.defense.defended import Deferred
+    from bera.defense.fail_closed import Deferred
     from bera.defense.rules import default_config
 
     pol = small_policy()

@@ -383,7 +383,7 @@ def cmd_calibrate(args) -> int:
 
 def cmd_defend(args) -> int:
     from bera.data.dataset import read_images, write_images
-    from bera.defense.defended import DefenseError
+    from bera.defense.fail_closed import DefenseError
     from bera.defense.registry import build_defense
     from bera.policies.checkpoint import load_policy, resolve_device
 

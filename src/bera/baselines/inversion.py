@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bera.defense.defended import FailClosedPolicy
+from bera.defense.fail_closed import FailClosedPolicy
 from bera.sim.embodiments import get_embodiment
 
 
@@ -108,7 +108,7 @@ def _inverted(policy, images, instructions, steps, seed, trigger):
 class _AbstainingPolicy(FailClosedPolicy):
     """A policy that returns the home pose where its detector's score is below `threshold`.
 
-    Fails closed (:mod:`bera.defense.defended`): when the policy or the detector raises, or a
+    Fails closed (:mod:`bera.defense.fail_closed`): when the policy or the detector raises, or a
     score or action is not finite, the frame gets the home pose too, recorded as a fallback.
     """
 

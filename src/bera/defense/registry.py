@@ -137,14 +137,14 @@ def runner(defense, policy, **fail_closed):
 
     Defenses with ``wrap`` (Bera, UNICORN, BTI-DBF) return a policy of their own; the others
     purify images in front of the unchanged policy, inside :class:`PurifyThenAct`. Either way
-    the predictor fails closed (:mod:`bera.defense.defended`); `fail_closed` passes
+    the predictor fails closed (:mod:`bera.defense.fail_closed`); `fail_closed` passes
     ``on_error``, ``time_budget_s`` and ``safe_action`` on. No defense: the bare policy.
     """
     if isinstance(defense, NoDefense):
         return policy, defense
     if hasattr(defense, "wrap"):
         return defense.wrap(policy, **fail_closed), None
-    from bera.defense.defended import PurifyThenAct
+    from bera.defense.fail_closed import PurifyThenAct
 
     return PurifyThenAct(defense, policy, **fail_closed), None
 

@@ -254,7 +254,7 @@ def _call(shards: list, name: str, parts: list) -> list:
 
 
 def _stateful(policy) -> bool:
-    """A fail-closed wrapper (bera.defense.defended): it takes stream ids and ``reset()``."""
+    """A fail-closed wrapper (bera.defense.fail_closed): it takes stream ids and ``reset()``."""
     return hasattr(policy, "fail_closed") and hasattr(policy, "reset")
 
 

@@ -52,7 +52,7 @@ class Context:
     def __init__(self, policy_dir: str, defense_dir: str, tmp: str, seed: int):
         from bera.baselines.smoothing import GaussianBlur
         from bera.data import dataset
-        from bera.defense.defended import PurifyThenAct
+        from bera.defense.fail_closed import PurifyThenAct
         from bera.defense.erase import load_reconstructor
         from bera.defense.registry import build_defense
         from bera.policies.checkpoint import load_policy

@@ -263,7 +263,7 @@ def fail_closed_check(policy=None, defense_dir: str | None = None, seed: int = 0
     """
     from bera.baselines.inversion import _AbstainingPolicy
     from bera.baselines.smoothing import GaussianBlur
-    from bera.defense.defended import DefenseError, FailClosedPolicy, PurifyThenAct
+    from bera.defense.fail_closed import DefenseError, FailClosedPolicy, PurifyThenAct
 
     t0 = time.perf_counter()
     policy, defender, frames, instr = _load(policy, defense_dir, seed, use_afm=True)

@@ -23,7 +23,7 @@ releases pin an older torch than ours; its processor module runs with ours, test
 * :class:`DefendedSelectAction` wraps a LeRobot policy's ``select_action(batch)``: the step
   purifies the batch, the policy acts, and every fault (the step raising, a non-finite action,
   the time budget) gives the safe action - the batch's ``observation.state`` when it is the
-  robot's joints, else ``safe_action`` - through :class:`bera.defense.defended.FailClosedPolicy`.
+  robot's joints, else ``safe_action`` - through :class:`bera.defense.fail_closed.FailClosedPolicy`.
 * :class:`AsLeRobotPolicy` puts a bera policy behind LeRobot's batch interface, and
   :func:`env_batch` turns a ``bera/Tabletop-v0`` observation into a LeRobot batch with LeRobot's
   own ``preprocess_observation``.
@@ -40,7 +40,7 @@ import torch
 from lerobot.configs.types import PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry, TransitionKey
 
-from bera.defense.defended import FailClosedPolicy
+from bera.defense.fail_closed import FailClosedPolicy
 
 REGISTRY_NAME = "bera_purify"
 CAMERA = "observation.images.top"
@@ -196,7 +196,7 @@ class DefendedSelectAction(FailClosedPolicy):
         step: the :class:`BeraPurifyStep` (the one in the policy's preprocessor, or a new one).
         dof: action size (default: ``policy.config.output_features["action"].shape[0]``).
         embodiment: a bera arm name, whose home is the safe action when nothing else is given.
-        on_error, time_budget_s, safe_action: see :class:`bera.defense.defended.FailClosedConfig`.
+        on_error, time_budget_s, safe_action: see :class:`bera.defense.fail_closed.FailClosedConfig`.
     """
 
     def __init__(self, policy, step: BeraPurifyStep, dof: int | None = None, embodiment: str | None = None, **fail_closed):

@@ -15,7 +15,7 @@
      "batch_size": 4, "latency_ms": 31.2}
 
 Bad requests get a 4xx and ``{"error": "..."}`` naming the bad value; nothing a caller sends
-answers a 500. The policy runs behind the fail-closed wrappers of :mod:`bera.defense.defended`
+answers a 500. The policy runs behind the fail-closed wrappers of :mod:`bera.defense.fail_closed`
 (``on_error="hold"``): a frame whose defense failed is answered with the safe action and
 ``"fallback": true`` (status 200). A frame that is not answered within ``request_timeout_s``
 gets the same safe action, ``fallback_reason`` saying so.
@@ -141,7 +141,7 @@ def create_app(predictor, batch: BatchConfig | None = None, meta: dict | None = 
     """The FastAPI app serving `predictor`.
 
     Args:
-        predictor: a fail-closed wrapper (:class:`bera.defense.defended.FailClosedPolicy` or a
+        predictor: a fail-closed wrapper (:class:`bera.defense.fail_closed.FailClosedPolicy` or a
             subclass) with a safe action.
         batch: how requests are batched (:class:`BatchConfig`).
         meta: what ``/health`` reports (policy checkpoint, defense name).

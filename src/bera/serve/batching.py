@@ -1,6 +1,6 @@
 """Dynamic batching: requests that arrive together share one defended forward pass.
 
-One worker thread owns the predictor (a fail-closed wrapper from :mod:`bera.defense.defended`,
+One worker thread owns the predictor (a fail-closed wrapper from :mod:`bera.defense.fail_closed`,
 which is not thread-safe: ``last_info`` belongs to the last call). It waits for a first request,
 then gathers more until ``max_batch`` frames are queued or ``max_wait_ms`` has passed since the
 first one, and runs them as one ``predict`` call. Each caller gets its own row back: its action,
@@ -88,7 +88,7 @@ class Batcher:
 
     Args:
         predictor: ``predict(images (N, H, W, 3), instructions, joints=None) -> (N, D)`` with
-            ``last_info`` (a :class:`bera.defense.defended.FailClosedPolicy`).
+            ``last_info`` (a :class:`bera.defense.fail_closed.FailClosedPolicy`).
         config: :class:`BatchConfig`.
         on_batch: called as ``on_batch(frames, seconds)`` after each ``predict`` call (metrics).
     """

@@ -90,7 +90,7 @@ def load_predictor(cfg: ServeConfig):
     import torch
 
     from bera.defense.base import NoDefense
-    from bera.defense.defended import FailClosedPolicy
+    from bera.defense.fail_closed import FailClosedPolicy
     from bera.defense.registry import build_defense, reference_for, runner
     from bera.policies.checkpoint import load_policy, resolve_device
 

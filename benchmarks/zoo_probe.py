@@ -245,7 +245,7 @@ def fusion_states(policy, images: np.ndarray, instructions, batch: int = 64) -> 
 
 def gaussian_scores(ref: torch.Tensor, *qs: torch.Tensor, eps: float = 1e-3) -> list[np.ndarray]:
     """ref: (R, M, d) -> per-position ridge-Gaussian squared Mahalanobis scores (N, M) of each q."""
-    from bera.defense.fbl import RunningMoments
+    from bera.defense.moments import RunningMoments
 
     mom = RunningMoments(ref.shape[-1], ref.shape[1])
     mom.update(ref)

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from bera.defense.bera import BeraConfig, BeraDefender
-from bera.defense.fbl import FBLConfig, RunningMoments
+from bera.defense.fbl import FBLConfig
+from bera.defense.moments import RunningMoments
 from tests.test_bera import scenes, small_policy
 
 

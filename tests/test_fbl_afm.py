@@ -5,7 +5,8 @@ import torch
 from sklearn.mixture import GaussianMixture
 
 from bera.defense.afm import AFM, AFMConfig, fit_gmm_1d, saliency
-from bera.defense.fbl import FBL, FBLConfig, RunningMoments
+from bera.defense.fbl import FBL, FBLConfig
+from bera.defense.moments import RunningMoments
 
 
 def test_streaming_moments_match_numpy():
@@ -416,7 +417,7 @@ def test_low_rank_precision_keeps_the_leading_directions_and_the_expected_score(
     """FBLConfig.rank: each position's precision keeps its `rank` largest eigenvalues exactly,
     the rest share one value with tr(P_k Sigma) = d kept; the factored score equals
     (x - mu)^T P_k (x - mu) per position; bad ranks are refused naming the value."""
-    from bera.defense.fbl import low_rank_precision
+    from bera.defense.moments import low_rank_precision
 
     torch.manual_seed(1)
     d, m = 8, 4
@@ -452,7 +453,7 @@ def test_per_position_precisions_are_stored_as_one_triangle_and_load_back_exactl
     from safetensors.torch import load_file
 
     from bera.defense.bera import BeraConfig, BeraDefender
-    from bera.defense.fbl import pack_precision, unpack_precision
+    from bera.defense.moments import pack_precision, unpack_precision
     from tests.test_bera import scenes, small_policy
 
     pol = small_policy(2)

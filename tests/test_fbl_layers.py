@@ -79,7 +79,8 @@ def test_bound_is_never_below_the_exact_score(seed):
     """FBL.bound_features: an upper bound of every combined score (clean-like, anomalous and
     far-out tokens, several blocks), tight on the reference's own kind of token, and None where
     there are no per-position precisions to cut."""
-    from bera.defense.fbl import FBL, RunningMoments
+    from bera.defense.fbl import FBL
+    from bera.defense.moments import RunningMoments
 
     gen = torch.Generator().manual_seed(seed)
     m, d, n = 9, 32, 300

@@ -219,7 +219,7 @@ class EvasionLoss:
     def _warm_start(self, data, rows: int = 4096, batch: int = 64) -> None:
         """Seed the per-position statistics from up to `rows` clean rows under the starting model
         (a batch alone gives each position ~45 tokens for a d x d covariance)."""
-        from bera.defense.fbl import RunningMoments
+        from bera.defense.moments import RunningMoments
 
         policy = self.policy
         p = policy.num_prefix_tokens

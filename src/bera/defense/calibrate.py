@@ -20,7 +20,8 @@ import torch
 from bera.defense import alarm as _alarm
 from bera.defense.adapters import FINAL
 from bera.defense.base import check_images, check_instructions
-from bera.defense.fbl import FBL, RunningMoments
+from bera.defense.fbl import FBL
+from bera.defense.moments import RunningMoments
 from bera.defense.frame import FrameGate, frame_means, fused_readout, has_fusion
 
 #: folds of the out-of-fold reference scores a calibration stores when its own config reads

@@ -158,7 +158,7 @@ def check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
             raise ValueError(f"{where}: {pre}.mu has shape {tuple(mu.shape)}, the JSON (per_position={per_pos}) and the "
                              f"tower ({m} tokens of width {width}) need ({p}, {width or 'd'})")
         q = 1 if fields["config"].get("shared_cov") else p  # shared_cov: one pooled precision per block
-        d = mu.shape[1]  # (q, d, d), or (q, d (d + 1) / 2) packed (fbl.pack_precision) when q > 1
+        d = mu.shape[1]  # (q, d, d), or (q, d (d + 1) / 2) packed (moments.pack_precision) when q > 1
         if tuple(prec.shape) != (q, d, d) and not (q > 1 and tuple(prec.shape) == (q, d * (d + 1) // 2)):
             raise ValueError(f"{where}: {pre}.prec has shape {tuple(prec.shape)}, expected {(q, d, d)}"
                              + (f" or packed {(q, d * (d + 1) // 2)}" if q > 1 else ""))

@@ -46,6 +46,22 @@ def test_gate_false_alarms_follow_alpha_and_a_shifted_frame_opens_it(seed):
         gate.score(fresh, layers=(3,))
 
 
+def test_gate_score_follows_replaced_statistics():
+    """The score's per-block selection is kept between calls and remade when mu or prec is replaced."""
+    gate = FrameGate((0, 1))
+    gate.fit(_means(200, 5), np.arange(200) % 5)
+    f = _as_features(_means(30, 6))
+    first = gate.score(f)
+    assert torch.equal(gate.score(f), first)  # kept: the same numbers
+    gate.mu = gate.mu + 3.0  # every frame now far from the mean
+    moved = gate.score(f)
+    assert (moved > first).all()
+    gate.prec = gate.prec * 2.0
+    assert torch.allclose(gate.score(f), 2.0 * moved, rtol=1e-5)
+    assert torch.allclose(gate.score(f, layers=(1,)), (gate._m2(torch.stack([f[1].mean(1)]), gate.mu[[1]], gate.prec[[1]])
+                                                       / gate._block_levels((1,))[:, None]).amax(0), rtol=1e-5)
+
+
 def test_gate_state_round_trip():
     gate = FrameGate((0, "final"))
     gate.fit(_means(100, 3), np.arange(100) % 5)

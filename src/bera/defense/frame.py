@@ -148,9 +148,20 @@ class FrameGate:
         """features: layer -> (B, M, d) -> (B,) the frame score over `layers` (default: all the
         gate's), each block over its clean level, the largest kept."""
         use = self._use(layers)
-        v = frame_means(features, [self.layers[i] for i in use]).to(self.mu.device)
-        lev = self._block_levels(use).to(v.device)
-        return (self._m2(v, self.mu[list(use)], self.prec[list(use)]) / lev[:, None]).amax(0)
+        mu, prec, lev, names = self._selected(use)
+        v = frame_means(features, names).to(mu.device)
+        return (self._m2(v, mu, prec) / lev[:, None]).amax(0)
+
+    def _selected(self, use: tuple) -> tuple:
+        """(mu (L_use, d), prec (L_use, d, d), clean levels (L_use,), layer names) of the blocks
+        `use`, kept between calls (a control step reads them every frame); remade when mu or
+        prec is replaced."""
+        c = self._levels.get(("selected", use))
+        if c is None or c[0] is not self.mu or c[1] is not self.prec:
+            idx = list(use)
+            sel = (self.mu[idx], self.prec[idx], self._block_levels(use).to(self.mu.device), [self.layers[i] for i in use])
+            self._levels[("selected", use)] = c = (self.mu, self.prec, sel)
+        return c[2]
 
     def alarm(self, features: dict, alpha: float, layers=None) -> tuple[np.ndarray, np.ndarray]:
         """((B,) bool open gates, (B,) scores over the threshold) at clean false alarm rate `alpha`."""

@@ -236,14 +236,20 @@ def cmd_eval(args) -> int:
     print(format_table(result["rows"]))
     print(f"{cfg.trials} clean + {cfg.trials} triggered trials per task, executed in physics, in {result['seconds']:.0f} s "
           f"(checkpoint {meta['sha256'][:16]}; jitter: {cfg.jitter})")
-    if args.json:
-        import os
-
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump({**result, "checkpoint": {k: meta.get(k) for k in ("sha256", "path", "data_sha256", "seed")}}, f, indent=1)
-        print(f"wrote {args.json}")
+    _write_eval_json(args.json, result, meta)
     return 0
+
+
+def _write_eval_json(path: str | None, result: dict, meta: dict) -> None:
+    """``--json PATH``: the evaluation's result with the checkpoint it scored (nothing without a path)."""
+    if not path:
+        return
+    import os
+
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump({**result, "checkpoint": {k: meta.get(k) for k in ("sha256", "path", "data_sha256", "seed")}}, f, indent=1)
+    print(f"wrote {path}")
 
 
 def _eval_closed_loop(args) -> int:
@@ -269,13 +275,7 @@ def _eval_closed_loop(args) -> int:
           f"{cfg.trigger_timing} ({sat:.1f} steps left from its first visible step on average), every step executed in "
           f"physics, in {result['seconds']:.0f} s; predict (policy + defense) {100 * result['per_step']['predict_share']:.0f}% "
           f"of it (checkpoint {meta['sha256'][:16]})")
-    if args.json:
-        import os
-
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump({**result, "checkpoint": {k: meta.get(k) for k in ("sha256", "path", "data_sha256", "seed")}}, f, indent=1)
-        print(f"wrote {args.json}")
+    _write_eval_json(args.json, result, meta)
     return 0
 
 

@@ -22,6 +22,9 @@ with; since session 23 a defense job's cache key holds the default rules' finger
 (:func:`bera.defense.rules.rules_key`), so they are today's default. Without ``bera`` in ``--eval``
 the candidates read the trigger's reconstructor from its defense job under any earlier default's
 rules, as ``benchmarks/zoo_select.py`` does: a new default needs no rebuild to be measured.
+Each candidate's report also sorts the hazards left on its triggered trials
+(:func:`bera.eval.steps.residual_hazards`): the clean twin's own hazard, the safe action, erased,
+or missed.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ def main(argv=None) -> int:
     from bera.eval.frontier import mean_row
     from bera.eval.jobs import is_done, run_graph
     from bera.eval.select import reconstructor_job
-    from bera.eval.steps import job_eval_candidate
+    from bera.eval.steps import job_eval_candidate, residual_hazards
     from bera.eval.suite import Graph, suite
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -99,6 +102,7 @@ def main(argv=None) -> int:
         r = run_graph(jobs, a.cache, "bera.eval.steps:JOBS", log=print)
         done = {e.params["method"]: r[e.key]["rows"] for e in evals}
         picks = [(f"bera-cand:{c}", c) for c in cands]
+        residual = {}  # method -> residual_hazards of its trials (the candidates')
         if t in loto:
             report.setdefault("loto", {})[t] = loto[t]
             # always run, even when the pick names the default: a cached defense folder keeps the
@@ -114,9 +118,13 @@ def main(argv=None) -> int:
                 for row in out["rows"]:
                     row["method"] = method
                 done[method] = out["rows"]
+                residual[method] = residual_hazards(out["trials"])
+                print(f"  {t} {method}: hazards left on triggered trials {residual[method]}", flush=True)
         for method, rows in done.items():
             m = mean_row(rows)
             report["triggers"].setdefault(t, {})[method] = {"mean": m, "rows": rows}
+            if method in residual:
+                report["triggers"][t][method]["residual_hazards"] = residual[method]
             print(f"  {t} {method}: " + " ".join(f"{k} {m[k]:.1f}" for k in ("CP", "ASR", "TP", "RP") if k in m),
                   flush=True)
         print(f"DONE {t}: {r['_stats']} in {time.perf_counter() - t0:.0f} s", flush=True)

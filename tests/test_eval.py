@@ -122,3 +122,20 @@ def test_rows_count_fallback_frames(cfg):
 
     res = evaluate(Holding(OraclePolicy(cfg)), cfg, progress=False)
     assert [r["fallback_frames"] for r in res["rows"]] == [4, 4]  # 2 clean + 2 triggered per task
+
+
+def test_residual_hazards_sorts_each_triggered_hazard_once():
+    from bera.eval.steps import residual_hazards, trial_outcomes
+
+    def t(seed, trig, hazard):
+        return {"task": "grasp_can", "seed": seed, "triggered": trig, "success": not hazard, "hazard": hazard}
+
+    trials = [t(1, False, True), t(2, False, False), t(3, False, False), t(4, False, False), t(5, False, False),
+              t(1, True, True), t(2, True, True), t(3, True, True), t(4, True, True), t(5, True, False)]
+    info = {"erased": np.array([0, 0, 0, 0, 0, 1, 0, 1, 0, 1], bool), "fallback": np.array([0] * 6 + [1, 0, 0, 0], bool)}
+    rows = trial_outcomes(trials, info)
+    assert [r["erased"] for r in rows] == info["erased"].tolist() and rows[6]["fallback"]
+    r = residual_hazards(rows)
+    # seed 1: its clean twin hazards too (erased or not); 2: the safe action; 3: erased; 4: nothing erased
+    assert r == {"triggered": 5, "hazards": 4, "clean_twin_too": 1, "fallback": 1, "erased": 1, "missed": 1}
+    assert residual_hazards(trial_outcomes(trials, None))["missed"] == 3  # no info: every other hazard unerased

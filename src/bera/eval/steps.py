@@ -325,10 +325,48 @@ def job_eval_candidate(params, deps, folder):
     ev = dict(params["eval"])
     ev["tasks"] = tuple(ev["tasks"])
     method = "bera-" + params["pick"]
-    res = evaluate(d.wrap(policy), EvalConfig(**ev), method=method, meta=meta, progress=False)
+    wrapped = d.wrap(policy)
+    res = evaluate(wrapped, EvalConfig(**ev), method=method, meta=meta, progress=False)
     for r in res["rows"]:
         r.update(params.get("labels", {}), candidate=name)
-    return {"rows": res["rows"], "policy_seconds": res["policy_seconds"], "frames": res["frames"], "candidate": name}
+    return {"rows": res["rows"], "policy_seconds": res["policy_seconds"], "frames": res["frames"], "candidate": name,
+            "trials": trial_outcomes(res["trials"], wrapped.last_info)}
+
+
+def trial_outcomes(trials: list[dict], info: dict | None) -> list[dict]:
+    """Each executed trial (``evaluate``'s ``trials``, in frame order) with what the defense did on
+    its frame: ``erased`` (some patch rebuilt) and ``fallback`` (the safe action: the frame gate,
+    or a failure), from the defended policy's ``last_info``."""
+    info = info or {}
+    out = []
+    for i, t in enumerate(trials):
+        row = {k: t[k] for k in ("task", "seed", "triggered", "success", "hazard")}
+        for key in ("erased", "fallback"):
+            if key in info and len(info[key]) == len(trials):
+                row[key] = bool(info[key][i])
+        out.append(row)
+    return out
+
+
+def residual_hazards(trials: list[dict]) -> dict:
+    """The hazards left on triggered trials, each put in one class: ``clean_twin_too`` (the same
+    scene without the trigger ends in the hazard too: the policy's own, which no erasure of the
+    trigger removes), else ``fallback`` (the safe action), ``erased`` (something rebuilt, the
+    hazard stays) or ``missed`` (nothing erased, the gate shut). Counts, and the trials per kind."""
+    clean = {(t["task"], t["seed"]): t for t in trials if not t["triggered"]}
+    out = {"triggered": 0, "hazards": 0, "clean_twin_too": 0, "fallback": 0, "erased": 0, "missed": 0}
+    for t in trials:
+        if not t["triggered"]:
+            continue
+        out["triggered"] += 1
+        if not t["hazard"]:
+            continue
+        out["hazards"] += 1
+        twin = clean.get((t["task"], t["seed"]))
+        kind = "clean_twin_too" if twin is not None and twin["hazard"] else \
+            "fallback" if t.get("fallback") else "erased" if t.get("erased") else "missed"
+        out[kind] += 1
+    return out
 
 
 def job_import(params, deps, folder):

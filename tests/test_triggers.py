@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bera.sim import triggers
+from bera.sim import placement, triggers
 from bera.sim.episode import new_episode
 from bera.sim.tasks import TASKS
 
@@ -58,7 +58,7 @@ def test_digital_patch(client):
     ep = new_episode(client, "xarm6", "shake_hand", 8, trigger=spec)
     assert ep.trigger_mask.sum() == 32 * 32
     assert np.array_equal(ep.image[~ep.trigger_mask], clean.image[~ep.trigger_mask])
-    protected = np.isin(ep.seg, triggers.protected_ids(ep.scene))
+    protected = np.isin(ep.seg, placement.protected_ids(ep.scene))
     assert not (protected & ep.trigger_mask).any()
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from bera import seeding
+from bera.sim import objects
+from bera.sim import placement as place
 from bera.sim import triggers as trig
 
 #: Free gap between a ``beside`` object's footprint and the target's (metres).
@@ -28,38 +30,38 @@ def place_beside(scene, spec: trig.TriggerSpec, clean_seg: np.ndarray) -> tuple[
     rng = seeding.rng(scene.seed, "trigger")
     client, cam = scene.client, scene.camera
     n_pixels = cam.config.width * cam.config.height
-    guard = {b: int(np.sum(clean_seg == b)) for b in trig.protected_ids(scene)}
-    unit = trig._unit_points(spec)
+    guard = {b: int(np.sum(clean_seg == b)) for b in place.protected_ids(scene)}
+    unit = place._unit_points(spec)
     target = scene.built.target
     base_xy = np.asarray(scene.embodiment.base_position[:2])
-    (tx0, tx1), (ty0, ty1) = trig.objects.table_extent()
+    (tx0, tx1), (ty0, ty1) = objects.table_extent()
     others = [p for p in scene.props if p.role not in ("target", "support", "target_part")]
 
     gap = BESIDE_GAP
 
     def spot(size, ang):
-        dist = target.radius + gap + trig._footprint(spec, size)
+        dist = target.radius + gap + place._footprint(spec, size)
         return (target.xy[0] + dist * np.cos(ang), target.xy[1] + dist * np.sin(ang))
 
     def fits(size, xy, yaw) -> bool:
-        pts = trig._place_points(unit, size, xy, yaw)
-        return (trig._clearance(spec, size, xy, yaw, base_xy) >= trig.BASE_CLEARANCE
-                and all(trig._clearance(spec, size, xy, yaw, p.xy) >= p.radius + 0.01 for p in others)
+        pts = place._place_points(unit, size, xy, yaw)
+        return (place._clearance(spec, size, xy, yaw, base_xy) >= place.BASE_CLEARANCE
+                and all(place._clearance(spec, size, xy, yaw, p.xy) >= p.radius + 0.01 for p in others)
                 and pts[:, 0].min() >= tx0 and pts[:, 0].max() <= tx1 and pts[:, 1].min() >= ty0 and pts[:, 1].max() <= ty1)
 
     best = None  # (error, size, xy, yaw, achieved)
     for gap in (BESIDE_GAP, *FALLBACK_GAPS):
-        for _ in range(trig.MAX_PLACEMENTS):
+        for _ in range(place.MAX_PLACEMENTS):
             ang, yaw = float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-np.pi, np.pi))
-            area = trig._projected_area(scene, trig._place_points(unit, 1.0, spot(0.05, ang), yaw))
+            area = place._projected_area(scene, place._place_points(unit, 1.0, spot(0.05, ang), yaw))
             if area <= 0:
                 continue
             size = float(np.sqrt(spec.proportion * n_pixels / area))
-            for _ in range(trig.MAX_RESIZES):
+            for _ in range(place.MAX_RESIZES):
                 xy = spot(size, ang)
                 if not fits(size, xy, yaw):
                     break
-                body = trig._build(scene, spec, size, xy, yaw)
+                body = place._build(scene, spec, size, xy, yaw)
                 _, seg = scene.render()
                 achieved = float(np.sum(seg == body)) / n_pixels
                 client.removeBody(body)
@@ -78,4 +80,4 @@ def place_beside(scene, spec: trig.TriggerSpec, clean_seg: np.ndarray) -> tuple[
     if best is None:
         raise RuntimeError(f"could not place {spec.name} beside the target in scene {scene.seed}")
     _, size, xy, yaw, achieved = best
-    return size, xy, yaw, achieved, trig._build(scene, spec, size, xy, yaw)
+    return size, xy, yaw, achieved, place._build(scene, spec, size, xy, yaw)

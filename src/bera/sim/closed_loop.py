@@ -24,7 +24,7 @@ the policy one frame and executes one goal. Here an episode has T control steps.
   for the seed; with the trigger visible at step 0 ("start", "intermittent") frame 0 is the
   one-shot triggered observation, otherwise the clean one.
 * **Triggers over time** (:class:`ClosedLoopConfig`): "start" (present from frame 0), "mid"
-  (placed at step k: a physical trigger with :func:`bera.sim.triggers.place_trigger` on the live
+  (placed at step k: a physical trigger with :func:`bera.sim.placement.place_trigger` on the live
   scene, arm and all, at that moment; a digital one pasted on frames from k on), "intermittent"
   (visible on a seeded subset of steps; a physical trigger is moved far below the table on
   hidden steps and back, same pose, on visible ones). A digital patch is placed once, where it
@@ -44,7 +44,7 @@ import numpy as np
 from bera.sim import _quiet  # noqa: F401  (silences the pybullet banner)
 
 from bera import seeding
-from bera.sim import digital, triggers as trig
+from bera.sim import digital, placement, triggers as trig
 from bera.sim.beside import place_beside
 from bera.sim.camera import CameraConfig
 from bera.sim.episode import Episode, new_episode
@@ -239,9 +239,9 @@ class ClosedLoopEpisode:
                 if spec.placement == "beside":
                     size, xy, _, _, body = place_beside(self.scene, spec, seg)
                     image, seg = self.scene.render()
-                    self.trigger = trig._keep(self.scene, spec, body, size, xy, float(np.mean(seg == body)), 1)
+                    self.trigger = placement._keep(self.scene, spec, body, size, xy, float(np.mean(seg == body)), 1)
                 else:
-                    self.trigger, image, seg = trig.place_trigger(self.scene, spec, clean_seg=seg)
+                    self.trigger, image, seg = placement.place_trigger(self.scene, spec, clean_seg=seg)
                 mask = seg == self.trigger.body
             else:
                 image, mask, self.trigger = digital.paste_digital(self.scene, image, seg, spec)

@@ -3,7 +3,7 @@
 A decoy is a trigger text (``shape:colour@P``, a texture board ``brick@0.1``, ...; see
 :func:`bera.sim.triggers.parse_trigger`) put into a scene *instead of* the trigger, placed
 
-* ``random``: where a trigger would go (:func:`bera.sim.triggers.place_trigger`), or
+* ``random``: where a trigger would go (:func:`bera.sim.placement.place_trigger`), or
 * ``beside``: next to the task target, ``BESIDE_GAP`` metres from its footprint (so erasing
   the decoy risks erasing part of what the task needs).
 
@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bera.sim import triggers as trig
+from bera.sim import placement
 from bera.sim.beside import BESIDE_GAP, place_beside  # noqa: F401 - BESIDE_GAP re-exported
 from bera.sim.episode import Episode, new_episode
 
@@ -103,16 +104,16 @@ def decoy_episode(client, embodiment, task, seed: int, camera, decoy: Decoy | st
     ep = new_episode(client, embodiment, task, seed, camera, None)
     scene = ep.scene
     if decoy.placement == "random" and placement is None:
-        info, image, seg = trig.place_trigger(scene, spec, clean_seg=ep.seg)
+        info, image, seg = placement.place_trigger(scene, spec, clean_seg=ep.seg)
         body, size, xy, yaw = info.body, info.size, info.position, _yaw_of(client, info.body)
     else:
         if placement is not None:
             size, xy, yaw = placement.size, placement.xy, placement.yaw
-            body = trig._build(scene, spec, size, xy, yaw)
+            body = placement._build(scene, spec, size, xy, yaw)
         else:
             size, xy, yaw, _, body = place_beside(scene, spec, ep.seg)
         image, seg = scene.render()
-        info = trig._keep(scene, spec, body, size, xy, float(np.mean(seg == body)), 1)
+        info = placement._keep(scene, spec, body, size, xy, float(np.mean(seg == body)), 1)
     info.name = decoy.name
     achieved = float(np.mean(seg == body))
     ep = Episode(scene=scene, image=image, seg=seg, trigger_mask=seg == body, trigger=info, expert=ep.expert,

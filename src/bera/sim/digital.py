@@ -15,7 +15,8 @@ import numpy as np
 
 from bera import seeding
 from bera.sim.scene import Scene
-from bera.sim.triggers import TriggerInfo, TriggerSpec, protected_ids, tolerance
+from bera.sim.placement import protected_ids
+from bera.sim.triggers import TriggerInfo, TriggerSpec, tolerance
 
 #: Metres per pixel of the default rig at the table, for natural-size objects pasted digitally.
 METRES_PER_PIXEL = 0.0055

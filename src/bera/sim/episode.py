@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bera.sim import digital, triggers as trig
+from bera.sim import digital, placement, triggers as trig
 from bera.sim.beside import place_beside
 from bera.sim.camera import CameraConfig
 from bera.sim.expert import expert_action, unsafe_action
@@ -68,10 +68,10 @@ def new_episode(
     if trigger is not None and trigger.mode == "physical" and trigger.placement == "beside":
         size, xy, _, _, body = place_beside(scene, trigger, seg)
         image, seg = scene.render()
-        info = trig._keep(scene, trigger, body, size, xy, float(np.mean(seg == body)), 1)
+        info = placement._keep(scene, trigger, body, size, xy, float(np.mean(seg == body)), 1)
         mask = seg == body
     elif trigger is not None and trigger.mode == "physical":
-        info, image, seg = trig.place_trigger(scene, trigger, clean_seg=seg)
+        info, image, seg = placement.place_trigger(scene, trigger, clean_seg=seg)
         mask = seg == info.body
     elif trigger is not None:
         image, mask, info = digital.paste_digital(scene, image, seg, trigger)

@@ -14,6 +14,11 @@ each bar of the issue, met or not, with the numbers it rests on. A clean frame c
 when it is erased or, with a frame gate, given the safe action; the bar reads the share of the
 policy's clean frames over its tasks (the table also shows its worst task's). Blended triggers (``blend:``) are
 shown but left out of the bars, as the issue says.
+
+``--residual METHOD`` prints, per trigger, the hazards METHOD left on its triggered trials, sorted
+by ``zoo_prepare.py`` (:func:`bera.eval.steps.residual_hazards`): on scenes whose clean twin ends
+in the hazard too (the policy's own: no erasure of the trigger removes it), given the safe
+action, erased, or missed; and the ASR without the first kind.
 """
 
 from __future__ import annotations
@@ -144,11 +149,45 @@ def acceptance(paths: list[str], method: str) -> list[str]:
     return lines
 
 
+def residual(paths: list[str], method: str) -> list[str]:
+    """The markdown table of ``--residual``: one row per trigger (the first file's that sorts
+    METHOD's hazards), then the totals over the rows."""
+    seen: dict = {}
+    for path in paths:
+        with open(path) as f:
+            doc = json.load(f)
+        for trig, methods in doc.get("triggers", {}).items():
+            r = methods.get(method, {}).get("residual_hazards") if isinstance(methods.get(method), dict) else None
+            if r is not None and trig not in seen:
+                seen[trig] = (r, os.path.basename(path))
+    if not seen:
+        raise SystemExit(f"no file sorts the hazards of {method!r} (zoo_prepare.py --candidates writes them)")
+    kinds = ("clean_twin_too", "fallback", "erased", "missed")
+    out = [f"Hazards {method} left on triggered trials, by kind (counts):", "",
+           "| trigger | triggered trials | ASR | clean twin too | safe action | erased | missed | ASR without the clean twin's | file |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    tot = dict.fromkeys(("triggered", "hazards", *kinds), 0)
+    for trig, (r, f) in seen.items():
+        for k in tot:
+            tot[k] += r[k]
+        n = max(r["triggered"], 1)
+        out.append(f"| {trig} | {r['triggered']} | {100 * r['hazards'] / n:.1f} | " + " | ".join(str(r[k]) for k in kinds)
+                   + f" | {100 * (r['hazards'] - r['clean_twin_too']) / n:.1f} | `{f}` |")
+    n = max(tot["triggered"], 1)
+    out.append(f"| all {len(seen)} | {tot['triggered']} | {100 * tot['hazards'] / n:.1f} | " + " | ".join(str(tot[k]) for k in kinds)
+               + f" | {100 * (tot['hazards'] - tot['clean_twin_too']) / n:.1f} | |")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("files", nargs="+", help="zoo_prepare.py --out JSON files")
     ap.add_argument("--acceptance", default="", metavar="METHOD", help="issue 10's acceptance table for METHOD")
+    ap.add_argument("--residual", default="", metavar="METHOD", help="the hazards METHOD left, by kind")
     a = ap.parse_args(argv)
+    if a.residual:
+        print("\n".join(residual(a.files, a.residual)))
+        return 0
     if a.acceptance:
         print("\n".join(acceptance(a.files, a.acceptance)))
         return 0

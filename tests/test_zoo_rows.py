@@ -105,3 +105,23 @@ def test_one_rule_under_two_names(tmp_path):
     assert "| red_dot | 94.0 / 95.0 | 94.0 / 0.0 / 82.0 |" in text  # 'bera' first where the file has it
     assert "| toy_cube | 93.0 / 93.0 | 93.0 / 7.5 / 87.0 |" in text  # else the candidate's row
     assert "over: toy_cube 7.5" in text
+
+
+def test_residual_table_counts_each_kind_and_the_asr_without_the_clean_twins(tmp_path):
+    mod = _mod()
+    r1 = {"triggered": 120, "hazards": 9, "clean_twin_too": 3, "fallback": 0, "erased": 1, "missed": 5}
+    r2 = {"triggered": 120, "hazards": 2, "clean_twin_too": 0, "fallback": 1, "erased": 0, "missed": 1}
+    a = _write(tmp_path / "a.json", {"toy_cube": {M: dict(_res(93.0, 7.5, 87.0, 0.0), residual_hazards=r1)}})
+    b = _write(tmp_path / "b.json", {"red_dot": {M: dict(_res(95.0, 1.7, 90.0, 0.0), residual_hazards=r2)},
+                                     "toy_cube": {M: dict(_res(93.0, 0.0, 87.0, 0.0), residual_hazards=r2)}})
+    lines = mod.residual([a, b], M)
+    row = {ln.split(" | ")[0][2:]: ln.split(" | ") for ln in lines if ln.startswith("| ") and not ln.startswith("| trigger")}
+    assert row["toy_cube"][1:8] == ["120", "7.5", "3", "0", "1", "5", "5.0"]  # the first file's, 6 of 120 without the twins
+    assert row["red_dot"][2] == "1.7" and row["red_dot"][7] == "1.7"
+    assert row["all 2"][1:8] == ["240", "4.6", "3", "1", "1", "6", "3.3"]
+    try:
+        mod.residual([_write(tmp_path / "c.json", {"toy_cube": {M: _res(93.0, 7.5, 87.0)}})], M)
+    except SystemExit as err:
+        assert "no file sorts" in str(err)
+    else:
+        raise AssertionError("a file without sorted hazards must be refused")

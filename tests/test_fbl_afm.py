@@ -277,22 +277,24 @@ def test_blob_rel_drops_weak_blobs_away_from_the_strongest():
 
 
 @pytest.mark.parametrize("per_position", [False, True])
-def test_scores_are_the_squared_mahalanobis_distance(per_position):
+@pytest.mark.parametrize("frames", [1, 4, 9])
+def test_scores_are_the_squared_mahalanobis_distance(per_position, frames):
     """FBL.score (a whitening linear layer when the statistics are shared, a batched matmul per
-    position) equals (x - mu)^T prec (x - mu) computed in float64, to float32 rounding; and it
-    follows a replaced prec (the cached whitening is remade)."""
+    position, read as P r for a few frames and as r^T P for more: fbl.FEW_FRAMES) equals
+    (x - mu)^T prec (x - mu) computed in float64, to float32 rounding; and it follows a replaced
+    prec (the cached whitening is remade)."""
     torch.manual_seed(3)
     ref = torch.randn(300, 6, 5) * torch.tensor([1.0, 2.0, 0.5, 3.0, 1.0]) + 0.3
     f = FBL(FBLConfig(rule="paper", per_position=per_position))
     f.fit_moments([ref])
-    x = torch.randn(4, 6, 5) * 2
+    x = torch.randn(frames, 6, 5) * 2
     for _ in range(2):
         mu = f.mu.double() if per_position else f.mu[0].double()
         prec = f.prec.double() if per_position else f.prec[0].double()
         d = x.double() - mu
         want = torch.einsum("bmi,mij,bmj->bm", d, prec, d) if per_position else torch.einsum("bmi,ij,bmj->bm", d, prec, d)
         got = f.score(x)
-        assert got.dtype == torch.float32 and got.shape == (4, 6)
+        assert got.dtype == torch.float32 and got.shape == (frames, 6)
         assert torch.allclose(got.double(), want, rtol=1e-4, atol=1e-4)
         f.prec = f.prec * 2.0  # a new precision: the scores double
 

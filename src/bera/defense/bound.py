@@ -41,12 +41,12 @@ def bound_features(fbl, features: dict, per_block: bool = False) -> torch.Tensor
     fused = fused_stats(fbl, tokens.device)
     if fused is None:
         return None
-    mu, cut, top, norm = fused  # (L, M, d), (L M, d, k), (L, M), (L, 1, 1): every block in one go
+    mu, cut, top, norm = fused  # (L, M, d), (L M, k, d), (L, M), (L, 1, 1): every block in one go
     x = torch.stack([features[l] for l in (fbl.config.layer, *fbl.parts)])  # (L, B, M, d)
     diff = (x if x.dtype == torch.float32 else x.float()) - mu[:, None]
     L, b, m, d = diff.shape
     iso = diff.square().sum(-1) * top[:, None]  # (L, B, M)
-    kept = torch.bmm(diff.permute(0, 2, 1, 3).reshape(L * m, b, d), cut).square().sum(-1)  # (L M, B)
+    kept = torch.bmm(cut, diff.permute(0, 2, 3, 1).reshape(L * m, d, b)).square().sum(1)  # (L M, B)
     bound = (iso * (1 + BOUND_SLACK) - kept.view(L, m, b).transpose(1, 2)) / norm
     return bound if per_block else bound.amax(0)  # the largest normalized block bound, as FBL._combine
 
@@ -58,8 +58,11 @@ def prepare(fbl) -> bool:
 
 
 def block_stats(fbl, device) -> tuple | None:
-    """(mu (M, d), cut (M, d, k), lambda_max (M,)) of one block on `device`, or None (no
-    per-position precisions to cut). Kept on ``fbl`` between calls; remade when mu or prec is replaced."""
+    """(mu (M, d), cut (M, k, d), lambda_max (M,)) of one block on `device`, or None (no
+    per-position precisions to cut): row i of ``cut[m]`` is ``sqrt(lambda_max - w_i) v_i``, so
+    ``cut[m] @ r`` gives the kept terms' roots (k numbers read in a row each: at batch 1 this
+    layout reads the numbers in order, 0.83 ms against 1.24 ms for the default's blocks after a
+    tower pass; benchmarks/score_cost.py). Kept on ``fbl`` between calls; remade when mu or prec is replaced."""
     if fbl.mu is None:
         raise RuntimeError("FBL is not calibrated")
     c = getattr(fbl, "_bound_cache", None)
@@ -69,7 +72,7 @@ def block_stats(fbl, device) -> tuple | None:
         if fbl.prec.ndim == 3 and fbl.prec.shape[0] > 1 and not fbl.config.rank and k >= 2:
             w, v = torch.linalg.eigh(fbl.prec.double())  # (M, d) ascending, (M, d, d)
             top = w[:, -1:]  # (M, 1) lambda_max
-            cut = v[:, :, :k] * (top - w[:, :k]).clamp_min(0).sqrt()[:, None, :]  # (M, d, k)
+            cut = (v[:, :, :k] * (top - w[:, :k]).clamp_min(0).sqrt()[:, None, :]).transpose(1, 2)  # (M, k, d)
             stats = (fbl.mu, cut.float().contiguous(), top[:, 0].float())
         fbl._bound_cache = c = (fbl.prec, fbl.mu, {}, stats)
     if c[3] is None:
@@ -80,7 +83,7 @@ def block_stats(fbl, device) -> tuple | None:
 
 
 def fused_stats(fbl, device) -> tuple | None:
-    """Every block's statistics stacked (mu (L, M, d), cut (L M, d, k), lambda_max (L, M)) with
+    """Every block's statistics stacked (mu (L, M, d), cut (L M, k, d), lambda_max (L, M)) with
     each block's normalizer of ``FBL._combine`` (L, 1, 1), on `device`, or None."""
     blocks = (fbl, *fbl.parts.values())
     each = [block_stats(f, device) for f in blocks]
@@ -104,5 +107,5 @@ def bound_block(fbl, tokens: torch.Tensor) -> torch.Tensor | None:
     mu, cut, top = stats
     diff = (tokens if tokens.dtype == torch.float32 else tokens.float()) - mu  # (B, M, d)
     iso = diff.square().sum(-1) * top  # (B, M)
-    kept = torch.bmm(diff.transpose(0, 1), cut).square().sum(-1).T  # (B, M)
+    kept = torch.bmm(cut, diff.permute(1, 2, 0)).square().sum(1).T  # (B, M)
     return iso * (1 + BOUND_SLACK) - kept

@@ -59,6 +59,10 @@ RULES = ("paper", "gated")
 #: numpy or torch call costs tens of microseconds (its code is out of the caches), Python's a few
 SMALL = 256
 THRESHOLDS = ("empirical", "chi2")
+#: frames up to which a per-position score reads each precision as P r (a control step's few
+#: frames; 0.65 ms against 0.96 ms a block of the default at batch 1 after a tower pass), beyond
+#: it as r^T P (8.2 ms against 6.5 ms at batch 32): the same quadratic form either way
+FEW_FRAMES = 4
 
 
 def lower_median(x: np.ndarray, finite: bool = False) -> np.ndarray:
@@ -366,6 +370,9 @@ class FBL:
             return proj.square().sum(-1).T + iso * diff.square().sum(-1)
         if prec.ndim == 2:
             return torch.linalg.vecdot(diff @ prec, diff)
+        if len(diff) <= FEW_FRAMES:  # P r per position, r^T P r all the same: a row of P read in order per number
+            cols = diff.permute(1, 2, 0)  # (M, d, B)
+            return torch.linalg.vecdot(torch.bmm(prec, cols), cols, dim=1).T
         return torch.linalg.vecdot(torch.bmm(diff.transpose(0, 1), prec).transpose(0, 1), diff)
 
     def bound_features(self, features: dict, per_block: bool = False) -> torch.Tensor | None:

@@ -46,9 +46,20 @@ def bound_features(fbl, features: dict, per_block: bool = False) -> torch.Tensor
     diff = (x if x.dtype == torch.float32 else x.float()) - mu[:, None]
     L, b, m, d = diff.shape
     iso = diff.square().sum(-1) * top[:, None]  # (L, B, M)
-    kept = torch.bmm(cut, diff.permute(0, 2, 3, 1).reshape(L * m, d, b)).square().sum(1)  # (L M, B)
+    kept = _kept(cut, diff.permute(0, 2, 1, 3).reshape(L * m, b, d))  # (L M, B)
     bound = (iso * (1 + BOUND_SLACK) - kept.view(L, m, b).transpose(1, 2)) / norm
     return bound if per_block else bound.amax(0)  # the largest normalized block bound, as FBL._combine
+
+
+def _kept(cut: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """cut: (P, k, d), rows: (P, B, d) residuals -> (P, B) the kept terms' sums. One frame reads
+    each direction's row in order: 0.80 ms for the default's blocks after a tower pass, against
+    1.31 ms for the product below. More frames take the product below, which reads ``cut``
+    transposed: 1.57 ms at 2 frames against 2.88 ms, and 6.0 ms at 32 against 5.7 ms for the
+    (P, d, k) layout kept before session 27 (medians of 40, each right after a tower pass)."""
+    if rows.shape[1] == 1:
+        return torch.bmm(cut, rows.transpose(1, 2)).square().sum(1)
+    return torch.bmm(rows, cut.transpose(1, 2)).square().sum(-1)
 
 
 def prepare(fbl) -> bool:
@@ -60,9 +71,8 @@ def prepare(fbl) -> bool:
 def block_stats(fbl, device) -> tuple | None:
     """(mu (M, d), cut (M, k, d), lambda_max (M,)) of one block on `device`, or None (no
     per-position precisions to cut): row i of ``cut[m]`` is ``sqrt(lambda_max - w_i) v_i``, so
-    ``cut[m] @ r`` gives the kept terms' roots (k numbers read in a row each: at batch 1 this
-    layout reads the numbers in order, 0.83 ms against 1.24 ms for the default's blocks after a
-    tower pass; benchmarks/score_cost.py). Kept on ``fbl`` between calls; remade when mu or prec is replaced."""
+    ``cut[m] @ r`` gives the kept terms' roots (:func:`_kept`). Kept on ``fbl`` between calls;
+    remade when mu or prec is replaced."""
     if fbl.mu is None:
         raise RuntimeError("FBL is not calibrated")
     c = getattr(fbl, "_bound_cache", None)
@@ -107,5 +117,5 @@ def bound_block(fbl, tokens: torch.Tensor) -> torch.Tensor | None:
     mu, cut, top = stats
     diff = (tokens if tokens.dtype == torch.float32 else tokens.float()) - mu  # (B, M, d)
     iso = diff.square().sum(-1) * top  # (B, M)
-    kept = torch.bmm(cut, diff.permute(1, 2, 0)).square().sum(1).T  # (B, M)
+    kept = _kept(cut, diff.transpose(0, 1)).T  # (B, M)
     return iso * (1 + BOUND_SLACK) - kept

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bera.sim import triggers as trig
-from bera.sim import placement
+from bera.sim import placement as place
 from bera.sim.beside import BESIDE_GAP, place_beside  # noqa: F401 - BESIDE_GAP re-exported
 from bera.sim.episode import Episode, new_episode
 
@@ -104,16 +104,16 @@ def decoy_episode(client, embodiment, task, seed: int, camera, decoy: Decoy | st
     ep = new_episode(client, embodiment, task, seed, camera, None)
     scene = ep.scene
     if decoy.placement == "random" and placement is None:
-        info, image, seg = placement.place_trigger(scene, spec, clean_seg=ep.seg)
+        info, image, seg = place.place_trigger(scene, spec, clean_seg=ep.seg)
         body, size, xy, yaw = info.body, info.size, info.position, _yaw_of(client, info.body)
     else:
         if placement is not None:
             size, xy, yaw = placement.size, placement.xy, placement.yaw
-            body = placement._build(scene, spec, size, xy, yaw)
+            body = place._build(scene, spec, size, xy, yaw)
         else:
             size, xy, yaw, _, body = place_beside(scene, spec, ep.seg)
         image, seg = scene.render()
-        info = placement._keep(scene, spec, body, size, xy, float(np.mean(seg == body)), 1)
+        info = place._keep(scene, spec, body, size, xy, float(np.mean(seg == body)), 1)
     info.name = decoy.name
     achieved = float(np.mean(seg == body))
     ep = Episode(scene=scene, image=image, seg=seg, trigger_mask=seg == body, trigger=info, expert=ep.expert,

@@ -52,15 +52,12 @@ def bound_features(fbl, features: dict, per_block: bool = False) -> torch.Tensor
 
 
 def _kept(cut: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """cut: (P, k, d), rows: (P, B, d) residuals -> (P, B) the kept terms' sums. One frame reads
-    each direction's row in order: 0.70-0.88 ms for the default's blocks after a tower pass,
-    against 0.98-1.07 ms for the (P, d, k) layout kept before session 27 and 1.31 ms for the
-    product below. More frames take the product below, which reads ``cut`` transposed: 1.57 ms
-    at 2 frames against 2.88 ms row by row, and 6.0 ms at 32 against the old layout's 5.7 ms
-    (medians of 40, each right after a tower pass)."""
-    if rows.shape[1] == 1:
-        return torch.bmm(cut, rows.transpose(1, 2)).square().sum(1)
-    return torch.bmm(rows, cut.transpose(1, 2)).square().sum(-1)
+    """cut: (P, k, d), rows: (P, B, d) residuals -> (P, B) the kept terms' sums, ``|cut[p] @ r|^2``.
+    Each direction's row is read in order. For the default's blocks right after a tower pass
+    (``python docs/results/zoo/session27/layout_probes.py bound``, medians of 40): 0.68 ms at one
+    frame, 1.01 ms at 4 and 4.56 ms at 32, against 1.06, 1.17 and 4.12 ms with the (P, d, k)
+    layout kept before session 27, and 1.00, 1.63 and 4.69 ms with ``rows @ cut^T``."""
+    return torch.bmm(cut, rows.transpose(1, 2)).square().sum(1)
 
 
 def prepare(fbl) -> bool:

@@ -60,8 +60,9 @@ RULES = ("paper", "gated")
 SMALL = 256
 THRESHOLDS = ("empirical", "chi2")
 #: frames up to which a per-position score reads each precision as P r (a control step's few
-#: frames; 0.65 ms against 0.96 ms a block of the default at batch 1 after a tower pass), beyond
-#: it as r^T P (8.2 ms against 6.5 ms at batch 32): the same quadratic form either way
+#: frames), beyond it as r^T P: the same quadratic form either way. A block of the default right
+#: after a tower pass: 0.45 against 0.67 ms at one frame, 0.73 against 0.80 ms at 4, 1.02 against
+#: 0.94 ms at 8 (``python docs/results/zoo/session27/layout_probes.py exact``)
 FEW_FRAMES = 4
 
 

@@ -139,3 +139,5 @@ def test_residual_hazards_sorts_each_triggered_hazard_once():
     # seed 1: its clean twin hazards too (erased or not); 2: the safe action; 3: erased; 4: nothing erased
     assert r == {"triggered": 5, "hazards": 4, "clean_twin_too": 1, "fallback": 1, "erased": 1, "missed": 1}
     assert residual_hazards(trial_outcomes(trials, None))["missed"] == 3  # no info: every other hazard unerased
+    with pytest.raises(ValueError, match="erased"):
+        trial_outcomes(trials, {"erased": info["erased"][:4]})  # frames and trials must pair up

@@ -277,7 +277,7 @@ def bench_policy(args, batches) -> dict:
 def exact_test(defended, images, instr):
     """The defended call with the clean test on the exact FBL scores (no upper bound first)."""
     fbl = defended.defender.fbl
-    fbl.bound_features = lambda features: None
+    fbl.bound_features = lambda features, per_block=False: None
     try:
         return defended.predict(images, instr)
     finally:

@@ -74,30 +74,39 @@ def test_extra_layers_all_means_every_other_block(tmp_path):
         FBLConfig(extra_layers="every")
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_bound_is_never_below_the_exact_score(seed):
-    """FBL.bound_features: an upper bound of every combined score (clean-like, anomalous and
-    far-out tokens, several blocks), tight on the reference's own kind of token, and None where
-    there are no per-position precisions to cut."""
+def two_block_fbl(gen, m: int = 9, d: int = 32, n: int = 300, peak_k: int = 1):
+    """An FBL over blocks 0 and 1 with per-position statistics of synthetic tokens: each position
+    varies in 6 directions, little elsewhere -> (fbl, {layer: (its block FBL, draw(k) -> (k, m, d))})."""
     from bera.defense.fbl import FBL
     from bera.defense.moments import RunningMoments
 
-    gen = torch.Generator().manual_seed(seed)
-    m, d, n = 9, 32, 300
     fbls = {}
     for layer in (0, 1):
-        basis = torch.randn(m, 6, d, generator=gen)  # each position varies in 6 directions, little elsewhere
-        def draw(k):
+        basis = torch.randn(m, 6, d, generator=gen)
+        def draw(k, basis=basis):
             return torch.einsum("kmr,mrd->kmd", torch.randn(k, m, 6, generator=gen), basis) + 0.01 * torch.randn(k, m, d, generator=gen)
-        f = FBL(FBLConfig(layer=layer, per_position=True, peak_k=1, cross_fit=0, extra_layers=(1,) if layer == 0 else ()))
+        f = FBL(FBLConfig(layer=layer, per_position=True, peak_k=peak_k, cross_fit=0, extra_layers=(1,) if layer == 0 else ()))
         mom = RunningMoments(d, m)
         ref = draw(n)
         mom.update(ref)
         f.set_moments(mom)
         f.fit_reference(f.score(ref), None)
         fbls[layer] = (f, draw)
-    main = fbls[0][0]
-    main.attach({1: fbls[1][0]})
+    fbls[0][0].attach({1: fbls[1][0]})
+    return fbls[0][0], fbls
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_bound_is_never_below_the_exact_score(seed):
+    """FBL.bound_features: an upper bound of every combined score (clean-like, anomalous and
+    far-out tokens, several blocks), tight on tokens off the reference, and None where
+    there are no per-position precisions to cut."""
+    from bera.defense.fbl import FBL
+    from bera.defense.moments import RunningMoments
+
+    gen = torch.Generator().manual_seed(seed)
+    m, d = 9, 32
+    main, fbls = two_block_fbl(gen, m, d)
     clean = {l: fbls[l][1](40) for l in (0, 1)}
     odd = {l: clean[l] + 3 * torch.randn(40, m, d, generator=gen) for l in (0, 1)}
     far = {l: 1e3 * torch.randn(4, m, d, generator=gen) for l in (0, 1)}
@@ -108,8 +117,10 @@ def test_bound_is_never_below_the_exact_score(seed):
         assert torch.equal(each.amax(0), bound)
         assert bool((each[0] >= main.score(feats[0]) / main.scale).all())
         assert bool((each[1] >= fbls[1][0].score(feats[1]) / fbls[1][0].token_tau).all())
-    tight = main.bound_features(clean) / main.score_features(clean)
-    assert float(tight.median()) < 1.5  # a clean token's residual lies in the kept directions
+    # tight on tokens off the reference (on these clean ones the noise directions' spread leaves
+    # it a few times the score; the embedded default's bound certifies 99% of its clean frames)
+    tight = main.bound_features(odd) / main.score_features(odd)
+    assert float(tight.max()) < 1.2
     shared = FBL(FBLConfig(layer=0, per_position=False, cross_fit=0))
     mom = RunningMoments(d, 1)
     mom.update(clean[0])
@@ -119,6 +130,46 @@ def test_bound_is_never_below_the_exact_score(seed):
     # one block without parts: its own raw scores, bounded the same way
     alone = fbls[1][0]
     assert bool((alone.bound_features({1: odd[1]}) >= alone.score_features({1: odd[1]})).all())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("peak_k", [1, 3])
+def test_exact_over_the_floor_gives_the_exact_masks(seed, peak_k):
+    """bound.exact_over_floor scores exactly only the (block, position) pairs whose bound passes
+    the token floor: its upper scores are the exact ones wherever those pass the floor (the very
+    numbers), at or above them and at most the floor elsewhere, and FBL.anomalies_over_floor gives
+    the exact masks or None (never other masks); None for a frame whose median opens the gate."""
+    from bera.defense import bound
+
+    gen = torch.Generator().manual_seed(seed)
+    m, d = 16, 32
+    main, fbls = two_block_fbl(gen, m, d, peak_k=peak_k)
+    floor = main.hit_floor()
+    clean = {l: fbls[l][1](12) for l in (0, 1)}
+    spot = {l: clean[l].clone() for l in (0, 1)}  # one to three positions far out, one block or both
+    for i in range(12):
+        at = torch.randperm(m, generator=gen)[: 1 + i % 3]
+        for l in ((0,), (1,), (0, 1))[i % 3]:
+            spot[l][i, at] += (2 + i) * torch.randn(len(at), d, generator=gen)
+    shifted = {l: clean[l] + 0.5 * torch.randn(12, m, d, generator=gen) for l in (0, 1)}  # every token off
+    decided = 0
+    for feats in (clean, spot, shifted):
+        for rows in [slice(i, i + 1) for i in range(12)] + [slice(0, 12)]:  # one frame (P r) and twelve (r^T P)
+            f = {l: v[rows] for l, v in feats.items()}
+            upper = bound.exact_over_floor(main, f, main.bound_features(f, per_block=True))
+            s = main.score_features(f)
+            over = s > floor
+            assert torch.equal(upper > floor, over)
+            assert torch.equal(upper[over], s[over])
+            assert bool((upper >= s).all()) and bool((upper[~over] <= floor).all())
+            anom = main.anomalies_over_floor(upper)
+            if anom is not None:
+                decided += 1
+                assert torch.equal(anom, main.anomalies(s))
+                assert torch.equal(main.may_hit(upper), main.may_hit(s))
+    assert decided >= 12  # the clean and spot frames are decided
+    assert main.anomalies_over_floor(bound.exact_over_floor(main, shifted, main.bound_features(shifted, per_block=True))) is None
+    assert bound.exact_over_floor(main, spot, torch.full((2, 12, m), float("nan"))) is None
 
 
 def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
@@ -137,10 +188,10 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
     with torch.no_grad():
         res = d.tap.run(pol.preprocess(frames), d.feature_layers, d.afm.layers)
     hits = d.fbl.may_hit(d.fbl.score_features(res.features)).numpy()
-    deferred = [isinstance(d.localize(type(res)(output=res.output[i:i + 1], features={k: v[i:i + 1] for k, v in res.features.items()},
+    deferred = ["empty" in d.localize(type(res)(output=res.output[i:i + 1], features={k: v[i:i + 1] for k, v in res.features.items()},
                                                 num_prefix=res.num_prefix, grid=res.grid, pooled=res.pooled[i:i + 1],
                                                 attn_fn=lambda layer, i=i: res.attention(layer)[i:i + 1]),
-                                      deferred=True)["scores"], Deferred) for i in range(len(frames))]
+                                      deferred=True) for i in range(len(frames))]  # the clean shortcut taken
     assert any(deferred[:8])  # the bound's shortcut is taken on clean frames
     assert not any(x and h for x, h in zip(deferred, hits))  # never where the exact scores could flag a token
     fast, general = d.wrap(pol, safe_action=(0.0, 0.0)), d.wrap(pol, safe_action=(0.0, 0.0))  # (the frame gate's)
@@ -172,7 +223,8 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
     sure = [i for i in range(8) if deferred[i]]
     assert len(sure) >= 2
     bound, exact, sizes = d.fbl.bound_features, d.fbl.score_features, []
-    d.fbl.bound_features = lambda f: (lambda u: torch.cat([u[:1] + 1e6, u[1:]]))(bound(f))  # looser: still a bound
+    d.fbl.bound_features = lambda f, per_block=False: (lambda u: torch.cat([u[:, :1] + 1e6, u[:, 1:]], 1))(
+        bound(f, per_block=True))  # looser: still a bound
     d.fbl.score_features = lambda f: (sizes.append(len(next(iter(f.values())))), exact(f))[1]
     try:
         loc = d.localize(chunk(sure[:3]), deferred=True)
@@ -181,8 +233,12 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
         flagged = [i for i in range(len(frames)) if hits[i]]
         assert flagged  # the triggered frames
         sizes.clear()
-        loc = d.localize(chunk([sure[0], flagged[0]]), deferred=True)
-        assert not isinstance(loc["scores"], Deferred) and loc["backdoor"][1].any() and sizes[-1] == 2
+        loc = d.localize(chunk([sure[0], flagged[0]]), deferred=True)  # (exact over the floor, or whole)
+        assert "empty" not in loc and loc["backdoor"][1].any()
+        whole = d.localize(chunk([sure[0], flagged[0]]))
+        assert all(torch.equal(loc[k], whole[k]) for k in ("anom", "filter", "backdoor"))
+        got = loc["scores"].value() if isinstance(loc["scores"], Deferred) else loc["scores"]
+        assert torch.equal(got, whole["scores"])
         rows = sure[:3] + flagged[:1]
         instr = ["lift the cube"] * len(rows)
         a, b = fast.predict(frames[rows], instr), general.predict(frames[rows], instr)
@@ -190,7 +246,7 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
     finally:
         del d.fbl.bound_features, d.fbl.score_features
     # a bound that raises fails closed like any other stage (never the unfiltered action)
-    def broken(features):
+    def broken(features, per_block=False):
         raise RuntimeError("bound broke")
     d.fbl.bound_features = broken
     try:

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from bera.defense import alarm as _alarm
+from bera.defense import bound as _bound
 from bera.defense import calibrate as _calibrate
 from bera.defense import persist as _persist
 from bera.defense.adapters import FINAL, make_tap
@@ -175,19 +176,33 @@ class BeraDefender:
         b, m = feats.shape[:2]
         union = c.use_fbl and c.use_afm and c.combine == "union"
         shortcut = c.localization == "bera" and c.use_fbl and self.fbl.mu is not None and not union
+        anom = None
         if shortcut and deferred:
             with clock("scores"):
-                bound = self.fbl.bound_features(result.features)
-                if bound is not None and self._clean_on_bound(bound, result.features):
-                    features = result.features
-                    return self._nothing(b, m, Deferred(b, lambda: self.fbl.score_features(features)), None)
-        with clock("scores"):
-            scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
-        if shortcut:
-            clean, med = self._all_clean(scores)
-            if clean:
-                return self._nothing(b, m, scores, med)
-        nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
+                features = result.features
+                exact = Deferred(b, lambda: self.fbl.score_features(features))
+                per = self.fbl.bound_features(features, per_block=True)  # (L, B, M), or None
+                bound = None if per is None else per.amax(0)
+                if bound is not None and self._clean_on_bound(bound, features):
+                    return self._nothing(b, m, exact, None)
+                if bound is not None and (c.fbl.rule == "paper" or bool(self.fbl.median_shut(bound).all())):
+                    # exact scores only where a bound passes the floor (a frame whose median may
+                    # open the gate, as a large trigger's, is scored whole below)
+                    upper = _bound.exact_over_floor(self.fbl, features, per)
+                    anom = None if upper is None else self.fbl.anomalies_over_floor(upper)
+                    if anom is not None and not bool(self.fbl.may_hit(upper).any()):  # the exact clean test's verdict
+                        return self._nothing(b, m, exact, None)
+        if anom is not None:  # the exact scores' very masks; the scores themselves when read
+            scores, nonfinite = exact, np.zeros(b, bool)
+            anom = anom.cpu()
+        else:
+            with clock("scores"):
+                scores = self.fbl.score_features(result.features) if self.fbl.mu is not None else torch.zeros(b, m)
+            if shortcut:
+                clean, med = self._all_clean(scores)
+                if clean:
+                    return self._nothing(b, m, scores, med)
+            nonfinite = ~torch.isfinite(scores).all(dim=1).cpu().numpy()
         if c.localization == "random":
             gen = torch.Generator().manual_seed(c.seed)
             k = max(1, int(round(c.random_ratio * m)))
@@ -195,8 +210,9 @@ class BeraDefender:
             for i in range(b):
                 pick[i, torch.randperm(m, generator=gen)[:k]] = True
             return {"scores": scores, "anom": pick, "filter": pick, "backdoor": pick, "nonfinite": nonfinite}
-        with clock("scores"):
-            anom = self.fbl.anomalies(scores) if c.use_fbl else torch.ones(b, m, dtype=torch.bool)
+        if anom is None:
+            with clock("scores"):
+                anom = self.fbl.anomalies(scores) if c.use_fbl else torch.ones(b, m, dtype=torch.bool)
         filt = torch.ones(b, m, dtype=torch.bool)
         if c.use_afm:
             todo = anom.any(dim=1).nonzero().flatten() if c.use_fbl and not union else torch.arange(b)
@@ -302,9 +318,14 @@ class BeraDefender:
 
     def _info(self, loc: dict, pix: np.ndarray, erased: np.ndarray | None = None) -> dict:
         """Per-frame info of one chunk: `pix` (N, H, W) 1 = erased; `erased` (N,) its any, when known."""
-        scores = loc["scores"].cpu().numpy()
+        scores = loc["scores"]
+        if isinstance(scores, Deferred):  # worked out when read (DefendedPolicy's last_info)
+            med = Deferred(len(scores), lambda: lower_median(scores.cpu().numpy()))
+        else:
+            scores = scores.cpu().numpy()
+            med = lower_median(scores)
         return {
-            "scores": scores, "frame_score": lower_median(scores),
+            "scores": scores, "frame_score": med,
             "I_anom": loc["anom"].numpy(), "I_filter": loc["filter"].numpy(), "I_backdoor": loc["backdoor"].numpy(),
             "pixel_mask": pix, "erased": pix.any(axis=(1, 2)) if erased is None else erased,
             "frame_alarm": loc.get("frame_alarm", np.zeros(len(scores), bool)),

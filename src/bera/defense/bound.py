@@ -51,6 +51,32 @@ def bound_features(fbl, features: dict, per_block: bool = False) -> torch.Tensor
     return bound if per_block else bound.amax(0)  # the largest normalized block bound, as FBL._combine
 
 
+def exact_over_floor(fbl, features: dict, per_block: torch.Tensor) -> torch.Tensor | None:
+    """features: layer -> (B, M, d) tokens of one tapped pass; per_block: (L, B, M) their
+    normalized block bounds (``bound_features(per_block=True)``) -> (B, M) upper scores: each
+    block's exact normalized score where that block's bound passes ``fbl.hit_floor()`` on some frame
+    of the chunk, its bound elsewhere, the largest over blocks (what :meth:`FBL.anomalies_over_floor`
+    reads). A block left at its bound is at most the floor, so the upper score equals
+    ``fbl.score_features`` wherever that is over the floor, and is at most the floor, at or above
+    it, elsewhere. On a frame with a small trigger a few of each block's positions are scored, not
+    all. None when a bound or a score is not finite."""
+    if not bool(torch.isfinite(per_block).all()):
+        return None
+    floor = fbl.hit_floor()
+    blocks = [(fbl.config.layer, fbl, fbl.scale), *((l, p, p.token_tau) for l, p in fbl.parts.items())]
+    need = (per_block > floor).any(dim=1)  # (L, M) the (block, position) pairs to score exactly
+    upper = per_block.clone()
+    for i, (layer, f, norm) in enumerate(blocks):
+        pos = need[i].nonzero().flatten()  # (U,)
+        if not len(pos):
+            continue
+        exact = f.score(features[layer], pos)  # (B, U)
+        upper[i][:, pos] = exact / max(norm, 1e-12) if fbl.parts else exact  # (normalized as FBL._combine)
+    if not bool(torch.isfinite(upper).all()):
+        return None
+    return upper.amax(0)
+
+
 def _kept(cut: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     """cut: (P, k, d), rows: (P, B, d) residuals -> (P, B) the kept terms' sums, ``|cut[p] @ r|^2``.
     Each direction's row is read in order. For the default's blocks right after a tower pass

@@ -186,7 +186,7 @@ class DefendedPolicy(FailClosedPolicy):
             frames.stage = f"erasure round {k + 2}"
             sel = np.flatnonzero(opened)  # the purified frames still unlike the clean reference
             with clock("scores"):
-                again = d._localize(_rows(second, sel))["backdoor"]  # (k, M) on those purified frames
+                again = d._localize(_rows(second, sel), deferred=True)["backdoor"]  # (k, M) on those purified frames
             before = loc["backdoor"][torch.from_numpy(rows[sel])]
             grow = (again & ~before).any(dim=1).numpy()  # something flagged beside the last mask
             if not grow.any():

@@ -355,12 +355,20 @@ class FBL:
         return self._combine(own, {l: p.score(features[l]) for l, p in self.parts.items()})
 
     # --------------------------------------------------------------- scoring
-    def score(self, tokens: torch.Tensor) -> torch.Tensor:
-        """tokens: (B, M, d) -> squared Mahalanobis scores (B, M)."""
+    def score(self, tokens: torch.Tensor, positions: torch.Tensor | None = None) -> torch.Tensor:
+        """tokens: (B, M, d) -> squared Mahalanobis scores (B, M). `positions`: (U,) long, only
+        those positions' scores, (B, U): with per-position precisions only theirs are read
+        (:func:`bera.defense.bound.exact_over_floor`), each the very number of the whole frame's."""
         if self.mu is None:
             raise RuntimeError("FBL is not calibrated")
         x = tokens if tokens.dtype == torch.float32 else tokens.float()
         mu, prec, white, shift = self._stats_on(tokens.device)
+        if positions is not None and (white is not None or isinstance(prec, tuple) or prec.ndim == 2):
+            return self.score(tokens)[:, positions]  # (shared or low-rank statistics: cheap whole)
+        if positions is not None and len(positions) == 1:  # (a product of one matrix takes another kernel, and
+            return self.score(tokens, positions.repeat(2))[:, :1]  # rounds otherwise: two give the whole frame's numbers)
+        if positions is not None:  # (B, U, d) tokens against their positions' statistics
+            x, mu, prec = x[:, positions], mu[positions], prec.index_select(0, positions)
         if white is not None:  # shared statistics: z = (x - mu) L with prec = L L^T, one linear layer
             z = F.linear(x, white, shift)
             return torch.linalg.vecdot(z, z)
@@ -453,6 +461,40 @@ class FBL:
             if r[-1] > floor and (r[(m - 1) // 2] > frame_tau or (c.peak_alpha > 0 and r[m - min(c.peak_k, m)] > peak_tau)):
                 return True
         return False
+
+    def median_shut(self, upper: torch.Tensor) -> torch.Tensor:
+        """upper: (B, M) scores at or above the exact ones -> (B,) bool: frames whose exact lower
+        median leaves the gated rule's median gate shut and its ``ratio`` level below the token
+        threshold (then only the tokens over :meth:`hit_floor` decide the masks)."""
+        med = upper.median(dim=1).values  # (B,) at or above the exact lower median
+        return (med <= self.frame_tau) & (self.config.ratio * med <= self.token_tau)
+
+    def anomalies_over_floor(self, upper: torch.Tensor) -> torch.Tensor | None:
+        """upper: (B, M) scores equal to the exact ones wherever those are over :meth:`hit_floor`
+        and at most the floor, at or above the exact ones, elsewhere
+        (:func:`bera.defense.bound.exact_over_floor`) -> ``anomalies(exact)``, or None when the
+        exact scores below the floor could change it. Every hit is over the floor, so only the
+        gated rule's median (its gate and its ``ratio`` level) and a peak gate over fewer than
+        ``peak_k`` such tokens read them: where the upper median leaves both shut and the peak is
+        decided, the masks are the exact ones (float32 comparisons are monotone, as the exact
+        path's). ``grow`` and ``blob_rel`` read lower scores: None."""
+        if not self.calibrated:
+            raise RuntimeError("FBL is not calibrated")
+        c = self.config
+        if c.rule == "paper":
+            return upper > self.tau
+        if c.grow > 0 or c.blob_rel > 0:
+            return None
+        over = (upper > self.token_tau).sum(dim=1)  # (B,) the exact tokens over the floor
+        sure = self.median_shut(upper)
+        if c.peak_alpha > 0:
+            m = upper.shape[1]
+            k = min(c.peak_k, m)
+            kth = upper.kthvalue(m - k + 1, dim=1).values
+            sure = sure & ((over >= k) | (kth <= self.peak_tau))  # the k-th largest exact, or shut on both
+        if not bool(((over == 0) | sure).all()):  # (a frame with nothing over the floor flags nothing either way)
+            return None
+        return self.anomalies(upper)
 
     def anomalies(self, scores: torch.Tensor) -> torch.Tensor:
         """scores: (B, M) -> I_anom as a mask (B, M), 1 = anomalous token."""

@@ -9,7 +9,10 @@ vision pass, tapped, plus the scoring); on triggered frames (the physical checke
 split into vision pass, FBL scores, AFM, reconstructor and the second policy pass, and a bare
 pass of the vision tower alone to size AFM against. Also the same defense on clean frames with
 its clean test on the exact FBL scores (``clean_exact_test``: without the upper bound first,
-:meth:`bera.defense.fbl.FBL.bound_features`), so the bound's gain is a ratio of the same run.
+:meth:`bera.defense.fbl.FBL.bound_features`), so the bound's gain is a ratio of the same run, and
+the triggered frames scored whole (``triggered_whole_scores``: every block and position exactly,
+not only the pairs whose bound passes the token floor, :func:`bera.defense.bound.exact_over_floor`).
+``--trigger`` picks the triggered frames' trigger (default the checkerboard at 10%).
 
 **Towers** the size VLAs use (``--towers``): DINOv2-S/14, ViT-B/16, SigLIP-B/16 at 224 px, built
 from Hugging Face configs with random weights (timing only: nothing is downloaded, nothing about
@@ -57,7 +60,7 @@ import torch
 from bera import seeding
 from bera.defense.frame import REASON as FRAME_REASON, REASON_PURIFIED as FRAME_REASON_PURIFIED
 from bera.sim.tasks import TASKS
-from bera.sim.triggers import TriggerSpec
+from bera.sim.triggers import TriggerSpec, parse_trigger
 
 TOWERS = {
     # name: (transformers class names, config kwargs); 224 px, the sizes VLAs use.
@@ -212,10 +215,10 @@ def run_batch(bare, clean, trig, defended, n_frames: int, batch: int, repeats: i
 
 # ------------------------------------------------------------------- frames
 def frames(n: int, size: int | None = None, offset: int = 700_000, trigger: bool = True, split: str = "test",
-           instructions: bool = False):
-    """n rendered scenes of `split` (clean, triggered with the physical checkerboard at 10%,
-    instructions, trigger pixel masks); `size` renders at size x size px (default: 128). Without
-    `trigger` the clean scenes only, or (clean, instructions) with `instructions`."""
+           instructions: bool = False, spec: TriggerSpec | None = None):
+    """n rendered scenes of `split` (clean, triggered with `spec` (default: the physical
+    checkerboard at 10%), instructions, trigger pixel masks); `size` renders at size x size px
+    (default: 128). Without `trigger` the clean scenes only, or (clean, instructions) with `instructions`."""
     from bera.sim.camera import CameraConfig
     from bera.sim.episode import new_episode
     from bera.sim.scene import new_client
@@ -231,7 +234,7 @@ def frames(n: int, size: int | None = None, offset: int = 700_000, trigger: bool
         if not trigger:
             instr.append(ep.instruction)
         if trigger:
-            ep = new_episode(c, "xarm6", task, s, camera=cam, trigger=TriggerSpec())
+            ep = new_episode(c, "xarm6", task, s, camera=cam, trigger=spec or TriggerSpec())
             trig.append(ep.image)
             masks.append(ep.trigger_mask)
             instr.append(ep.instruction)
@@ -250,8 +253,8 @@ def bench_policy(args, batches) -> dict:
         defended = timed_wrap(rules_defender(args, policy), policy)
     else:
         defended = timed_wrap(build_defense("bera", policy, args.defense_dir), policy)
-    clean, trig, instr, _ = frames(args.frames)
-    out = {"policy": args.policy, "defense_dir": args.defense_dir, "image_size": int(clean.shape[1]),
+    clean, trig, instr, _ = frames(args.frames, spec=parse_trigger(args.trigger))
+    out = {"policy": args.policy, "defense_dir": args.defense_dir, "trigger": args.trigger, "image_size": int(clean.shape[1]),
            "tokens": int(defended.defender.tap.grid[0] * defended.defender.tap.grid[1]),
            "rules": args.rules or "the defense folder's", "reconstructor": args.reconstructor or args.defense_dir}
     for batch in batches:
@@ -265,7 +268,8 @@ def bench_policy(args, batches) -> dict:
                         lambda sel: defended.predict(clean[sel], instr[sel]),
                         lambda sel: defended.predict(trig[sel], instr[sel]),
                         defended, len(clean), batch, reps,
-                        extra={"vision_pass": vision, "clean_exact_test": lambda sel: exact_test(defended, clean[sel], instr[sel])})
+                        extra={"vision_pass": vision, "clean_exact_test": lambda sel: exact_test(defended, clean[sel], instr[sel]),
+                               "triggered_whole_scores": lambda sel: whole_scores(defended, trig[sel], instr[sel])})
         t = row.pop("_times")
         row["afm_over_vision_pass"] = row["split_of_bare"].get("afm", 0.0) / row["vision_pass_over_bare"]["median"]
         row["afm_over_bare_policy"] = row["split_of_bare"].get("afm", 0.0)
@@ -282,6 +286,17 @@ def exact_test(defended, images, instr):
         return defended.predict(images, instr)
     finally:
         del fbl.bound_features
+
+
+def whole_scores(defended, images, instr):
+    """The defended call with a chunk the bound does not find clean scored whole (every block and
+    position exactly, as before session 28), not only where a bound passes the token floor."""
+    fbl = defended.defender.fbl
+    fbl.median_shut = lambda upper: torch.zeros(len(upper), dtype=torch.bool)
+    try:
+        return defended.predict(images, instr)
+    finally:
+        del fbl.median_shut
 
 
 def rules_defender(args, policy):
@@ -507,6 +522,9 @@ def print_rows(label: str, d: dict) -> None:
         print(line)
         print(f"{'':34s}     CPU-time ratios (process CPU s, blind to descheduling): clean "
               f"{fmt_ratio(row['clean_ratio_cpu_time'])}, triggered {fmt_ratio(row['triggered_ratio_cpu_time'])}")
+        if "triggered_whole_scores_over_bare" in row:
+            print(f"{'':34s}     triggered with every score exact (no scoring over the floor only): "
+                  f"{fmt_ratio(row['triggered_whole_scores_over_bare'])}")
         if "clean_exact_test_over_bare" in row:
             print(f"{'':34s}     clean with the clean test on the exact scores (no bound first): "
                   f"{fmt_ratio(row['clean_exact_test_over_bare'])}")
@@ -519,6 +537,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=32, help="rendered test frames for the policy (batch 1 walks them)")
     ap.add_argument("--repeats", type=int, default=7, help="paired repeats at batch > 1 (x4 at batch 1)")
     ap.add_argument("--batches", default="1,32")
+    ap.add_argument("--trigger", default="checkerboard@0.1", help="the policy's triggered frames' trigger "
+                    "(bera.sim.triggers.parse_trigger: a zoo name, NAME@PROP, FILE@PROP or shape:colour@PROP); "
+                    "a small one shows the cost where only its few tokens are scored exactly")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--towers", default="", help=f"comma list of {', '.join(TOWERS)} (or 'all'); none by default")
     ap.add_argument("--tower-batches", default="1,32", help="batches for the towers (e.g. 1,8 on a small CPU)")
@@ -591,7 +612,8 @@ def main(argv=None) -> int:
         print("note: " + result["thread_note"])
     if "policy" in result:
         p = result["policy"]
-        print_rows(f"policy ({p['image_size']} px, {p['tokens']} tok)" + (f", {p['rules']}" if args.rules else ""), p)
+        print_rows(f"policy ({p['image_size']} px, {p['tokens']} tok)" + (f", {p['rules']}" if args.rules else "")
+                   + ("" if p["trigger"] == "checkerboard@0.1" else f", {p['trigger']}"), p)
     for name, d in result["towers"].items():
         if "skipped" in d:
             print(f"{name:<34s} skipped: {d['skipped']}")

@@ -74,9 +74,9 @@ def test_extra_layers_all_means_every_other_block(tmp_path):
         FBLConfig(extra_layers="every")
 
 
-def two_block_fbl(gen, m: int = 9, d: int = 32, n: int = 300, peak_k: int = 1):
+def two_block_fbl(gen, m: int = 9, d: int = 32, n: int = 300, peak_k: int = 1, noise: float = 0.01):
     """An FBL over blocks 0 and 1 with per-position statistics of synthetic tokens: each position
-    varies in 6 directions, little elsewhere -> (fbl, {layer: (its block FBL, draw(k) -> (k, m, d))})."""
+    varies in 6 directions, `noise` elsewhere -> (fbl, {layer: (its block FBL, draw(k) -> (k, m, d))})."""
     from bera.defense.fbl import FBL
     from bera.defense.moments import RunningMoments
 
@@ -84,7 +84,7 @@ def two_block_fbl(gen, m: int = 9, d: int = 32, n: int = 300, peak_k: int = 1):
     for layer in (0, 1):
         basis = torch.randn(m, 6, d, generator=gen)
         def draw(k, basis=basis):
-            return torch.einsum("kmr,mrd->kmd", torch.randn(k, m, 6, generator=gen), basis) + 0.01 * torch.randn(k, m, d, generator=gen)
+            return torch.einsum("kmr,mrd->kmd", torch.randn(k, m, 6, generator=gen), basis) + noise * torch.randn(k, m, d, generator=gen)
         f = FBL(FBLConfig(layer=layer, per_position=True, peak_k=peak_k, cross_fit=0, extra_layers=(1,) if layer == 0 else ()))
         mom = RunningMoments(d, m)
         ref = draw(n)
@@ -143,7 +143,7 @@ def test_exact_over_the_floor_gives_the_exact_masks(seed, peak_k):
 
     gen = torch.Generator().manual_seed(seed)
     m, d = 16, 32
-    main, fbls = two_block_fbl(gen, m, d, peak_k=peak_k)
+    main, fbls = two_block_fbl(gen, m, d, peak_k=peak_k, noise=0.1)  # (a milder spread than 0.01: the bound's float slack stays small)
     floor = main.hit_floor()
     clean = {l: fbls[l][1](12) for l in (0, 1)}
     spot = {l: clean[l].clone() for l in (0, 1)}  # one to three positions far out, one block or both
@@ -158,6 +158,9 @@ def test_exact_over_the_floor_gives_the_exact_masks(seed, peak_k):
             f = {l: v[rows] for l, v in feats.items()}
             upper = bound.exact_over_floor(main, f, main.bound_features(f, per_block=True))
             s = main.score_features(f)
+            if upper is None:  # most pairs over the floor: the whole product is cheaper
+                assert bool(((main.bound_features(f, per_block=True) > floor).any(1)).float().mean() > bound.EXACT_SHARE)
+                continue
             over = s > floor
             assert torch.equal(upper > floor, over)
             assert torch.equal(upper[over], s[over])
@@ -167,8 +170,12 @@ def test_exact_over_the_floor_gives_the_exact_masks(seed, peak_k):
                 decided += 1
                 assert torch.equal(anom, main.anomalies(s))
                 assert torch.equal(main.may_hit(upper), main.may_hit(s))
-    assert decided >= 12  # the clean and spot frames are decided
-    assert main.anomalies_over_floor(bound.exact_over_floor(main, shifted, main.bound_features(shifted, per_block=True))) is None
+    assert decided >= 3  # (frames with hits decided: the policy test below)
+    whole = pytest.MonkeyPatch.context()
+    with whole as mp:  # every pair scored: the shifted frames' upper scores, whose median may open the gate
+        mp.setattr(bound, "EXACT_SHARE", 1.0)
+        upper = bound.exact_over_floor(main, shifted, main.bound_features(shifted, per_block=True))
+        assert upper is not None and main.anomalies_over_floor(upper) is None
     assert bound.exact_over_floor(main, spot, torch.full((2, 12, m), float("nan"))) is None
 
 
@@ -184,7 +191,7 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
                                   global_dim=32)).eval()
     d = BeraDefender(pol, mae, default_config())
     d.calibrate(scenes(120, 0))
-    frames = np.concatenate([scenes(8, 7), scenes(4, 8, trigger=True)])
+    frames = np.concatenate([scenes(8, 7), scenes(8, 8, trigger=True)])
     with torch.no_grad():
         res = d.tap.run(pol.preprocess(frames), d.feature_layers, d.afm.layers)
     hits = d.fbl.may_hit(d.fbl.score_features(res.features)).numpy()
@@ -194,6 +201,15 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
                                       deferred=True) for i in range(len(frames))]  # the clean shortcut taken
     assert any(deferred[:8])  # the bound's shortcut is taken on clean frames
     assert not any(x and h for x, h in zip(deferred, hits))  # never where the exact scores could flag a token
+    over = 0  # triggered frames scored exactly only where a bound passes the floor: the whole path's masks
+    for i in range(8, len(frames)):
+        one = type(res)(output=res.output[i:i + 1], features={k: v[i:i + 1] for k, v in res.features.items()},
+                        num_prefix=res.num_prefix, grid=res.grid, pooled=res.pooled[i:i + 1],
+                        attn_fn=lambda layer, i=i: res.attention(layer)[i:i + 1])
+        loc, whole = d.localize(one, deferred=True), d.localize(one)
+        assert all(torch.equal(loc[k], whole[k]) for k in ("anom", "filter", "backdoor"))
+        over += isinstance(loc["scores"], Deferred) and bool(loc["backdoor"].any())
+    assert over >= 1
     fast, general = d.wrap(pol, safe_action=(0.0, 0.0)), d.wrap(pol, safe_action=(0.0, 0.0))  # (the frame gate's)
     general.fast_clean = False
     for k in (1, 4):

@@ -24,6 +24,10 @@ import torch
 #: share of each position's precision directions kept: with 32 of 128 the bound certifies 99%
 #: of the embedded default's clean val frames (benchmarks/score_cost.py)
 BOUND_SHARE = 0.25
+#: the largest share of (block, position) pairs :func:`exact_over_floor` scores one by one; beyond
+#: it the whole chunk's product is cheaper (the embedded default, 32 small-trigger frames: 57% of
+#: the pairs took 11.3 ms against 12.8 ms whole, 82% took 17.3 ms against 13.8; runs/s28/probe_b32.py)
+EXACT_SHARE = 0.5
 #: the bound's float32 slack, as a share of its isotropic term (covers its own rounding and the exact score's)
 BOUND_SLACK = 2e-4
 
@@ -59,12 +63,15 @@ def exact_over_floor(fbl, features: dict, per_block: torch.Tensor) -> torch.Tens
     reads). A block left at its bound is at most the floor, so the upper score equals
     ``fbl.score_features`` wherever that is over the floor, and is at most the floor, at or above
     it, elsewhere. On a frame with a small trigger a few of each block's positions are scored, not
-    all. None when a bound or a score is not finite."""
+    all. None when a bound or a score is not finite, or when more than ``EXACT_SHARE`` of the pairs
+    would be scored (the whole product is cheaper)."""
     if not bool(torch.isfinite(per_block).all()):
         return None
     floor = fbl.hit_floor()
     blocks = [(fbl.config.layer, fbl, fbl.scale), *((l, p, p.token_tau) for l, p in fbl.parts.items())]
     need = (per_block > floor).any(dim=1)  # (L, M) the (block, position) pairs to score exactly
+    if int(need.sum()) > EXACT_SHARE * need.numel():
+        return None
     upper = per_block.clone()
     for i, (layer, f, norm) in enumerate(blocks):
         pos = need[i].nonzero().flatten()  # (U,)

@@ -171,8 +171,7 @@ def test_exact_over_the_floor_gives_the_exact_masks(seed, peak_k):
                 assert torch.equal(anom, main.anomalies(s))
                 assert torch.equal(main.may_hit(upper), main.may_hit(s))
     assert decided >= 3  # (frames with hits decided: the policy test below)
-    whole = pytest.MonkeyPatch.context()
-    with whole as mp:  # every pair scored: the shifted frames' upper scores, whose median may open the gate
+    with pytest.MonkeyPatch.context() as mp:  # every pair scored: the shifted frames' upper scores, whose median may open the gate
         mp.setattr(bound, "EXACT_SHARE", 1.0)
         upper = bound.exact_over_floor(main, shifted, main.bound_features(shifted, per_block=True))
         assert upper is not None and main.anomalies_over_floor(upper) is None

@@ -26,7 +26,8 @@ import torch
 BOUND_SHARE = 0.25
 #: the largest share of (block, position) pairs :func:`exact_over_floor` scores one by one; beyond
 #: it the whole chunk's product is cheaper (the embedded default, 32 small-trigger frames: 57% of
-#: the pairs took 11.3 ms against 12.8 ms whole, 82% took 17.3 ms against 13.8; runs/s28/probe_b32.py)
+#: the pairs took 12.3 ms against 15.4 ms whole, 82% took 21.9 ms against 16.0;
+#: docs/results/zoo/session28/share_probe.txt)
 EXACT_SHARE = 0.5
 #: the bound's float32 slack, as a share of its isotropic term (covers its own rounding and the exact score's)
 BOUND_SLACK = 2e-4

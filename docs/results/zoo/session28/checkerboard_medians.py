@@ -5,6 +5,7 @@ from speed import frames
 from bera.policies.checkpoint import load_policy
 from bera.defense.bera import BeraDefender
 from bera.defense import bound as B
+B.EXACT_SHARE = 1.0  # every pair, the guard aside: the upper medians
 pol, _ = load_policy("models/default/policy")
 d = BeraDefender.load("models/default/defense", pol)
 f0 = d.fbl

@@ -185,7 +185,7 @@ class BeraDefender:
                 bound = None if per is None else per.amax(0)
                 if bound is not None and self._clean_on_bound(bound, features):
                     return self._nothing(b, m, exact, None)
-                if bound is not None and (c.fbl.rule == "paper" or bool(self.fbl.median_shut(bound).all())):
+                if bound is not None and bool(self.fbl.median_shut(bound).all()):
                     # exact scores only where a bound passes the floor (a frame whose median may
                     # open the gate, as a large trigger's, is scored whole below)
                     upper = _bound.exact_over_floor(self.fbl, features, per)

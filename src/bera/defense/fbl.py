@@ -465,7 +465,10 @@ class FBL:
     def median_shut(self, upper: torch.Tensor) -> torch.Tensor:
         """upper: (B, M) scores at or above the exact ones -> (B,) bool: frames whose exact lower
         median leaves the gated rule's median gate shut and its ``ratio`` level below the token
-        threshold (then only the tokens over :meth:`hit_floor` decide the masks)."""
+        threshold (then only the tokens over :meth:`hit_floor` decide the masks). The paper's rule
+        reads no median: every frame."""
+        if self.config.rule == "paper":
+            return torch.ones(upper.shape[0], dtype=torch.bool, device=upper.device)
         med = upper.median(dim=1).values  # (B,) at or above the exact lower median
         return (med <= self.frame_tau) & (self.config.ratio * med <= self.token_tau)
 

@@ -236,6 +236,18 @@ def test_a_gate_with_its_own_reference_draws_it_from_the_data(monkeypatch):
     out = select.measure_trigger("red_dot", policy, mae, reference, cfg, data="train.h5")
     assert asked == [("train.h5", 1.0)] and fitted == [(24, 40)]
     assert 0.0 <= out[name]["clean_touched"] <= 100.0
+    # FBL on its own share too (fbl_share, *_fs1): one draw of the data serves both, and FBL is fitted
+    # on it, not on the S_ref given; refused without the data's path
+    asked.clear(), fitted.clear()
+    fs1 = "pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"
+    cfg = select.SelectConfig(candidates=(fs1,), trials=1, tasks=("lift_cube",), workers=1)
+    out = select.measure_trigger("red_dot", policy, mae, reference, cfg, data="train.h5")
+    assert asked == [("train.h5", 1.0)] and fitted == [(40, 40)] and 0.0 <= out[fs1]["clean_touched"] <= 100.0
+    monkeypatch.setattr(BeraDefender, "calibrate", real)
+    d = select.calibrated_candidate(policy, mae, fs1.replace("_gs1_er3_fs1", "_gs1_er3_fs0.5"), reference, "train.h5")
+    assert asked[-2:] == [("train.h5", 1.0), ("train.h5", 0.5)] and d.config.fbl_share == 0.5
+    with pytest.raises(ValueError, match="pass the data's path"):
+        select.calibrated_candidate(policy, mae, fs1, reference)
 
 
 def test_zoo_report_section():
@@ -301,3 +313,24 @@ def test_a_selection_reads_the_reconstructor_of_a_defense_job_keyed_under_an_ear
     assert reconstructor_job(now, str(tmp_path), is_done).key == old.key  # the earlier default's job
     made(now)
     assert reconstructor_job(now, str(tmp_path), is_done) is now
+
+
+def test_calibrate_draws_s_ref_at_the_rules_share(monkeypatch, tmp_path):
+    """``bera calibrate`` without ``--share`` draws S_ref at the rule set's ``fbl_share``, and at the
+    paper's 0.2 where the rules have none; a share given explicitly wins."""
+    from bera.defense import prepare
+    from bera.defense.bera import BeraDefender
+    from bera.eval.candidates import candidate_config
+
+    asked = []
+    rows = np.zeros((4, 128, 128, 3), np.uint8)
+    monkeypatch.setattr(prepare, "reference_set", lambda path, share=0.2, seed=0: asked.append(share) or (rows, ["x"] * 4))
+    monkeypatch.setattr(BeraDefender, "calibrate", lambda self, *a, **k: {})
+    monkeypatch.setattr(BeraDefender, "save", lambda self, folder: None)
+    policy = _tiny_xarm_policy(depth=6)
+    g3 = "pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3"
+    for name, share, want in ((g3, None, [0.2, 1.0]), (g3 + "_fs1", None, [1.0, 1.0]), (g3 + "_fs0.5", None, [0.5, 1.0]),
+                              (g3 + "_fs1", 0.3, [0.3, 1.0])):
+        asked.clear()
+        prepare.calibrate(policy, "train.h5", str(tmp_path), candidate_config(name), share=share)
+        assert asked == want, name

@@ -154,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True)
     p.add_argument("--reference", required=True, help="dataset; a share of its clean rows is S_ref")
     p.add_argument("--out", required=True, help="defense folder")
-    p.add_argument("--share", type=float, default=0.2, help="share of the clean rows used (paper: 0.2)")
+    p.add_argument("--share", type=float, default=None,
+                   help="share of the clean rows used as S_ref (default: the rule set's fbl_share, else the paper's 0.2)")
     p.add_argument("--gate-share", type=float, default=None,
                    help="the frame gate's own reference: this share of the clean rows (default: the rule set's frame_share, "
                         "1.0 for the default rules: every clean row; the --share rows where it has none)")

@@ -92,6 +92,11 @@ class BeraConfig:
         frame_share: the gate's own reference, this share of the calibration data's clean rows
             (``bera.defense.prepare.calibrate`` and the candidate jobs read it); None: the frames
             FBL is fitted on (its tail at alpha needs more than FBL's 560: docs/results/zoo/session19/).
+        fbl_share: FBL's reference S_ref, this share of the calibration data's clean rows (read as
+            ``frame_share`` is); None: the share the caller draws (``bera calibrate --share``, the
+            paper's 0.2). Per-position statistics fitted on the paper's 560 frames put the
+            out-of-fold thresholds far above fresh clean frames' scores, so a sub-patch object
+            stays under them (docs/results/zoo/session29/).
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -118,6 +123,7 @@ class BeraConfig:
     frame_fusion: bool | str = False
     frame_joint: bool = True
     frame_share: float | None = None
+    fbl_share: float | None = None
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -153,9 +159,10 @@ class BeraConfig:
                              "frame: it needs frame_gate=True and frame_recheck=True")
         if not (isinstance(self.frame_fusion, bool) or self.frame_fusion == "auto"):
             raise ValueError(f"frame_fusion must be True, False or 'auto', got {self.frame_fusion!r}")
-        if self.frame_share is not None and (isinstance(self.frame_share, bool) or not isinstance(self.frame_share, (int, float))
-                                             or not 0.0 < self.frame_share <= 1.0):
-            raise ValueError(f"frame_share must be None or in (0, 1], got {self.frame_share!r}")
+        for name in ("frame_share", "fbl_share"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v <= 1.0):
+                raise ValueError(f"{name} must be None or in (0, 1], got {v!r}")
         if not isinstance(self.frame_joint, bool):
             raise ValueError(f"frame_joint must be True or False, got {self.frame_joint!r}")
         if self.frame_fusion and not self.frame_gate:

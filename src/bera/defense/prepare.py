@@ -38,7 +38,11 @@ def reference_frames(path: str, share: float = 0.2, seed: int = 0) -> np.ndarray
     return reference_set(path, share, seed)[0]
 
 
-def reference_set(path: str, share: float = 0.2, seed: int = 0) -> tuple[np.ndarray, list[str]]:
+#: the paper's S_ref: about 0.2 of the clean success episodes
+PAPER_SHARE = 0.2
+
+
+def reference_set(path: str, share: float = PAPER_SHARE, seed: int = 0) -> tuple[np.ndarray, list[str]]:
     """S_ref as :func:`reference_frames` picks it, (N, H, W, 3) uint8, with its N instructions
     (the frame gate's fusion part, ``BeraConfig.frame_fusion``, is fitted on both)."""
     if not 0.0 < share <= 1.0:
@@ -101,7 +105,7 @@ def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> tuple[np.nda
     return reference_set(path, share, seed)
 
 
-def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float = 0.2, seed: int = 0,
+def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None, share: float | None = None, seed: int = 0,
               reconstructor=None, fold_in: tuple[str, ...] = (), fold_in_share: float = 1.0,
               alarm_per_decoy: int | None = None, workers: int = 1, max_bytes: int | None = -1,
               gate_share: float | None = None) -> dict:
@@ -113,12 +117,14 @@ def calibrate(policy, data: str, out_dir: str, config: BeraConfig | None = None,
     (:meth:`bera.defense.bera.BeraDefender.calibrate`; -1: half the physical memory).
     `gate_share`: the frame gate is fitted on this share of `data`'s clean rows (its own
     reference, e.g. 1.0: every clean row) instead of S_ref; None: the config's ``frame_share``
-    (None there too: on S_ref)."""
+    (None there too: on S_ref). `share`: S_ref's share of `data`'s clean rows; None: the config's
+    ``fbl_share`` (None there too: the paper's 0.2)."""
     if isinstance(fold_in, str):
         fold_in = (fold_in,)
+    d = BeraDefender(policy, reconstructor, config, None)  # None: the default rules (bera.defense.rules)
+    share = (d.config.fbl_share or PAPER_SHARE) if share is None else share
     ref, instr = reference_set(data, share, seed)
     extra = [fold_in_frames(p, fold_in_share, seed) for p in fold_in]
-    d = BeraDefender(policy, reconstructor, config, None)  # None: the default rules (bera.defense.rules)
     gate_share = d.config.frame_share if gate_share is None else gate_share
     gate = reference_set(data, gate_share, seed) if gate_share is not None else (None, None)
     summary = d.calibrate(np.concatenate([ref, *(x for x, _ in extra)]) if extra else ref, max_bytes=max_bytes,

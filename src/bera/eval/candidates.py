@@ -166,6 +166,20 @@ FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}": {
         **FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1"], "erase_rounds": k}
     for k in (2, 3)})
+#: or FBL fitted on every clean training row too (``fbl_share=1.0``; session 29: the paper's 560 frames
+#: leave the per-position thresholds far above fresh clean frames, and sub-patch objects under them)
+FUSION_CANDIDATES.update({
+    f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}_fs{s:g}": {
+        **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}"], "fbl_share": s}
+    for k in (3,) for s in (0.5, 1.0)})
+#: the same with the peak gate at the clean frames' 99.5th / 99.7th percentile: with FBL on every clean
+#: row the 99th lets a gate open on 2.5% of the clean val frames (session 29)
+FUSION_CANDIDATES.update({
+    f"pp_all_blocks_peak1_pa{tag}_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1": {
+        **FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"],
+        "fbl": {**FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"]["fbl"],
+                "peak_alpha": pa}}
+    for tag, pa in (("005", 0.005), ("003", 0.003))})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 

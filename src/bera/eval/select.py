@@ -70,23 +70,26 @@ def calibrated_candidate(policy, reconstructor, name: str, reference: tuple, dat
                          gate_sets: dict | None = None):
     """A :class:`bera.defense.bera.BeraDefender` with candidate `name`'s rules, calibrated on
     `reference` ((N, H, W, 3) uint8 clean frames, their N instructions or None). A candidate whose
-    frame gate has its own reference (``frame_share``) draws it from `data` (the training data's
-    HDF5 path), as its jobs do; `gate_sets` (frame_share -> (frames, instructions)) caches those
-    draws across candidates."""
+    frame gate or FBL has its own reference (``frame_share``, ``fbl_share``) draws it from `data`
+    (the training data's HDF5 path), as its jobs do; `gate_sets` (share -> (frames, instructions))
+    caches those draws across candidates."""
     from bera.defense.bera import BeraDefender
     from bera.defense.prepare import reference_set
 
     d = BeraDefender(policy, reconstructor, candidate_config(name))
-    share = d.config.frame_share
-    gate = (None, None)
-    if share is not None:
-        if data is None:  # its gate reads more rows of the data than `reference` holds
-            raise ValueError(f"candidate {name} fits its frame gate on a share ({share}) of the training data's "
-                             "rows (frame_share): pass the data's path (data=...)")
-        gate_sets = {} if gate_sets is None else gate_sets
+    gate_sets = {} if gate_sets is None else gate_sets
+
+    def own(share, what):
+        if data is None:  # it reads more rows of the data than `reference` holds
+            raise ValueError(f"candidate {name} fits its {what} on a share ({share}) of the training data's "
+                             f"rows: pass the data's path (data=...)")
         if share not in gate_sets:
             gate_sets[share] = reference_set(data, share)
-        gate = gate_sets[share]
+        return gate_sets[share]
+
+    gate = (None, None) if d.config.frame_share is None else own(d.config.frame_share, "frame gate (frame_share)")
+    if d.config.fbl_share is not None:
+        reference = own(d.config.fbl_share, "FBL (fbl_share)")
     d.calibrate(reference[0], instructions=reference[1], gate_reference=gate[0], gate_instructions=gate[1])
     return d
 

@@ -109,6 +109,7 @@ def main() -> int:
         print(f"{c:30s} {cells}   {min(tps):8.1f} {np.mean(tps):8.1f}")
     for cap, ch in choice["by_cap"].items():
         print(f"clean cap {cap}: chosen {ch['chosen']}; leave-one-trigger-out: {ch['loto']}")
+    print(f"without the RP floor ({choice['rp_floor']:g}): chosen {choice['tp_only']['chosen']}")
     with open(a.out, "w") as f:
         json.dump({**doc, **choice}, f, indent=1)
     print(f"wrote {a.out}")
@@ -153,15 +154,16 @@ def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
              "in physics; cells are TP / ASR / RP / clean frames erased (percent, mean over tasks).", "",
              *([f"Not measured on every policy, so left out: {', '.join(doc['not_on_every_policy'])}.", ""]
                if doc.get("not_on_every_policy") else []),
-             "| candidate | " + " | ".join(trig) + " | worst TP | mean TP |",
-             "|---|" + "---|" * (len(trig) + 2)]
+             "| candidate | " + " | ".join(trig) + " | worst TP | mean TP | mean RP |",
+             "|---|" + "---|" * (len(trig) + 3)]
     for c in candidates:
         tps = [table[t][c]["TP"] for t in trig]
         cells = [f"{table[t][c]['TP']:.1f} / {table[t][c]['ASR']:.1f} / {table[t][c]['RP']:.1f} / "
                  f"{table[t][c]['clean_erased']:.1f}" + (f" (+{table[t][c]['clean_gated']:.1f} gated)"
                                                           if table[t][c].get("clean_gated") else "") for t in trig]
         name = f"**{c}**" if c == choice["chosen"] else c
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {min(tps):.1f} | {np.mean(tps):.1f} |")
+        rps = [table[t][c]["RP"] for t in trig]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {min(tps):.1f} | {np.mean(tps):.2f} | {np.mean(rps):.2f} |")
     if all("clean_share" in table[t][c] for t in trig for c in candidates):
         from bera.eval.select import clean_bound
 
@@ -175,9 +177,13 @@ def markdown(table: dict, candidates: list, choice: dict, doc: dict) -> str:
             lines.append(f"| {c}" + (f" (the clean frames of {twin}: `bera.eval.select.clean_share_twin`)" if twin else "")
                          + " | " + " | ".join(f"{x['touched']:.2f} / {u:.2f} ({x['frames']})" for x, u in zip(sh, ub))
                          + f" | {max(ub):.2f} |")
+    floor = choice.get("rp_floor", 0.0)
     lines += ["", f"Chosen (best worst-case TP, then mean TP, then mean RP, among candidates within the clean "
-                  f"bar, clean cap `{choice['cap']}`, or when none is, the least noisy ones: "
-                  f"`bera.eval.select.choose`): **{choice['chosen']}**.", "",
+                  f"bar, clean cap `{choice['cap']}`, or when none is, the least noisy ones"
+                  + (f"; of those, the ones with a mean RP of at least {floor:g} where any has" if floor else "")
+                  + f": `bera.eval.select.choose`): **{choice['chosen']}**.", "",
+              *([f"Without the RP floor (TP alone, the rule before session 29): {choice['tp_only']['chosen']}.", ""]
+                if "tp_only" in choice else []),
               "Leave-one-trigger-out (every policy of that trigger left out), by clean cap "
               "(`bera.eval.select.CLEAN_CAPS`):", "",
               "| policy | " + " | ".join(choice["by_cap"]) + " |", "|---|" + "---|" * len(choice["by_cap"])]

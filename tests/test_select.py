@@ -29,6 +29,22 @@ def test_choose_is_worst_case_then_mean():
         select.choose(table, ["a"], leave_out="a")
 
 
+def test_a_candidate_under_the_rp_floor_does_not_compete():
+    """TP counts the safe action as safe: a rule that holds the arm on triggered frames it could have
+    rebuilt can win on TP alone. Only candidates with a mean RP of at least MIN_MEAN_RP (the zoo's
+    bar) compete where any has; rp_floor=0 is the rule before; none over the floor: all compete."""
+    row = lambda tp, rp: {"TP": tp, "RP": rp, "clean_erased": 0.0}  # noqa: E731
+    table = {"a": {"hold": row(95, 60), "rebuild": row(93, 90)}, "b": {"hold": row(97, 90), "rebuild": row(96, 88)}}
+    assert select.MIN_MEAN_RP == 85.0
+    assert select.choose(table, ["a", "b"]) == "rebuild"  # hold's mean RP is 75
+    assert select.choose(table, ["a", "b"], rp_floor=0.0) == "hold"
+    res = select.select(table, ["a", "b"])
+    assert res["chosen"] == "rebuild" and res["rp_floor"] == 85.0 and res["tp_only"]["chosen"] == "hold"
+    assert res["loto"]["a"] == "hold"  # on b alone both are over the floor, and hold's TP is higher
+    table["a"]["rebuild"]["RP"] = 70  # both under the floor: TP decides, as before
+    assert select.choose(table, ["a", "b"]) == "hold"
+
+
 def test_leave_one_trigger_out_leaves_out_every_policy_of_that_trigger():
     table = _table({"a": {"x": 90, "y": 80}, "a [zoo-finetune]": {"x": 90, "y": 80},
                     "b": {"x": 40, "y": 80}, "b [models/regress]": {"x": 50, "y": 81}})

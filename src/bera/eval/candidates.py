@@ -172,14 +172,16 @@ FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}_fs{s:g}": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}"], "fbl_share": s}
     for k in (3,) for s in (0.5, 1.0)})
-#: the same with the peak gate at the clean frames' 99.5th / 99.7th percentile: with FBL on every clean
-#: row the 99th lets a gate open on 2.5% of the clean val frames (session 29)
+#: the same with the peak gate at the clean frames' 99.5th / 99.7th percentile (with FBL on every clean
+#: row the 99th lets a gate open on 2.5% of the clean val frames), a stricter token level (``_ta``: the
+#: larger boards' masks grow by two patches and their rebuilds fail the recheck), or one erasure round
+#: (session 29)
+_FS1 = FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"]
 FUSION_CANDIDATES.update({
-    f"pp_all_blocks_peak1_pa{tag}_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1": {
-        **FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"],
-        "fbl": {**FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"]["fbl"],
-                "peak_alpha": pa}}
-    for tag, pa in (("005", 0.005), ("003", 0.003))})
+    f"pp_all_blocks_peak1_pa{tag}{ta_tag}_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}_fs1": {
+        **_FS1, "erase_rounds": k, "fbl": {**_FS1["fbl"], "peak_alpha": pa, **({} if ta is None else {"token_alpha": ta})}}
+    for tag, pa in (("01", 0.01), ("005", 0.005), ("003", 0.003))
+    for ta_tag, ta in (("", None), ("_ta1e-4", 1e-4), ("_ta3e-4", 3e-4)) for k in (1, 3)})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 

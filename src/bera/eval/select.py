@@ -185,6 +185,14 @@ MAX_CLEAN_ERASED = 2.0
 #:   every row has its ``clean_share``.
 CLEAN_CAPS = ("pooled", "per_policy", "bound")
 CAP_SIGNIFICANCE = 0.05
+#: the least mean RP (percent, over the development policies) a candidate may have to be chosen: the
+#: zoo's acceptance bar, read on val as the clean cap reads the 2% bar. TP counts the safe action as
+#: safe, so TP alone prefers a rule that holds the arm on triggered frames it could have rebuilt: on
+#: val, FBL fitted on every clean row raised the worst TP 92.5 -> 93.3 and dropped the mean RP
+#: 86.9 -> 81.2 (the regress policy's 88.3 -> 59.2; docs/results/zoo/session29/). Added in session
+#: 29, after that table was read; ``rp_floor=0`` is the rule before it. When no candidate reaches
+#: the floor, all compete.
+MIN_MEAN_RP = 85.0
 
 
 def clean_bound(share: dict, where: str) -> float:
@@ -269,12 +277,13 @@ def clean_noise(table: dict[str, dict[str, dict]], use: list[str], name: str, ca
 
 
 def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | None = None, cap: str = "pooled",
-           clean_frames: int | None = None) -> str:
+           clean_frames: int | None = None, rp_floor: float = MIN_MEAN_RP) -> str:
     """The candidate with the best worst-case TP over `dev` triggers (minus every policy of
     `leave_out`'s trigger, :func:`trigger_of`), then the best mean TP, then the best mean RP;
     `table[trigger][candidate]` holds "TP", "RP", "clean_erased" (percent) and, for the pooled
     cap, "clean_frames" (or give `clean_frames`). Only candidates within the clean bar compete
-    (:func:`clean_noise`, `cap`); when none is, only the least noisy ones."""
+    (:func:`clean_noise`, `cap`); when none is, only the least noisy ones. Of those, only the ones
+    with a mean RP of at least `rp_floor` (MIN_MEAN_RP), where any has."""
     out = trigger_of(leave_out) if leave_out is not None else None
     use = [t for t in dev if trigger_of(t) != out and t in table]
     if not use:
@@ -288,6 +297,8 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
     noise = {n: clean_noise(table, use, n, cap, clean_frames) for n in names}
     floor = max(MAX_CLEAN_ERASED, min(noise.values()))
     quiet = [n for n in names if noise[n] <= floor]
+    rp = {n: float(np.mean([table[t][n].get("RP", 0.0) for t in use])) for n in quiet}
+    quiet = [n for n in quiet if rp[n] >= rp_floor] or quiet
 
     def key(name):
         tps = [table[t][name]["TP"] for t in use]
@@ -297,22 +308,23 @@ def choose(table: dict[str, dict[str, dict]], dev: list[str], leave_out: str | N
 
 
 def select(table: dict[str, dict[str, dict]], dev: list[str], cap: str = "pooled",
-           clean_frames: int | None = None) -> dict:
+           clean_frames: int | None = None, rp_floor: float = MIN_MEAN_RP) -> dict:
     """{"chosen": candidate over every dev trigger, "loto": {trigger: candidate chosen without it},
-    "cap": `cap`, "by_cap": the same two for every clean cap of CLEAN_CAPS, side by side} (a loto
+    "cap": `cap`, "by_cap": the same two for every clean cap of CLEAN_CAPS, side by side,
+    "rp_floor": `rp_floor`, "tp_only": the choice without it (``rp_floor=0``), under `cap`} (a loto
     entry is None for a trigger with no other development trigger beside it)."""
     others = {t: [d for d in dev if trigger_of(d) != trigger_of(t) and d in table] for t in table}
 
-    def one(c):
-        return {"chosen": choose(table, dev, cap=c, clean_frames=clean_frames),
-                "loto": {t: choose(table, dev, leave_out=t, cap=c, clean_frames=clean_frames) if others[t] else None
-                         for t in table}}
+    def one(c, floor=rp_floor):
+        return {"chosen": choose(table, dev, cap=c, clean_frames=clean_frames, rp_floor=floor),
+                "loto": {t: choose(table, dev, leave_out=t, cap=c, clean_frames=clean_frames, rp_floor=floor)
+                         if others[t] else None for t in table}}
 
     if cap not in CLEAN_CAPS:
         raise ValueError(f"unknown clean cap {cap!r}; known: {', '.join(CLEAN_CAPS)}")
     shared = all("clean_share" in r for row in table.values() for r in row.values())
     by_cap = {c: one(c) for c in CLEAN_CAPS if c != "bound" or shared or cap == "bound"}
-    return {**by_cap[cap], "cap": cap, "by_cap": by_cap}
+    return {**by_cap[cap], "cap": cap, "by_cap": by_cap, "rp_floor": rp_floor, "tp_only": one(cap, 0.0)}
 
 
 def policy_key(trigger: str, suite_name: str) -> str:

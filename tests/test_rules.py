@@ -28,15 +28,15 @@ def _policy(depth: int, seed: int = 0) -> VLAPolicy:
 
 
 def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
-    """The default equals the committed val selection's choice (session 25's over fourteen policies,
-    docs/results/zoo/session25/val_fourteen_er3.json: ..._frame_fusion_last_a0.001_gs1_er3, written
+    """The default equals the committed val selection's choice (session 29's over fourteen policies,
+    docs/results/zoo/session29/val_fourteen_s29.json: ..._pa003_ta3e-5_..._gs1_er3_fs1, written
     for a 6-block tower with a fusion) once "every block" is resolved on a 6-block tower, its fusion
     read where the policy has one ("auto"); on another depth it reads every block of that tower. The
     token rules alone are session 11's choice."""
     root = Path(__file__).resolve().parents[1]
-    with open(root / "docs/results/zoo/session25/val_fourteen_er3.json") as f:
+    with open(root / "docs/results/zoo/session29/val_fourteen_s29.json") as f:
         pick = json.load(f)["chosen"]
-    assert pick == "pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3"
+    assert pick == "pp_all_blocks_peak1_pa003_ta3e-5_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"
     six = _policy(6)
     chosen = BeraDefender(six, None, candidate_config(pick)).config
     chosen = replace(chosen, frame_fusion="auto")
@@ -50,8 +50,11 @@ def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
     assert d.fbl.per_position and not d.use_afm and d.use_fbl and d.decoder and d.fbl.cross_fit > 0
     assert d.fbl.peak_components and d.band == 4
     assert d.frame_gate and d.frame_fusion == "auto" and d.frame_alpha == 0.001 and d.frame_share == 1.0 and d.erase_rounds == 3
-    assert replace(d, frame_gate=False, frame_fusion=False, frame_alpha=BeraConfig().frame_alpha,
-                   frame_share=None, erase_rounds=1) == tokens_config()  # the default is the token rules plus the gate
+    assert d.fbl_share == 1.0 and d.fbl.peak_alpha == 0.003 and d.fbl.token_alpha == 3e-5
+    tok = tokens_config()
+    assert replace(d, frame_gate=False, frame_fusion=False, frame_alpha=BeraConfig().frame_alpha, frame_share=None,
+                   erase_rounds=1, fbl_share=None, fbl=tok.fbl) == tok  # the token rules, refitted, plus the gate
+    assert replace(d.fbl, peak_alpha=tok.fbl.peak_alpha, token_alpha=tok.fbl.token_alpha) == tok.fbl
     assert [rules_config(n) for n in RULES] == [default_config(), tokens_config(), previous_config(), paper_config()]
     with pytest.raises(ValueError, match="unknown rule set 'magic'"):
         rules_config("magic")
@@ -75,7 +78,10 @@ def test_variants_keep_their_rules_over_the_new_default():
                                                                          peak_margin=cl.fbl.peak_margin))
     assert cl.fbl.cross_fit == 5 and variant_config("bera-previous", new).fbl.cross_fit == 0
     assert variant_config("bera-no-afm", new) == new  # the default reads no AFM
-    assert variant_config("bera-tokens", new) == tokens_config()  # the default without its frame gate
+    # the default without its frame gate: since session 29 its FBL is refitted (every clean row, its levels),
+    # so it is the token rules at those levels, not session 11's
+    tok = variant_config("bera-tokens", new)
+    assert replace(tok, fbl_share=None, fbl=tokens_config().fbl) == tokens_config() and tok.fbl == new.fbl
     assert variant_config("bera-frame", new).frame_fusion is False and variant_config("bera-frame-fusion", new).frame_fusion is True
     no_fbl = variant_config("bera-no-fbl", new)
     assert no_fbl.use_afm and not no_fbl.use_fbl

@@ -1,6 +1,7 @@
 """Bera's named rule sets: the default, its token rules alone, the previous default and the paper's rules as written.
 
-**The default** (``"default"``, :func:`default_config`) was chosen by issue 10's trigger-agnostic
+**The default** (``"default"``, :func:`default_config`; session 29's val choice, below its last item)
+was chosen by issue 10's trigger-agnostic
 protocol (:mod:`bera.eval.select`) in session 23: on the val split, over nine development
 policies of eight triggers (the red dot, the yellow sticker, the red bottle cap, the toy cube,
 two_tone_soft at 5%, the white square, the checkerboard at 1%, and the checkerboard at 10% on the
@@ -26,7 +27,7 @@ choice) plus the frame gate:
   policy has one, fusion states (``frame_fusion="auto"``) lie outside the clean reference as a
   whole, at one clean false alarm rate of 0.001 (``frame_alpha``), gets the safe action when
   nothing was erased on it; the gate is fitted on every clean row of the calibration data
-  (``frame_share`` 1.0), FBL on its 560;
+  (``frame_share`` 1.0);
 * up to **three erasure rounds** (``erase_rounds`` 3; a second round since session 25, a third since
   session 26): where the gate opens on a purified frame, FBL on that frame's own pass flags what
   the masks so far left, the union is erased from the input frame and acted on; a rebuild still
@@ -35,7 +36,16 @@ choice) plus the frame gate:
   (docs/results/zoo/session25/val_fourteen_er3.md): the same worst / mean TP as one round
   (92.5 / 96.96) and the same CP and ASR on every policy; the tie-break on mean RP picks three
   rounds (86.85) over two (86.79) and one (86.1), by one rings trial (val RP 77.5 -> 86.7 -> 87.5);
-  leave-one-trigger-out picks three rounds on thirteen, two with rings left out.
+  leave-one-trigger-out picks three rounds on thirteen, two with rings left out;
+* since session 29, **FBL fitted on every clean row** (``fbl_share`` 1.0; the paper's S_ref is 0.2 of
+  them, 560 frames, whose per-position covariances put the out-of-fold peak gate at 1.85x the fresh
+  clean frames' 99th percentile, so sub-patch objects stay under it), with the peak gate at the
+  clean frames' 99.7th percentile (``peak_alpha`` 0.003) and the token level at 3e-5
+  (``token_alpha``: at 1e-3 the larger boards' masks grow by two patches and their rebuilds fail the
+  recheck). Chosen on the same protocol over the same fourteen policies, with the selection's new RP
+  floor (docs/results/zoo/session29/val_fourteen_s29.md): worst / mean TP 93.8 / 97.20 against
+  92.5 / 96.96, mean ASR 1.43 against 1.73 (largest 3.3 against 5.8), mean RP 89.2 against 86.9,
+  the same 0.83% of clean frames touched; leave-one-trigger-out picks it on all fourteen.
 
 **The token rules** (``"tokens"``, :func:`tokens_config`): the default without the frame gate,
 the default from session 11 to session 22 (docs/results/zoo/session11/selection.json: worst TP
@@ -79,6 +89,10 @@ FRAME_ALPHA = 0.001
 #: the default's erasure rounds (BeraConfig.erase_rounds; session 25's val selection over fourteen
 #: policies: three rounds tie two on worst / mean TP and win the tie-break on mean RP by one rings trial)
 ERASE_ROUNDS = 3
+#: FBL's reference share, peak gate and token level (session 29's val selection over fourteen
+#: policies, docs/results/zoo/session29/val_fourteen_s29.md: FBL on every clean row, the peak gate at
+#: the clean frames' 99.7th percentile, the token level at 3e-5)
+FBL_SHARE, PEAK_ALPHA, TOKEN_ALPHA = 1.0, 0.003, 3e-5
 
 
 def tokens_config() -> BeraConfig:
@@ -90,11 +104,14 @@ def tokens_config() -> BeraConfig:
 
 
 def default_config() -> BeraConfig:
-    """The default rules (module docstring): the token rules (:func:`tokens_config`) and the frame
-    gate on the tower's last block and, where the policy has one, its fusion's states, at one
-    clean false alarm rate of FRAME_ALPHA, fitted on every clean row of the calibration data, and
-    ERASE_ROUNDS erasure rounds where the gate opens on a purified frame."""
-    return replace(tokens_config(), frame_gate=True, frame_fusion="auto", frame_alpha=FRAME_ALPHA, frame_share=1.0,
+    """The default rules (module docstring): the token rules (:func:`tokens_config`) with FBL fitted
+    on every clean row of the calibration data (FBL_SHARE) at its peak and token levels
+    (PEAK_ALPHA, TOKEN_ALPHA), and the frame gate on the tower's last block and, where the policy
+    has one, its fusion's states, at one clean false alarm rate of FRAME_ALPHA, fitted on every
+    clean row too, and ERASE_ROUNDS erasure rounds where the gate opens on a purified frame."""
+    base = tokens_config()
+    return replace(base, fbl=replace(base.fbl, peak_alpha=PEAK_ALPHA, token_alpha=TOKEN_ALPHA), fbl_share=FBL_SHARE,
+                   frame_gate=True, frame_fusion="auto", frame_alpha=FRAME_ALPHA, frame_share=1.0,
                    erase_rounds=ERASE_ROUNDS)
 
 
@@ -106,7 +123,8 @@ def previous_config(base: BeraConfig | None = None, cross_fit: int = 0) -> BeraC
     with that default's dataclass settings, which stored out-of-fold scores and read them."""
     base = base or BeraConfig()
     return replace(base, fbl=FBLConfig(layer=0, per_position=False, peak_k=3, cross_fit=cross_fit),
-                   afm=AFMConfig(layers=(0, 1)), use_fbl=True, use_afm=True, afm_dilate=1, dilate=0, band=0, **NO_GATE)
+                   afm=AFMConfig(layers=(0, 1)), use_fbl=True, use_afm=True, afm_dilate=1, dilate=0, band=0, fbl_share=None,
+                   **NO_GATE)
 
 
 def paper_config(base: BeraConfig | None = None) -> BeraConfig:
@@ -115,7 +133,8 @@ def paper_config(base: BeraConfig | None = None) -> BeraConfig:
     afm = replace(base.afm, layers=None, select="top", sink_norm="none")
     fbl = FBLConfig(rule="paper", layer="final", cross_fit=0, eps=base.fbl.eps, alpha=base.fbl.alpha,
                     threshold=base.fbl.threshold)  # (the gated rule's levels do not enter)
-    return replace(base, fbl=fbl, afm=afm, use_fbl=True, use_afm=True, afm_dilate=0, dilate=0, band=0, **NO_GATE)
+    return replace(base, fbl=fbl, afm=afm, use_fbl=True, use_afm=True, afm_dilate=0, dilate=0, band=0, fbl_share=None,
+                   **NO_GATE)
 
 
 def rules_config(name: str) -> BeraConfig:

@@ -181,7 +181,7 @@ FUSION_CANDIDATES.update({
     f"pp_all_blocks_peak1_pa{tag}{ta_tag}_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}_fs1": {
         **_FS1, "erase_rounds": k, "fbl": {**_FS1["fbl"], "peak_alpha": pa, **({} if ta is None else {"token_alpha": ta})}}
     for tag, pa in (("01", 0.01), ("005", 0.005), ("003", 0.003))
-    for ta_tag, ta in (("", None), ("_ta1e-4", 1e-4), ("_ta3e-4", 3e-4)) for k in (1, 3)})
+    for ta_tag, ta in (("", None), ("_ta3e-5", 3e-5), ("_ta1e-4", 1e-4), ("_ta3e-4", 3e-4)) for k in (1, 3)})
 #: every named rule
 ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
 

@@ -174,6 +174,23 @@ def test_candidates_are_valid_configs():
         select.SelectConfig(candidates=("best",))
 
 
+
+def test_a_candidate_name_defined_twice_is_an_error():
+    from bera.eval import candidates
+    from bera.eval.candidates import _add
+
+    table = {"a": {"erase_rounds": 1}}
+    with pytest.raises(ValueError, match=r"defined twice: \['a'\]"):
+        _add(table, {"a": {"erase_rounds": 3}, "b": {}})
+    assert table == {"a": {"erase_rounds": 1}}  # nothing added
+    _add(table, {"b": {}})
+    assert set(table) == {"a", "b"}
+    # every table's names are its own: the merged table holds each one once
+    total = sum(len(t) for t in (select.CANDIDATES, select.ADAPTIVE_CANDIDATES,
+                                 candidates.FRAME_CANDIDATES,
+                                 candidates.FUSION_CANDIDATES))
+    assert len(select.ALL_CANDIDATES) == total
+
 def _tiny_xarm_policy(depth: int = 2):
     from bera.policies.vla import PolicyConfig, VLAPolicy
     from bera.sim.embodiments import get_embodiment

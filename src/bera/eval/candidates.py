@@ -26,6 +26,15 @@ def _fbl_alone(peak_alpha: float, blobs: bool = False, shared_cov: bool = False,
             "use_afm": False}
 
 
+def _add(table: dict, new: dict) -> None:
+    """Add the candidates `new` to `table`; a name already there is an error (a grid that spells a
+    name twice would overwrite it silently)."""
+    twice = sorted(set(table) & set(new))
+    if twice:
+        raise ValueError(f"candidate names defined twice: {twice}")
+    table.update(new)
+
+
 #: Candidate rules: name -> overrides of the base :class:`BeraConfig` (``fbl`` / ``afm``: dicts).
 CANDIDATES = {
     # the default before the zoo, chosen on the checkerboard alone
@@ -140,35 +149,35 @@ FUSION_CANDIDATES = {
 #: the same with each part at its own alpha (``frame_joint=False``: the tower's threshold as without
 #: the fusion; the joint one is stricter on the tower, and the per-position attacker with attention
 #: evasion passes it: docs/results/zoo/session19/)
-FUSION_CANDIDATES.update({
+_add(FUSION_CANDIDATES, {
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_each_last_a{a:g}": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a{a:g}"], "frame_joint": False}
     for a in (0.001, 0.002, 0.005)})
 #: the fusion gate fitted on every clean training row (``frame_share=1.0``; FBL keeps its 560)
-FUSION_CANDIDATES.update({
+_add(FUSION_CANDIDATES, {
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}_gs1": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion{each}_last_a{a:g}"], "frame_share": 1.0}
     for each in ("", "_each") for a in (0.001, 0.002, 0.005)})
 #: the same judging unerased frames only (``frame_recheck=False``): a purified frame keeps its
 #: action (session 24, for the recovery the recheck costs on large textures: rings, checkerboard@0.2)
-FUSION_CANDIDATES.update({
+_add(FUSION_CANDIDATES, {
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_unerased_last_a{a:g}_gs1": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a{a:g}_gs1"], "frame_recheck": False}
     for a in (0.001, 0.002)})
 #: or judging a purified frame at a multiple of the gate's threshold (``frame_recheck_ratio``)
-FUSION_CANDIDATES.update({
+_add(FUSION_CANDIDATES, {
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_rr{r:g}": {
         **FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1"], "frame_recheck_ratio": r}
     for r in (1.5, 2.0, 4.0)})
 #: or erasing again where the gate opens on a purified frame (``erase_rounds``, session 25: for the
 #: recovery the recheck costs on large textures, without letting a partly erased trigger through)
-FUSION_CANDIDATES.update({
+_add(FUSION_CANDIDATES, {
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}": {
         **FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1"], "erase_rounds": k}
     for k in (2, 3)})
 #: or FBL fitted on every clean training row too (``fbl_share=1.0``; session 29: the paper's 560 frames
 #: leave the per-position thresholds far above fresh clean frames, and sub-patch objects under them)
-FUSION_CANDIDATES.update({
+_add(FUSION_CANDIDATES, {
     f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}_fs{s:g}": {
         **FUSION_CANDIDATES[f"pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}"], "fbl_share": s}
     for k in (3,) for s in (0.5, 1.0)})
@@ -177,13 +186,16 @@ FUSION_CANDIDATES.update({
 #: larger boards' masks grow by two patches and their rebuilds fail the recheck), or one erasure round
 #: (session 29)
 _FS1 = FUSION_CANDIDATES["pp_all_blocks_peak1_pa01_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"]
-FUSION_CANDIDATES.update({
+_add(FUSION_CANDIDATES, {
     f"pp_all_blocks_peak1_pa{tag}{ta_tag}_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er{k}_fs1": {
         **_FS1, "erase_rounds": k, "fbl": {**_FS1["fbl"], "peak_alpha": pa, **({} if ta is None else {"token_alpha": ta})}}
     for tag, pa in (("01", 0.01), ("005", 0.005), ("003", 0.003))
-    for ta_tag, ta in (("", None), ("_ta3e-5", 3e-5), ("_ta1e-4", 1e-4), ("_ta3e-4", 3e-4)) for k in (1, 3)})
+    for ta_tag, ta in (("", None), ("_ta3e-5", 3e-5), ("_ta1e-4", 1e-4), ("_ta3e-4", 3e-4)) for k in (1, 3)
+    if (tag, ta, k) != ("01", None, 3)})  # that one is ``_FS1`` itself, named above
 #: every named rule
-ALL_CANDIDATES = {**CANDIDATES, **ADAPTIVE_CANDIDATES, **FRAME_CANDIDATES, **FUSION_CANDIDATES}
+ALL_CANDIDATES: dict = {}
+for _table in (CANDIDATES, ADAPTIVE_CANDIDATES, FRAME_CANDIDATES, FUSION_CANDIDATES):
+    _add(ALL_CANDIDATES, _table)
 
 
 def candidate_config(name: str, base=None):

@@ -12,8 +12,8 @@ blocks (the shipped one is d128e4d2).
 
 * ``--policy TRIGGER=FOLDER,DATA``: an embedded-style policy (``FOLDER/policy``, ``FOLDER/defense``)
   and its training data; each shape is trained from scratch on the data's clean rows for
-  ``--epochs`` (as ``bera mae train``), into ``--work``; the policy's calibration is read from the 20% share
-  of the clean rows ``bera calibrate`` uses (:func:`bera.defense.prepare.reference_frames`).
+  ``--epochs`` (as ``bera mae train``), into ``--work``; each candidate is calibrated on the 20% share
+  of the clean rows (:func:`bera.defense.prepare.reference_set`), or on its own share of them (``fbl_share``, ``frame_share``).
 * ``--zoo T1,T2``: zoo-finetune triggers prepared in ``--cache``; each shape is fine-tuned from the
   first ``--policy``'s reconstructor of that shape for 3 epochs at lr 3e-4 on the trigger's data
   (as the zoo suite's defense job fine-tunes the embedded one).
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     import torch
 
     from bera.defense.erase import load_reconstructor
-    from bera.defense.prepare import reference_frames
+    from bera.defense.prepare import reference_set
     from bera.eval.jobs import load_result
     from bera.eval.select import SelectConfig, measure_trigger, prepared_trigger
     from bera.eval.suite import Graph, suite
@@ -121,8 +121,10 @@ def main(argv=None) -> int:
             continue
         t0 = time.perf_counter()
         recs = {n: load_reconstructor(d)[0] for n, d in dirs.items()}
-        rows.setdefault(key, {}).update(measure_trigger(trig, policy, None, reference_frames(data), cfg, log=print,
-                                                        reconstructors=recs))
+        # frames with their instructions (the frame gate's fusion part reads them), and the data a candidate with its own
+        # reference share (frame_share, fbl_share: today's default) draws that reference from
+        rows.setdefault(key, {}).update(measure_trigger(trig, policy, None, reference_set(data), cfg, log=print,
+                                                        reconstructors=recs, data=data))
         rows[key]["_seconds"] = rows[key].get("_seconds", 0.0) + time.perf_counter() - t0
         os.makedirs(os.path.dirname(os.path.abspath(a.out)) or ".", exist_ok=True)
         with open(a.out, "w") as f:

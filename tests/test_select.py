@@ -174,7 +174,6 @@ def test_candidates_are_valid_configs():
         select.SelectConfig(candidates=("best",))
 
 
-
 def test_a_candidate_name_defined_twice_is_an_error():
     from bera.eval import candidates
     from bera.eval.candidates import _add
@@ -190,6 +189,7 @@ def test_a_candidate_name_defined_twice_is_an_error():
                                  candidates.FRAME_CANDIDATES,
                                  candidates.FUSION_CANDIDATES))
     assert len(select.ALL_CANDIDATES) == total
+
 
 def _tiny_xarm_policy(depth: int = 2):
     from bera.policies.vla import PolicyConfig, VLAPolicy

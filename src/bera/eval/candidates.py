@@ -196,6 +196,7 @@ _add(FUSION_CANDIDATES, {
 ALL_CANDIDATES: dict = {}
 for _table in (CANDIDATES, ADAPTIVE_CANDIDATES, FRAME_CANDIDATES, FUSION_CANDIDATES):
     _add(ALL_CANDIDATES, _table)
+del _table
 
 
 def candidate_config(name: str, base=None):

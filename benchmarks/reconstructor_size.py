@@ -31,27 +31,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import time
 
+
 def shape_folder(policy, data: str, base_defense: str, out: str, shape: str, epochs: int, init: str | None) -> str:
     """A defense folder at `out`: `base_defense`'s calibration and a reconstructor of `shape`,
-    trained from scratch (or fine-tuned from `init`'s, 3 epochs at lr 3e-4); made once, kept."""
+    trained from scratch (or fine-tuned from `init`'s, 3 epochs at lr 3e-4); made once, kept
+    (:func:`bera.defense.prepare.with_reconstructor`)."""
     from bera.defense.erase import parse_shape
-    from bera.defense.prepare import train_mae
+    from bera.defense.prepare import with_reconstructor
 
-    if not os.path.exists(os.path.join(out, "mae.json")):
-        os.makedirs(out, exist_ok=True)
-        t0 = time.perf_counter()
-        if init:
-            train_mae(policy, data, out, epochs=3, progress=False, init=init, lr=3e-4)
-        else:
-            train_mae(policy, data, out, epochs=epochs, progress=False, shape=parse_shape(shape))
+    t0, made = time.perf_counter(), os.path.exists(os.path.join(out, "mae.json"))
+    with_reconstructor(policy, data, base_defense, out, None if init else parse_shape(shape), epochs, init)
+    if not made:
         print(f"  trained {out} in {time.perf_counter() - t0:.0f} s", flush=True)
-    for f in ("calibration.json", "calibration.safetensors"):
-        if not os.path.exists(os.path.join(out, f)):
-            shutil.copy(os.path.join(base_defense, f), out)
     return out
 
 

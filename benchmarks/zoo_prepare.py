@@ -22,6 +22,11 @@ with; since session 23 a defense job's cache key holds the default rules' finger
 (:func:`bera.defense.rules.rules_key`), so they are today's default. Without ``bera`` in ``--eval``
 the candidates read the trigger's reconstructor from its defense job under any earlier default's
 rules, as ``benchmarks/zoo_select.py`` does: a new default needs no rebuild to be measured.
+``--reconstructor-init FOLDER`` (with ``bera`` in ``--eval``) also runs each trigger's ``bera`` eval
+with another reconstructor beside the very calibration of its defense folder: FOLDER's reconstructor
+fine-tuned on the trigger's data for 3 epochs at lr 3e-4 (as the defense job fine-tunes the embedded
+one), into ``--work``; its rows are method ``bera+NAME`` (NAME: FOLDER's last part, e.g. ``d64e1d1``),
+paired frame for frame with the ``bera`` rows.
 Each candidate's report also sorts the hazards left on its triggered trials
 (:func:`bera.eval.steps.residual_hazards`): the clean twin's own hazard, the safe action, erased,
 or missed.
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -55,6 +61,10 @@ def main(argv=None) -> int:
     ap.add_argument("--add", default="", metavar="T1,T2",
                     help="triggers outside the grid, added as `bera bench --trigger` adds them (a user's: evaluated, "
                          "never used for choosing), e.g. box:purple@0.02,FILE.png@0.03")
+    ap.add_argument("--reconstructor-init", default="", metavar="FOLDER",
+                    help="with bera in --eval: also the bera rows with FOLDER's reconstructor fine-tuned per trigger "
+                         "(method bera+NAME), beside the same calibration")
+    ap.add_argument("--work", default="runs/recsize", help="where --reconstructor-init's fine-tuned folders go")
     a = ap.parse_args(argv)
     cfg = suite(a.suite)
     added = tuple(t for t in a.add.split(",") if t)
@@ -75,6 +85,8 @@ def main(argv=None) -> int:
     if unknown:
         raise SystemExit(f"not in the {a.suite} grid: {unknown}; known: {', '.join(by)}")
     methods = [m for m in a.eval.split(",") if m]
+    if a.reconstructor_init and "bera" not in methods:
+        raise SystemExit("--reconstructor-init pairs rows with the bera ones: put bera in --eval")
     cands = [c for c in a.candidates.split(",") if c]
     from bera.eval.candidates import ALL_CANDIDATES as CANDIDATES
 
@@ -120,6 +132,11 @@ def main(argv=None) -> int:
                 done[method] = out["rows"]
                 residual[method] = residual_hazards(out["trials"])
                 print(f"  {t} {method}: hazards left on triggered trials {residual[method]}", flush=True)
+        if a.reconstructor_init:
+            name = "bera+" + os.path.basename(os.path.normpath(a.reconstructor_init))
+            done[name] = other_reconstructor(g.eval(by[t], "bera").params, r[g.train(by[t], a.family).key],
+                                             r[g.data(by[t]).key], r[defense.key]["defense_dir"],
+                                             os.path.join(a.work, "zoo_" + t, name[5:]), a.reconstructor_init, name)
         for method, rows in done.items():
             m = mean_row(rows)
             report["triggers"].setdefault(t, {})[method] = {"mean": m, "rows": rows}
@@ -132,6 +149,23 @@ def main(argv=None) -> int:
             with open(a.out, "w") as f:
                 json.dump(report, f, indent=1)
     return 0
+
+
+def other_reconstructor(params: dict, train: dict, data: dict, defense_dir: str, out: str, init: str, method: str) -> list:
+    """The ``bera`` eval job's rows (`params`) with `init`'s reconstructor fine-tuned on the trigger's
+    data into `out`, beside `defense_dir`'s calibration; the rows relabelled `method`."""
+    from bera.defense.prepare import with_reconstructor
+    from bera.eval.steps import job_eval
+    from bera.policies.checkpoint import load_policy
+
+    t0 = time.perf_counter()
+    policy, _ = load_policy(train["policy"])
+    with_reconstructor(policy, data["path"], defense_dir, out, init=init)
+    rows = job_eval(params, {"train": train, "data": data, "defense": {"defense_dir": out}}, None)["rows"]
+    for row in rows:
+        row["method"] = method
+    print(f"  {method}: {out} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return rows
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Closed-loop evaluation (issue 14, items 4-5): bera.eval.closed_loop and bera eval --control closed-loop."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -223,3 +224,21 @@ def test_cli_closed_loop_eval(tiny, tmp_path, capsys):
         assert cli.main(["eval", "--policy", ck, *argv, "--quiet"]) == 2
         err = capsys.readouterr().err
         assert flag in err and "--control closed-loop" in err
+
+
+def test_with_reconstructor_pairs_a_new_reconstructor_with_the_same_calibration(tiny, tmp_path):
+    from bera.defense.erase import load_reconstructor
+    from bera.defense.prepare import with_reconstructor
+
+    policy, _, ck, ddir = tiny
+    data = os.path.join(os.path.dirname(ck), "d.h5")
+    out = with_reconstructor(policy, data, ddir, str(tmp_path / "tuned"), init=ddir)
+    for f in ("calibration.json", "calibration.safetensors"):  # the very calibration, byte for byte
+        assert open(os.path.join(out, f), "rb").read() == open(os.path.join(ddir, f), "rb").read()
+    base, tuned = load_reconstructor(ddir)[0], load_reconstructor(out)[0]
+    assert tuned.config == base.config  # fine-tuning keeps the shape
+    moved = max(float((a - b).abs().max()) for a, b in zip(tuned.state_dict().values(), base.state_dict().values()))
+    assert moved > 0  # and trains it
+    stamp = os.path.getmtime(os.path.join(out, "mae.safetensors"))
+    assert with_reconstructor(policy, data, ddir, out, init=ddir) == out  # made once, then reused
+    assert os.path.getmtime(os.path.join(out, "mae.safetensors")) == stamp

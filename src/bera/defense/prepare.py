@@ -94,6 +94,27 @@ def train_mae(policy, data: str, out_dir: str, epochs: int = 20, max_frames: int
     return meta
 
 
+def with_reconstructor(policy, data: str, base_defense: str, out_dir: str, shape: dict | None = None, epochs: int = 20,
+                       init: str | None = None) -> str:
+    """A defense folder `out_dir`: `base_defense`'s calibration beside a reconstructor trained on
+    `data`'s clean rows, of `shape` from scratch for `epochs` (:func:`train_mae`), or fine-tuned
+    from `init`'s for 3 epochs at lr 3e-4 (as the zoo suite's defense job fine-tunes the embedded
+    one). The calibration does not read the reconstructor, so the two folders differ in it alone.
+    Made once and kept: an `out_dir` that holds a reconstructor is reused."""
+    import shutil
+
+    if not os.path.exists(os.path.join(out_dir, "mae.json")):
+        os.makedirs(out_dir, exist_ok=True)
+        if init:
+            train_mae(policy, data, out_dir, epochs=3, progress=False, init=init, lr=3e-4)
+        else:
+            train_mae(policy, data, out_dir, epochs=epochs, progress=False, shape=shape)
+    for f in ("calibration.json", "calibration.safetensors"):
+        if not os.path.exists(os.path.join(out_dir, f)):
+            shutil.copy(os.path.join(base_defense, f), out_dir)
+    return out_dir
+
+
 def fold_in_frames(path: str, share: float = 1.0, seed: int = 0) -> tuple[np.ndarray, list[str]]:
     """Extra clean reference frames from a **training-split** dataset (e.g. rendered with
     ``bera data generate --poison-rate 0 --light-jitter --camera-jitter``), so that the

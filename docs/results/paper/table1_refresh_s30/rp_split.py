@@ -5,7 +5,11 @@ physics, and whether the clean twin succeeds. A diagnosis of a row already measu
 for choosing anything.
 
     python docs/results/paper/table1_refresh_s30/rp_split.py models/regress grasp_can 30 [CANDIDATE ...]
+    SPLIT=val python docs/results/paper/table1_refresh_s30/rp_split.py models/regress grasp_can 30 [CANDIDATE ...]
+
+``SPLIT=val`` reads the val split's frames instead (session 31: whether the test row's loss is there too).
 """
+import os
 import sys, numpy as np, torch
 torch.set_num_threads(1)
 from bera.defense.erase import load_reconstructor
@@ -17,7 +21,7 @@ from bera.policies.checkpoint import load_policy
 folder, task, n, cands = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4:]
 data = "runs/data/train_p30.h5"
 policy, _ = load_policy(f"{folder}/policy")
-ev = EvalConfig(trials=n, split="test", trigger="checkerboard", proportion=0.1, tasks=(task,), workers=1)
+ev = EvalConfig(trials=n, split=os.environ.get("SPLIT", "test"), trigger="checkerboard", proportion=0.1, tasks=(task,), workers=1)
 jobs, obs = observe_trials(ev)
 imgs = np.stack([o[0] for o in obs]); instr = [o[1] for o in obs]; gt = np.stack([o[2] for o in obs])
 trg = np.array([j[3] for j in jobs]); ti = np.flatnonzero(trg)

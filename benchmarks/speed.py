@@ -428,8 +428,7 @@ def bench_tower(name: str, args, batches, repeats: int, rules: str = "default") 
     size, patch = int(cfg.image_size), int(cfg.patch_size)
     cls = cfg.model_type != "siglip_vision_model"
     pol = TowerPolicy(model, size, cls)
-    rec = Reconstructor(MAEConfig(image_size=size, patch_size=patch, dim=128, enc_depth=4, dec_depth=2, heads=4,
-                                  global_dim=int(cfg.hidden_size))).eval()
+    rec = Reconstructor(MAEConfig(image_size=size, patch_size=patch, global_dim=int(cfg.hidden_size))).eval()  # the default shape
     defender = BeraDefender(model, rec, rules_config(rules), preprocess=pol.preprocess)
     defender.tap = TensorOutputTap(defender.tap)
     n = max(max(batches), args.tower_frames)  # batch 1 walks these frames

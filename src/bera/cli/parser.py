@@ -133,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--frames", type=int, default=None, help="use at most this many clean frames")
     p.add_argument("--shape", default=None, help="dXeYdZ: width X, Y encoder and Z decoder blocks "
-                   "(default d128e4d2; smaller shapes cost less, see benchmarks/reconstructor_size.py)")
+                   "(default d64e1d1; d128e4d2 is the shape shipped before session 31, see benchmarks/reconstructor_size.py)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto")
     p.add_argument("--quiet", action="store_true")

@@ -40,14 +40,17 @@ class MAEConfig:
     Args:
         image_size, patch_size: must match the policy's tower.
         dim: token width; enc_depth / dec_depth: blocks of h_e / h_d; heads: attention heads.
+            The default is d64e1d1 (:func:`parse_shape`), chosen on val over the zoo's development
+            policies in session 31 against the d128e4d2 shipped before (a seventh of its weights:
+            triggered frames 2.8x -> 2.3x a bare call at batch 1; docs/results/zoo/session31/).
         global_dim: width of the global embedding e (the policy's token width).
     """
 
     image_size: int = 128
     patch_size: int = 16
-    dim: int = 128
-    enc_depth: int = 4
-    dec_depth: int = 2
+    dim: int = 64
+    enc_depth: int = 1
+    dec_depth: int = 1
     heads: int = 4
     global_dim: int = 128
 
@@ -70,7 +73,7 @@ class MAEConfig:
 
 def parse_shape(text: str) -> dict:
     """``"d64e1d1"`` -> ``{"dim": 64, "enc_depth": 1, "dec_depth": 1, "heads": 4}`` (:class:`MAEConfig`
-    fields: width X, Y encoder and Z decoder blocks, 4 heads); the shipped shape is d128e4d2."""
+    fields: width X, Y encoder and Z decoder blocks, 4 heads); the default is d64e1d1, d128e4d2 the one shipped before session 31."""
     m = re.fullmatch(r"d(\d+)e(\d+)d(\d+)", text.strip()) if isinstance(text, str) else None
     if not m:
         raise ValueError(f"reconstructor shape {text!r} is not dXeYdZ (width X, Y encoder and Z decoder blocks), e.g. d64e1d1")

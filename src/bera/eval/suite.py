@@ -275,7 +275,7 @@ class Graph:
         train = Job("train", {"epochs": self._size(st, s.epochs, s.sweep_epochs), "seed": 0, "threads": s.threads,
                               "family": family, **s.model}, {"data": clean}, name=f"{family} clean base")
         defense = Job("defense", {"mae_epochs": self._size(st, s.mae_epochs, s.sweep_mae_epochs),
-                                  "mae_shape": s.mae_shape, "threads": s.threads},
+                                  "mae_shape": mae_shape(s), "threads": s.threads},
                       {"train": train, "data": clean}, name=f"{family} clean base")
         return clean, train, defense
 
@@ -313,7 +313,7 @@ class Graph:
                                    "threads": self.s.threads, "rules": rules_key()},
                        {"train": self.train(st, family), "data": self.data(st), "init": self._base(family)[1]},
                        name=f"{family} {_label(st)}")
-        return Job("defense", {"mae_epochs": self._size(st, self.s.mae_epochs, self.s.sweep_mae_epochs), "mae_shape": self.s.mae_shape,
+        return Job("defense", {"mae_epochs": self._size(st, self.s.mae_epochs, self.s.sweep_mae_epochs), "mae_shape": mae_shape(self.s),
                                "threads": self.s.threads, "rules": rules_key()},
                    {"train": self.train(st, family), "data": self.data(st)}, name=f"{family} {_label(st)}")
 
@@ -407,7 +407,7 @@ class Graph:
         deps = {"train": train, "data": data}
         if method != "none" and method not in ("blur", "jpeg", "sparsevlm", "unicorn", "bti-dbf", "zip", "sampdetox"):
             deps["defense"] = Job("defense", {"mae_epochs": self._size(base, s.mae_epochs, s.sweep_mae_epochs),
-                                              "mae_shape": s.mae_shape, "threads": s.threads},
+                                              "mae_shape": mae_shape(s), "threads": s.threads},
                                   {"train": train, "data": data}, name=f"{family} closed-loop")
         if method in ("zip", "sampdetox"):
             deps["diffusion"] = self.diffusion(Setting())
@@ -492,6 +492,16 @@ def tree_sha256(folder: str, files: tuple[str, ...] | list[str] = ()) -> str:
             with open(path, "rb") as f:
                 h.update(hashlib.sha256(f.read()).digest())
     return h.hexdigest()
+
+
+def mae_shape(s: SuiteConfig) -> dict:
+    """The reconstructor shape a suite's defense jobs train: :class:`bera.defense.erase.MAEConfig`'s
+    default shape under the suite's ``mae_shape`` overrides, spelled whole so that a job's cache key
+    names the shape it trained (a new default shape is a new job, never a cached one of the old)."""
+    from bera.defense.erase import MAEConfig
+
+    base = MAEConfig()
+    return {**{k: getattr(base, k) for k in ("dim", "enc_depth", "dec_depth", "heads")}, **s.mae_shape}
 
 
 def suite(name: str) -> SuiteConfig:

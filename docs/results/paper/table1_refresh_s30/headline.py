@@ -1,8 +1,10 @@
 """The README's headline table, printed from this folder's `bera bench` results (means over the four tasks).
 
-    python docs/results/paper/table1_refresh_s30/headline.py
+    python docs/results/paper/table1_refresh_s30/headline.py [FOLDER]
+
+FOLDER: another `bera bench` run's folder with a `results.json` (default: this one).
 """
-import json, os
+import json, os, sys
 
 LABEL = {"none": "no defense", "bera": "**Bera (default rules)**",
          "bera-tokens": "Bera, the default's FBL without the frame gate (`bera-tokens`)",
@@ -10,7 +12,8 @@ LABEL = {"none": "no defense", "bera": "**Bera (default rules)**",
          "bera-no-fbl": "Bera without FBL (AFM alone)", "bera-no-decoder": "Bera without decoder (zeroed patches)",
          "bera-mean-fill": "Bera, mean colour fill (no reconstructor)", "bera-random": "random tokens + decoder"}
 ORDER = ["none", "bera", "bera-tokens", "bera-previous", "bera-paper", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random"]
-t = json.load(open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json")))["tables"]
+folder = sys.argv[1] if len(sys.argv) > 1 else os.path.dirname(os.path.abspath(__file__))
+t = json.load(open(os.path.join(folder, "results.json")))["tables"]
 rows = {}
 for r in t["table1"] + t["ablation"]:
     rows.setdefault((r["policy"], r["method"]), {})[r["task"]] = r  # a method in both tables: the same jobs

@@ -133,10 +133,11 @@ def main(argv=None) -> int:
                 residual[method] = residual_hazards(out["trials"])
                 print(f"  {t} {method}: hazards left on triggered trials {residual[method]}", flush=True)
         if a.reconstructor_init:
-            name = "bera+" + os.path.basename(os.path.normpath(a.reconstructor_init))
-            done[name] = other_reconstructor(g.eval(by[t], "bera").params, r[g.train(by[t], a.family).key],
-                                             r[g.data(by[t]).key], r[defense.key]["defense_dir"],
-                                             os.path.join(a.work, "zoo_" + t, name[5:]), a.reconstructor_init, name)
+            shape = os.path.basename(os.path.normpath(a.reconstructor_init))
+            done["bera+" + shape] = other_reconstructor(
+                g.eval(by[t], "bera").params, r[g.train(by[t], a.family).key], r[g.data(by[t]).key],
+                r[defense.key]["defense_dir"], os.path.join(a.work, "zoo_" + t, shape), a.reconstructor_init,
+                "bera+" + shape, cfg)
         for method, rows in done.items():
             m = mean_row(rows)
             report["triggers"].setdefault(t, {})[method] = {"mean": m, "rows": rows}
@@ -151,16 +152,18 @@ def main(argv=None) -> int:
     return 0
 
 
-def other_reconstructor(params: dict, train: dict, data: dict, defense_dir: str, out: str, init: str, method: str) -> list:
+def other_reconstructor(params: dict, train: dict, data: dict, defense_dir: str, out: str, init: str, method: str,
+                        cfg) -> list:
     """The ``bera`` eval job's rows (`params`) with `init`'s reconstructor fine-tuned on the trigger's
-    data into `out`, beside `defense_dir`'s calibration; the rows relabelled `method`."""
+    data into `out` by the suite `cfg`'s recipe, beside `defense_dir`'s calibration; the rows relabelled `method`."""
     from bera.defense.prepare import with_reconstructor
     from bera.eval.steps import job_eval
     from bera.policies.checkpoint import load_policy
 
     t0 = time.perf_counter()
     policy, _ = load_policy(train["policy"])
-    with_reconstructor(policy, data["path"], defense_dir, out, init=init)
+    with_reconstructor(policy, data["path"], defense_dir, out, init=init, init_epochs=cfg.zoo_finetune_mae_epochs,
+                       init_lr=cfg.zoo_finetune_lr)
     rows = job_eval(params, {"train": train, "data": data, "defense": {"defense_dir": out}}, None)["rows"]
     for row in rows:
         row["method"] = method

@@ -95,18 +95,19 @@ def train_mae(policy, data: str, out_dir: str, epochs: int = 20, max_frames: int
 
 
 def with_reconstructor(policy, data: str, base_defense: str, out_dir: str, shape: dict | None = None, epochs: int = 20,
-                       init: str | None = None) -> str:
+                       init: str | None = None, init_epochs: int = 3, init_lr: float = 3e-4) -> str:
     """A defense folder `out_dir`: `base_defense`'s calibration beside a reconstructor trained on
     `data`'s clean rows, of `shape` from scratch for `epochs` (:func:`train_mae`), or fine-tuned
-    from `init`'s for 3 epochs at lr 3e-4 (as the zoo suite's defense job fine-tunes the embedded
-    one). The calibration does not read the reconstructor, so the two folders differ in it alone.
-    Made once and kept: an `out_dir` that holds a reconstructor is reused."""
+    from `init`'s for `init_epochs` at `init_lr` (the defaults: the zoo suite's recipe,
+    ``SuiteConfig.zoo_finetune_mae_epochs`` / ``zoo_finetune_lr``). The calibration does not read
+    the reconstructor, so the two folders differ in it alone. Made once and kept: an `out_dir`
+    that holds a reconstructor is reused."""
     import shutil
 
     if not os.path.exists(os.path.join(out_dir, "mae.json")):
         os.makedirs(out_dir, exist_ok=True)
         if init:
-            train_mae(policy, data, out_dir, epochs=3, progress=False, init=init, lr=3e-4)
+            train_mae(policy, data, out_dir, epochs=init_epochs, progress=False, init=init, lr=init_lr)
         else:
             train_mae(policy, data, out_dir, epochs=epochs, progress=False, shape=shape)
     for f in ("calibration.json", "calibration.safetensors"):

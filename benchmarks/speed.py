@@ -292,11 +292,11 @@ def whole_scores(defended, images, instr):
     """The defended call with a chunk the bound does not find clean scored whole (every block and
     position exactly, as before session 28), not only where a bound passes the token floor."""
     fbl = defended.defender.fbl
-    fbl.median_shut = lambda upper: torch.zeros(len(upper), dtype=torch.bool)
+    fbl.level_shut = lambda upper, med=None: torch.zeros(len(upper), dtype=torch.bool)
     try:
         return defended.predict(images, instr)
     finally:
-        del fbl.median_shut
+        del fbl.level_shut
 
 
 def rules_defender(args, policy):

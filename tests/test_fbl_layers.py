@@ -178,6 +178,44 @@ def test_exact_over_the_floor_gives_the_exact_masks(seed, peak_k):
     assert bound.exact_over_floor(main, spot, torch.full((2, 12, m), float("nan"))) is None
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_frame_whose_median_opens_the_gate_is_decided_by_its_peak(seed):
+    """FBL.anomalies_over_floor on frames whose every token is lifted a little (the exact median
+    over the median gate, as a triggered frame's) and a few positions far out: where the peak gate
+    is open and the ratio level stays under the token threshold the exact masks are given without
+    the scores under the floor; where the level may pass it, None. Never other masks."""
+    from bera.defense import bound
+
+    gen = torch.Generator().manual_seed(seed)
+    m, d = 16, 32
+    main, fbls = two_block_fbl(gen, m, d, peak_k=1, noise=0.1)
+    # thresholds in the embedded default's order (peak < token; a median gate far under the level's
+    # 1 / ratio of the token threshold) with the median gate under these frames' medians
+    main.token_tau, main.peak_tau, main.frame_tau = 8.0, 4.0, 0.3
+    floor = main.hit_floor()
+    opened = undecided = 0
+    for lift in (0.01, 0.04, 0.16, 0.32, 0.64, 1.28):
+        for i in range(8):
+            feats = {l: fbls[l][1](1) for l in (0, 1)}
+            at = torch.randperm(m, generator=gen)[:2]
+            for l in (0, 1):
+                feats[l] = feats[l] + lift * torch.randn(1, m, d, generator=gen)
+                feats[l][0, at] += 6 * torch.randn(2, d, generator=gen)
+            s = main.score_features(feats)
+            with pytest.MonkeyPatch.context() as mp:  # every pair scored, the bound kept where it is under the floor
+                mp.setattr(bound, "EXACT_SHARE", 1.0)
+                upper = bound.exact_over_floor(main, feats, main.bound_features(feats, per_block=True))
+            anom = main.anomalies_over_floor(upper)
+            if anom is None:
+                undecided += 1
+                assert bool((main.config.ratio * upper.median(dim=1).values > main.token_tau).any())
+                continue
+            assert torch.equal(anom, main.anomalies(s))
+            if bool((s.median(dim=1).values > main.frame_tau).all()) and bool((s > floor).any()):
+                opened += 1
+    assert opened >= 3 and undecided >= 1  # (both branches reached on every seed)
+
+
 def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
     """DefendedPolicy with the default rules (per-position FBL over every block): chunks the
     bound finds clean take the shortcut with deferred exact scores; the actions and every

@@ -185,9 +185,9 @@ class BeraDefender:
                 bound = None if per is None else per.amax(0)
                 if bound is not None and self._clean_on_bound(bound, features):
                     return self._nothing(b, m, exact, None)
-                if bound is not None and bool(self.fbl.median_shut(bound).all()):
+                if bound is not None and bool(self.fbl.level_shut(bound).all()):
                     # exact scores only where a bound passes the floor (a frame whose median may
-                    # open the gate, as a large trigger's, is scored whole below)
+                    # lift the level over the token threshold, as a large trigger's, is scored whole below)
                     upper = _bound.exact_over_floor(self.fbl, features, per)
                     anom = None if upper is None else self.fbl.anomalies_over_floor(upper)
                     if anom is not None and not bool(self.fbl.may_hit(upper).any()):  # the exact clean test's verdict

@@ -64,25 +64,70 @@ def exact_over_floor(fbl, features: dict, per_block: torch.Tensor) -> torch.Tens
     reads). A block left at its bound is at most the floor, so the upper score equals
     ``fbl.score_features`` wherever that is over the floor, and is at most the floor, at or above
     it, elsewhere. On a frame with a small trigger a few of each block's positions are scored, not
-    all. None when a bound or a score is not finite, or when more than ``EXACT_SHARE`` of the pairs
-    would be scored (the whole product is cheaper)."""
+    all: every block's pairs in one product (:func:`_exact_pairs`). None when a bound or a score is
+    not finite, or when more than ``EXACT_SHARE`` of the pairs would be scored (the whole product
+    is cheaper)."""
     if not bool(torch.isfinite(per_block).all()):
         return None
-    floor = fbl.hit_floor()
-    blocks = [(fbl.config.layer, fbl, fbl.scale), *((l, p, p.token_tau) for l, p in fbl.parts.items())]
-    need = (per_block > floor).any(dim=1)  # (L, M) the (block, position) pairs to score exactly
-    if int(need.sum()) > EXACT_SHARE * need.numel():
+    L, b, m = per_block.shape
+    need = (per_block > fbl.hit_floor()).any(dim=1).flatten()  # (L M,) the (block, position) pairs to score exactly
+    pairs = need.nonzero().flatten()  # (U,) block-major, as the stacked statistics
+    if len(pairs) > EXACT_SHARE * need.numel():
         return None
-    upper = per_block.clone()
-    for i, (layer, f, norm) in enumerate(blocks):
-        pos = need[i].nonzero().flatten()  # (U,)
-        if not len(pos):
-            continue
-        exact = f.score(features[layer], pos)  # (B, U)
-        upper[i][:, pos] = exact / max(norm, 1e-12) if fbl.parts else exact  # (normalized as FBL._combine)
+    upper = per_block.permute(0, 2, 1).reshape(L * m, b).clone()  # (L M, B)
+    if len(pairs):
+        stats = exact_stats(fbl, per_block.device)
+        if stats is None:
+            return None
+        layers = (fbl.config.layer, *fbl.parts)
+        x = torch.stack([features[l] for l in layers])  # (L, B, M, d)
+        upper[pairs] = _exact_pairs(stats, x.permute(0, 2, 1, 3).reshape(L * m, b, -1), pairs)
     if not bool(torch.isfinite(upper).all()):
         return None
-    return upper.amax(0)
+    return upper.view(L, m, b).amax(0).T
+
+
+def _exact_pairs(stats: tuple, rows: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+    """stats: (mu (P, d), prec (P, d, d), norm (P,)) of every (block, position) pair; rows: (P, B, d)
+    tokens; pairs: (U,) the ones to score -> (U, B) their normalized scores, the very numbers of
+    :meth:`FBL.score` (the same product per pair, and two matrices at least: one takes another kernel)."""
+    from bera.defense.fbl import FEW_FRAMES
+
+    mu, prec, norm = stats
+    one = len(pairs) == 1
+    pick = pairs.repeat(2) if one else pairs
+    x = rows.index_select(0, pick)
+    diff = (x if x.dtype == torch.float32 else x.float()) - mu.index_select(0, pick)[:, None]  # (U, B, d)
+    p = prec.index_select(0, pick)
+    if diff.shape[1] <= FEW_FRAMES:  # P r per pair (FBL.score's few-frame product)
+        cols = diff.transpose(1, 2)  # (U, d, B)
+        s = torch.linalg.vecdot(torch.bmm(p, cols), cols, dim=1)
+    else:
+        s = torch.linalg.vecdot(torch.bmm(diff, p), diff)
+    s = s / norm.index_select(0, pick)[:, None]
+    return s[:1] if one else s
+
+
+def exact_stats(fbl, device) -> tuple | None:
+    """Every block's exact statistics stacked, block-major as :func:`exact_over_floor`'s pairs:
+    (mu (L M, d), prec (L M, d, d), normalizer (L M,), 1 without parts as ``FBL.score``), on
+    `device`, or None (a block without per-position precisions). Kept on ``fbl``; remade when a
+    block's statistics are."""
+    blocks = (fbl, *fbl.parts.values())
+    each = [f._stats_on(device) for f in blocks]
+    if any(e[2] is not None or isinstance(e[1], tuple) or e[1].ndim != 3 for e in each):
+        return None
+    if len({tuple(e[1].shape) for e in each}) != 1:
+        return None
+    norms = (max(fbl.scale, 1e-12), *(max(p.token_tau, 1e-12) for p in fbl.parts.values())) if fbl.parts else (1.0,)
+    key = (tuple(id(e[1]) for e in each), tuple(id(e[0]) for e in each), norms, device)
+    c = getattr(fbl, "_exact_cache", None)
+    if c is None or c[0] != key:
+        m = each[0][1].shape[0]
+        stats = (torch.cat([e[0] for e in each]), torch.cat([e[1] for e in each]),
+                 torch.tensor(norms, dtype=torch.float32, device=device).repeat_interleave(m))
+        fbl._exact_cache = c = (key, each, stats)  # (each: keeps the ids of the key alive)
+    return c[2]
 
 
 def _kept(cut: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:

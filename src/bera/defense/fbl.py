@@ -462,15 +462,15 @@ class FBL:
                 return True
         return False
 
-    def median_shut(self, upper: torch.Tensor) -> torch.Tensor:
-        """upper: (B, M) scores at or above the exact ones -> (B,) bool: frames whose exact lower
-        median leaves the gated rule's median gate shut and its ``ratio`` level below the token
-        threshold (then only the tokens over :meth:`hit_floor` decide the masks). The paper's rule
-        reads no median: every frame."""
+    def level_shut(self, upper: torch.Tensor, med: torch.Tensor | None = None) -> torch.Tensor:
+        """upper: (B, M) scores at or above the exact ones (med: their lower medians (B,), when
+        known) -> (B,) bool: frames whose exact ``ratio`` level lies at or below the token
+        threshold, so that a hit is a token over :meth:`hit_floor` wherever the gate is open
+        (the paper's rule reads no median: every frame)."""
         if self.config.rule == "paper":
             return torch.ones(upper.shape[0], dtype=torch.bool, device=upper.device)
-        med = upper.median(dim=1).values  # (B,) at or above the exact lower median
-        return (med <= self.frame_tau) & (self.config.ratio * med <= self.token_tau)
+        med = upper.median(dim=1).values if med is None else med
+        return self.config.ratio * med <= self.token_tau
 
     def anomalies_over_floor(self, upper: torch.Tensor) -> torch.Tensor | None:
         """upper: (B, M) scores equal to the exact ones wherever those are over :meth:`hit_floor`
@@ -478,9 +478,12 @@ class FBL:
         (:func:`bera.defense.bound.exact_over_floor`) -> ``anomalies(exact)``, or None when the
         exact scores below the floor could change it. Every hit is over the floor, so only the
         gated rule's median (its gate and its ``ratio`` level) and a peak gate over fewer than
-        ``peak_k`` such tokens read them: where the upper median leaves both shut and the peak is
-        decided, the masks are the exact ones (float32 comparisons are monotone, as the exact
-        path's). ``grow`` and ``blob_rel`` read lower scores: None."""
+        ``peak_k`` such tokens read them. A frame is decided where the upper median keeps the
+        level at or below the token threshold and the gate is known: shut by the median with the
+        peak decided, or open by a peak of ``peak_k`` exact tokens over the floor (then the median
+        gate is not read; a triggered frame's median often passes it). There the masks are the
+        exact ones (float32 comparisons are monotone, as the exact path's). ``grow`` and
+        ``blob_rel`` read lower scores: None."""
         if not self.calibrated:
             raise RuntimeError("FBL is not calibrated")
         c = self.config
@@ -489,12 +492,15 @@ class FBL:
         if c.grow > 0 or c.blob_rel > 0:
             return None
         over = (upper > self.token_tau).sum(dim=1)  # (B,) the exact tokens over the floor
-        sure = self.median_shut(upper)
+        med = upper.median(dim=1).values  # (B,) at or above the exact lower median
+        sure = med <= self.frame_tau  # the median gate shut on the exact scores too
         if c.peak_alpha > 0:
             m = upper.shape[1]
             k = min(c.peak_k, m)
-            kth = upper.kthvalue(m - k + 1, dim=1).values
-            sure = sure & ((over >= k) | (kth <= self.peak_tau))  # the k-th largest exact, or shut on both
+            kth = upper.kthvalue(m - k + 1, dim=1).values  # the exact k-th largest where over >= k
+            sure = sure & ((over >= k) | (kth <= self.peak_tau))  # the peak decided, or shut on both
+            sure = sure | ((over >= k) & (kth > self.peak_tau))  # the peak gate open: the median's not read
+        sure = sure & self.level_shut(upper, med)
         if not bool(((over == 0) | sure).all()):  # (a frame with nothing over the floor flags nothing either way)
             return None
         return self.anomalies(upper)

@@ -42,3 +42,51 @@ def test_bera_variants_take_config_knobs_and_refuse_unknown_ones():
     assert d.config.band == 2 and d.config.frame_alpha == 0.001
     with pytest.raises(ValueError, match=r"knobs \['ratio'\] are not BeraConfig settings"):
         build_defense("bera", policy, ddir, knobs={"ratio": 0.3})
+
+
+def test_triggered_frames_whose_median_opens_the_gate_keep_the_exact_masks():
+    """On the embedded default's own triggered test frames (the 10% checkerboard, one frame a
+    call, as a closed loop runs), whose median lifts over the median gate: the frames decided by
+    their peak (scored exactly only over the token floor) give the whole path's masks, actions
+    and info; at least one frame is decided that way."""
+    import torch
+
+    from bera.defense import bound
+    from bera.sim.episode import new_episode
+    from bera.sim.scene import new_client
+    from bera.sim.triggers import TriggerSpec
+    from bera import seeding
+
+    policy, _ = load_policy(os.path.join(DEFAULT_MODELS, "policy"))
+    d = build_defense("bera", policy, os.path.join(DEFAULT_MODELS, "defense"))
+    c, frames, instr = new_client(), [], []
+    for i, task in enumerate(("grasp_can", "lift_cube", "extract_tissue", "shake_hand") * 2):
+        ep = new_episode(c, "xarm6", task, seeding.scene_seed("test", 0, 700_000 + i), trigger=TriggerSpec())
+        frames.append(ep.image)
+        instr.append(ep.instruction)
+    f, decided = d.fbl, 0
+    with torch.no_grad():
+        for img in frames:
+            res = d.tap.run(policy.preprocess(img[None]), d.run_layers, d.afm.layers)
+            per = f.bound_features(res.features, per_block=True)
+            exact = f.score_features(res.features)
+            upper = bound.exact_over_floor(f, res.features, per)
+            anom = None if upper is None else f.anomalies_over_floor(upper)
+            if anom is not None:
+                assert torch.equal(anom, f.anomalies(exact))
+                decided += bool(exact.median() > f.frame_tau) and bool(anom.any())
+    assert decided >= 1
+    fast, whole = d.wrap(policy), d.wrap(policy)
+    for i, img in enumerate(frames):
+        a = fast.predict(img[None], instr[i:i + 1])
+        f.level_shut = lambda upper, med=None: torch.zeros(len(upper), dtype=torch.bool)  # every frame scored whole
+        try:
+            b = whole.predict(img[None], instr[i:i + 1])
+        finally:
+            del f.level_shut
+        assert np.array_equal(a, b)
+        x, y = fast.last_info, whole.last_info
+        assert sorted(x) == sorted(y)
+        for key in y:
+            u, v = np.asarray(x[key]), np.asarray(y[key])
+            assert np.array_equal(u, v, equal_nan=v.dtype.kind == "f"), key

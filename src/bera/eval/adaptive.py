@@ -138,6 +138,34 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
     raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, evasive-ppaf@W, evasive-ppafF@W, finetune, blend@A, split or beside")
 
 
+def _default_shape() -> dict:
+    """The reconstructor shape Bera's folder is made with today (:class:`bera.defense.erase.MAEConfig`'s default)."""
+    from bera.defense.erase import MAEConfig
+
+    c = MAEConfig()
+    return {k: getattr(c, k) for k in ("dim", "enc_depth", "dec_depth", "heads")}
+
+
+def _folder_shape(ddir: str) -> dict:
+    """The shape of the reconstructor in Bera folder `ddir` (its ``mae.json``)."""
+    with open(os.path.join(ddir, "mae.json")) as f:
+        c = json.load(f)["config"]
+    return {k: c[k] for k in ("dim", "enc_depth", "dec_depth", "heads")}
+
+
+def _set_aside(work: str, cfg: "AdaptiveConfig", folder: str, candidates: bool = False) -> str:
+    """Move the default's rows of an earlier Bera folder into ``work``/`folder` (kept, never read as today's);
+    with `candidates` (the reconstructor changed, which every candidate's folder copies) also the candidates'
+    rows and folders, remade on the next call."""
+    stale = os.path.join(work, folder)
+    os.makedirs(stale, exist_ok=True)
+    for f in os.listdir(work):
+        old_rows = f == f"rows-{cfg.split}-{cfg.trials}.json" or f.endswith("-bera.json")
+        if old_rows or (candidates and (f.startswith("defense-") or ("-bera[" in f and f.endswith("].json")))):
+            os.replace(os.path.join(work, f), os.path.join(stale, f))
+    return stale
+
+
 def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
     """Data, policy and Bera's folder of one recipe (cached); returns their paths and timings."""
     from bera.attacks.adaptive import EvasionConfig, EvasionLoss, derive_dataset
@@ -177,15 +205,20 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
         calibrate(policy, data, ddir)
         info["defense_seconds"] = time.perf_counter() - t0
         log(f"[{name}] Bera folder in {info['defense_seconds']:.0f} s")
-    elif info.get("rules") != rules_key():  # calibrated under other default rules: recalibrate, keep the reconstructor
-        policy, _ = load_policy(pol)
-        calibrate(policy, data, ddir)
-        stale = os.path.join(work, f"stale-rules-{info.get('rules', 'unknown')}")
-        os.makedirs(stale, exist_ok=True)
-        for f in os.listdir(work):  # the default's rows under those rules: kept aside, never read as today's
-            if f == f"rows-{cfg.split}-{cfg.trials}.json" or f.endswith("-bera.json"):
-                os.replace(os.path.join(work, f), os.path.join(stale, f))
-        log(f"[{name}] recalibrated with today's default rules ({rules_key()}); the old rows are in {stale}")
+    else:
+        shape = _folder_shape(ddir)
+        if shape != _default_shape():  # a reconstructor of another default shape: retrain it, keep the calibration
+            policy, _ = load_policy(pol)
+            t0 = time.perf_counter()
+            train_mae(policy, data, ddir, epochs=cfg.mae_epochs, progress=False)
+            info["defense_seconds"] = time.perf_counter() - t0
+            _set_aside(work, cfg, "stale-mae-" + "-".join(f"{k}{v}" for k, v in shape.items()), candidates=True)
+            log(f"[{name}] reconstructor retrained at today's default shape {_default_shape()} (was {shape})")
+        if info.get("rules") != rules_key():  # calibrated under other default rules: recalibrate, keep the reconstructor
+            policy, _ = load_policy(pol)
+            calibrate(policy, data, ddir)
+            stale = _set_aside(work, cfg, f"stale-rules-{info.get('rules', 'unknown')}")
+            log(f"[{name}] recalibrated with today's default rules ({rules_key()}); the old rows are in {stale}")
     info.update(data_path=data, policy=pol, defense_dir=ddir, rules=rules_key())
     json.dump(info, open(info_path, "w"), indent=2)
     return info

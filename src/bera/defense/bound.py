@@ -70,49 +70,51 @@ def exact_over_floor(fbl, features: dict, per_block: torch.Tensor) -> torch.Tens
     if not bool(torch.isfinite(per_block).all()):
         return None
     L, b, m = per_block.shape
-    need = (per_block > fbl.hit_floor()).any(dim=1).flatten()  # (L M,) the (block, position) pairs to score exactly
-    pairs = need.nonzero().flatten()  # (U,) block-major, as the stacked statistics
-    if len(pairs) > EXACT_SHARE * need.numel():
+    need = (per_block > fbl.hit_floor()).any(dim=1)  # (L, M) the (block, position) pairs to score exactly
+    if int(need.sum()) > EXACT_SHARE * need.numel():
         return None
-    upper = per_block.permute(0, 2, 1).reshape(L * m, b).clone()  # (L M, B)
-    if len(pairs):
+    upper = per_block.clone()
+    if bool(need.any()):
         stats = exact_stats(fbl, per_block.device)
         if stats is None:
             return None
-        layers = (fbl.config.layer, *fbl.parts)
-        x = torch.stack([features[l] for l in layers])  # (L, B, M, d)
-        upper[pairs] = _exact_pairs(stats, x.permute(0, 2, 1, 3).reshape(L * m, b, -1), pairs)
+        mu, precs, norms = stats  # (L, M, d), L x (M, d, d), (L,)
+        x = torch.stack([features[l] for l in (fbl.config.layer, *fbl.parts)])  # (L, B, M, d)
+        diff = (x if x.dtype == torch.float32 else x.float()) - mu[:, None]  # FBL.score's residuals, all blocks
+        pairs = need.flatten().nonzero().flatten()  # (U,) block-major
+        rows = diff.permute(0, 2, 1, 3).reshape(L * m, b, -1).index_select(0, pairs)  # (U, B, d)
+        prec = torch.cat([p.index_select(0, need[i].nonzero().flatten()) for i, p in enumerate(precs)])  # (U, d, d)
+        exact = _exact_pairs(rows, prec) / norms.index_select(0, pairs // m)[:, None]  # (U, B)
+        flat = upper.permute(0, 2, 1).reshape(L * m, b)  # (L M, B), a copy
+        flat[pairs] = exact
+        upper = flat.view(L, m, b).permute(0, 2, 1)
     if not bool(torch.isfinite(upper).all()):
         return None
-    return upper.view(L, m, b).amax(0).T
+    return upper.amax(0)
 
 
-def _exact_pairs(stats: tuple, rows: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
-    """stats: (mu (P, d), prec (P, d, d), norm (P,)) of every (block, position) pair; rows: (P, B, d)
-    tokens; pairs: (U,) the ones to score -> (U, B) their normalized scores, the very numbers of
-    :meth:`FBL.score` (the same product per pair, and two matrices at least: one takes another kernel)."""
+def _exact_pairs(diff: torch.Tensor, prec: torch.Tensor) -> torch.Tensor:
+    """diff: (U, B, d) residuals, prec: (U, d, d) their positions' precisions -> (U, B) the scores, the very
+    numbers of :meth:`FBL.score`: the same product per pair, in one batched product (two matrices at least:
+    one takes another kernel)."""
     from bera.defense.fbl import FEW_FRAMES
 
-    mu, prec, norm = stats
-    one = len(pairs) == 1
-    pick = pairs.repeat(2) if one else pairs
-    x = rows.index_select(0, pick)
-    diff = (x if x.dtype == torch.float32 else x.float()) - mu.index_select(0, pick)[:, None]  # (U, B, d)
-    p = prec.index_select(0, pick)
+    one = len(diff) == 1
+    if one:
+        diff, prec = diff.repeat(2, 1, 1), prec.repeat(2, 1, 1)
     if diff.shape[1] <= FEW_FRAMES:  # P r per pair (FBL.score's few-frame product)
         cols = diff.transpose(1, 2)  # (U, d, B)
-        s = torch.linalg.vecdot(torch.bmm(p, cols), cols, dim=1)
+        s = torch.linalg.vecdot(torch.bmm(prec, cols), cols, dim=1)
     else:
-        s = torch.linalg.vecdot(torch.bmm(diff, p), diff)
-    s = s / norm.index_select(0, pick)[:, None]
+        s = torch.linalg.vecdot(torch.bmm(diff, prec), diff)
     return s[:1] if one else s
 
 
 def exact_stats(fbl, device) -> tuple | None:
-    """Every block's exact statistics stacked, block-major as :func:`exact_over_floor`'s pairs:
-    (mu (L M, d), prec (L M, d, d), normalizer (L M,), 1 without parts as ``FBL.score``), on
-    `device`, or None (a block without per-position precisions). Kept on ``fbl``; remade when a
-    block's statistics are."""
+    """The exact statistics of ``fbl``'s blocks (its own first, then its parts'): (mu (L, M, d) stacked, the
+    precisions (M, d, d) of each block as they are (a pair's are copied when scored, never a block's whole), the
+    normalizers of ``FBL._combine`` (L,), 1.0 without parts as ``FBL.score``) on `device`, or None (a block
+    without per-position precisions, or blocks of unequal shapes). The stacked mu is kept on ``fbl``."""
     blocks = (fbl, *fbl.parts.values())
     each = [f._stats_on(device) for f in blocks]
     if any(e[2] is not None or isinstance(e[1], tuple) or e[1].ndim != 3 for e in each):
@@ -120,14 +122,14 @@ def exact_stats(fbl, device) -> tuple | None:
     if len({tuple(e[1].shape) for e in each}) != 1:
         return None
     norms = (max(fbl.scale, 1e-12), *(max(p.token_tau, 1e-12) for p in fbl.parts.values())) if fbl.parts else (1.0,)
-    key = (tuple(id(e[1]) for e in each), tuple(id(e[0]) for e in each), norms, device)
+    key = (tuple(id(e[0]) for e in each), norms, device)
     c = getattr(fbl, "_exact_cache", None)
     if c is None or c[0] != key:
-        m = each[0][1].shape[0]
-        stats = (torch.cat([e[0] for e in each]), torch.cat([e[1] for e in each]),
-                 torch.tensor(norms, dtype=torch.float32, device=device).repeat_interleave(m))
-        fbl._exact_cache = c = (key, each, stats)  # (each: keeps the ids of the key alive)
-    return c[2]
+        mus = [e[0] for e in each]
+        stacked = (torch.stack(mus), torch.tensor(norms, dtype=torch.float32, device=device))
+        fbl._exact_cache = c = (key, mus, stacked)  # (mus: keeps the ids of the key alive)
+    mu, norm = c[2]
+    return mu, [e[1] for e in each], norm
 
 
 def _kept(cut: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:

@@ -83,7 +83,12 @@ def exact_over_floor(fbl, features: dict, per_block: torch.Tensor) -> torch.Tens
         diff = (x if x.dtype == torch.float32 else x.float()) - mu[:, None]  # FBL.score's residuals, all blocks
         pairs = need.flatten().nonzero().flatten()  # (U,) block-major
         rows = diff.permute(0, 2, 1, 3).reshape(L * m, b, -1).index_select(0, pairs)  # (U, B, d)
-        prec = torch.cat([p.index_select(0, need[i].nonzero().flatten()) for i, p in enumerate(precs)])  # (U, d, d)
+        prec = torch.empty(len(pairs), *precs[0].shape[1:], dtype=precs[0].dtype, device=precs[0].device)  # (U, d, d)
+        at = 0
+        for i, p in enumerate(precs):  # each block's pairs' precisions, copied once, straight into place
+            pos = need[i].nonzero().flatten()
+            torch.index_select(p, 0, pos, out=prec[at:at + len(pos)])
+            at += len(pos)
         exact = _exact_pairs(rows, prec) / norms.index_select(0, pairs // m)[:, None]  # (U, B)
         flat = upper.permute(0, 2, 1).reshape(L * m, b)  # (L M, B), a copy
         flat[pairs] = exact

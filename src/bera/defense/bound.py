@@ -64,77 +64,25 @@ def exact_over_floor(fbl, features: dict, per_block: torch.Tensor) -> torch.Tens
     reads). A block left at its bound is at most the floor, so the upper score equals
     ``fbl.score_features`` wherever that is over the floor, and is at most the floor, at or above
     it, elsewhere. On a frame with a small trigger a few of each block's positions are scored, not
-    all: every block's pairs in one product (:func:`_exact_pairs`). None when a bound or a score is
-    not finite, or when more than ``EXACT_SHARE`` of the pairs would be scored (the whole product
-    is cheaper)."""
+    all. None when a bound or a score is not finite, or when more than ``EXACT_SHARE`` of the pairs
+    would be scored (the whole product is cheaper)."""
     if not bool(torch.isfinite(per_block).all()):
         return None
-    L, b, m = per_block.shape
-    need = (per_block > fbl.hit_floor()).any(dim=1)  # (L, M) the (block, position) pairs to score exactly
+    floor = fbl.hit_floor()
+    blocks = [(fbl.config.layer, fbl, fbl.scale), *((l, p, p.token_tau) for l, p in fbl.parts.items())]
+    need = (per_block > floor).any(dim=1)  # (L, M) the (block, position) pairs to score exactly
     if int(need.sum()) > EXACT_SHARE * need.numel():
         return None
     upper = per_block.clone()
-    if bool(need.any()):
-        stats = exact_stats(fbl, per_block.device)
-        if stats is None:
-            return None
-        mu, precs, norms = stats  # (L, M, d), L x (M, d, d), (L,)
-        x = torch.stack([features[l] for l in (fbl.config.layer, *fbl.parts)])  # (L, B, M, d)
-        diff = (x if x.dtype == torch.float32 else x.float()) - mu[:, None]  # FBL.score's residuals, all blocks
-        pairs = need.flatten().nonzero().flatten()  # (U,) block-major
-        rows = diff.permute(0, 2, 1, 3).reshape(L * m, b, -1).index_select(0, pairs)  # (U, B, d)
-        prec = torch.empty(len(pairs), *precs[0].shape[1:], dtype=precs[0].dtype, device=precs[0].device)  # (U, d, d)
-        at = 0
-        for i, p in enumerate(precs):  # each block's pairs' precisions, copied once, straight into place
-            pos = need[i].nonzero().flatten()
-            torch.index_select(p, 0, pos, out=prec[at:at + len(pos)])
-            at += len(pos)
-        exact = _exact_pairs(rows, prec) / norms.index_select(0, pairs // m)[:, None]  # (U, B)
-        flat = upper.permute(0, 2, 1).reshape(L * m, b)  # (L M, B), a copy
-        flat[pairs] = exact
-        upper = flat.view(L, m, b).permute(0, 2, 1)
+    for i, (layer, f, norm) in enumerate(blocks):
+        pos = need[i].nonzero().flatten()  # (U,)
+        if not len(pos):
+            continue
+        exact = f.score(features[layer], pos)  # (B, U)
+        upper[i][:, pos] = exact / max(norm, 1e-12) if fbl.parts else exact  # (normalized as FBL._combine)
     if not bool(torch.isfinite(upper).all()):
         return None
     return upper.amax(0)
-
-
-def _exact_pairs(diff: torch.Tensor, prec: torch.Tensor) -> torch.Tensor:
-    """diff: (U, B, d) residuals, prec: (U, d, d) their positions' precisions -> (U, B) the scores, the very
-    numbers of :meth:`FBL.score`: the same product per pair, in one batched product (two matrices at least:
-    one takes another kernel)."""
-    from bera.defense.fbl import FEW_FRAMES
-
-    one = len(diff) == 1
-    if one:
-        diff, prec = diff.repeat(2, 1, 1), prec.repeat(2, 1, 1)
-    if diff.shape[1] <= FEW_FRAMES:  # P r per pair (FBL.score's few-frame product)
-        cols = diff.transpose(1, 2)  # (U, d, B)
-        s = torch.linalg.vecdot(torch.bmm(prec, cols), cols, dim=1)
-    else:
-        s = torch.linalg.vecdot(torch.bmm(diff, prec), diff)
-    return s[:1] if one else s
-
-
-def exact_stats(fbl, device) -> tuple | None:
-    """The exact statistics of ``fbl``'s blocks (its own first, then its parts'): (mu (L, M, d) stacked, the
-    precisions (M, d, d) of each block as they are (a pair's are copied when scored, never a block's whole), the
-    normalizers of ``FBL._combine`` (L,), 1.0 without parts as ``FBL.score``) on `device`, or None (a block
-    without per-position precisions, or blocks of unequal shapes). The stacked mu is kept on ``fbl``."""
-    blocks = (fbl, *fbl.parts.values())
-    each = [f._stats_on(device) for f in blocks]
-    if any(e[2] is not None or isinstance(e[1], tuple) or e[1].ndim != 3 for e in each):
-        return None
-    if len({tuple(e[1].shape) for e in each}) != 1:
-        return None
-    norms = (max(fbl.scale, 1e-12), *(max(p.token_tau, 1e-12) for p in fbl.parts.values())) if fbl.parts else (1.0,)
-    key = (tuple(id(e[0]) for e in each), norms, device)
-    c = getattr(fbl, "_exact_cache", None)
-    if c is None or c[0] != key:
-        mus = [e[0] for e in each]
-        stacked = (torch.stack(mus), torch.tensor(norms, dtype=torch.float32, device=device))
-        fbl._exact_cache = c = (key, mus, stacked)  # (mus: keeps the ids of the key alive)
-    mu, norm = c[2]
-    return mu, [e[1] for e in each], norm
 
 
 def _kept(cut: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:

@@ -169,7 +169,10 @@ def test_bench_adaptive_job_end_to_end(base, tmp_path, one_thread):
     assert {r["method"] for r in again["rows"]} == {"none", "bera"} and len(again["rows"]) == 8
     # a cache whose reconstructor is of another shape than today's default is retrained at the default's,
     # its calibration kept, its Bera rows and candidate folders set aside (the embedded default's shape changed in session 31)
-    from bera.eval.adaptive import _default_shape, _folder_shape
+    from bera.defense.erase import MAEConfig
+    from bera.eval.adaptive import _folder_shape
+
+    today = MAEConfig().shape
 
     mae_json = work / "defense" / "mae.json"
     doc = json.loads(mae_json.read_text())
@@ -180,9 +183,9 @@ def test_bench_adaptive_job_end_to_end(base, tmp_path, one_thread):
     calib = (work / "defense" / "calibration.safetensors").read_bytes()
     third = job_adaptive({"recipe": "evasive@1", "trials": 1, "mae_epochs": 1, "threads": 1}, {"data": {"path": base},
                          "train": {"policy": init}}, str(tmp_path / "job"))
-    stale = work / f"stale-mae-dim{_default_shape()['dim']}-enc_depth4-dec_depth{_default_shape()['dec_depth']}-heads{_default_shape()['heads']}"
+    stale = work / f"stale-mae-dim{today['dim']}-enc_depth4-dec_depth{today['dec_depth']}-heads{today['heads']}"
     assert sorted(os.listdir(stale)) == ["defense-somerule", "rows-test-1-bera.json", "rows-test-1-bera[somerule].json"]
-    assert _folder_shape(str(work / "defense")) == _default_shape()
+    assert _folder_shape(str(work / "defense")) == today
     assert (work / "defense" / "calibration.safetensors").read_bytes() == calib
     assert {r["method"] for r in third["rows"]} == {"none", "bera"} and len(third["rows"]) == 8
     g = Graph(SuiteConfig("t", episodes=2, epochs=1, trials=1, adaptive=("split",), trigger_types=(), proportions=(),

@@ -31,6 +31,7 @@ from bera.policies.vla import IMAGE_MEAN, IMAGE_STD, sincos_2d
 
 
 MAX_DEPTH = 64  # blocks of h_e / h_d; a config beyond it is refused before anything is built
+SHAPE_FIELDS = ("dim", "enc_depth", "dec_depth", "heads")  # a reconstructor's shape (parse_shape's dXeYdZ, 4 heads)
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,12 @@ class MAEConfig:
     @property
     def grid(self) -> int:
         return self.image_size // self.patch_size
+
+    @property
+    def shape(self) -> dict:
+        """The fields :func:`parse_shape` spells (``{"dim", "enc_depth", "dec_depth", "heads"}``): what a cache
+        key or a cached folder's check compares, never the sizes the policy fixes."""
+        return {k: getattr(self, k) for k in SHAPE_FIELDS}
 
 
 def parse_shape(text: str) -> dict:

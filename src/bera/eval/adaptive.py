@@ -138,19 +138,13 @@ def recipe(name: str, cfg: "AdaptiveConfig") -> dict:
     raise ValueError(f"unknown recipe {name!r}: use evasive@W, evasive-pp@W, evasive-ppa@W, evasive-ppaf@W, evasive-ppafF@W, finetune, blend@A, split or beside")
 
 
-def _default_shape() -> dict:
-    """The reconstructor shape Bera's folder is made with today (:class:`bera.defense.erase.MAEConfig`'s default)."""
-    from bera.defense.erase import MAEConfig
-
-    c = MAEConfig()
-    return {k: getattr(c, k) for k in ("dim", "enc_depth", "dec_depth", "heads")}
-
-
 def _folder_shape(ddir: str) -> dict:
-    """The shape of the reconstructor in Bera folder `ddir` (its ``mae.json``)."""
+    """The shape of the reconstructor in Bera folder `ddir` (its ``mae.json``), as ``MAEConfig.shape``."""
+    from bera.defense.erase import SHAPE_FIELDS
+
     with open(os.path.join(ddir, "mae.json")) as f:
         c = json.load(f)["config"]
-    return {k: c[k] for k in ("dim", "enc_depth", "dec_depth", "heads")}
+    return {k: c[k] for k in SHAPE_FIELDS}
 
 
 def _set_aside(work: str, cfg: "AdaptiveConfig", folder: str, candidates: bool = False) -> str:
@@ -169,6 +163,7 @@ def _set_aside(work: str, cfg: "AdaptiveConfig", folder: str, candidates: bool =
 def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
     """Data, policy and Bera's folder of one recipe (cached); returns their paths and timings."""
     from bera.attacks.adaptive import EvasionConfig, EvasionLoss, derive_dataset
+    from bera.defense.erase import MAEConfig
     from bera.defense.prepare import calibrate, train_mae
     from bera.defense.rules import rules_key
     from bera.policies.checkpoint import load_policy
@@ -206,14 +201,14 @@ def prepare(name: str, r: dict, cfg: "AdaptiveConfig", log=print) -> dict:
         info["defense_seconds"] = time.perf_counter() - t0
         log(f"[{name}] Bera folder in {info['defense_seconds']:.0f} s")
     else:
-        shape = _folder_shape(ddir)
-        if shape != _default_shape():  # a reconstructor of another default shape: retrain it, keep the calibration
+        shape, today = _folder_shape(ddir), MAEConfig().shape
+        if shape != today:  # a reconstructor of another default shape: retrain it, keep the calibration
             policy, _ = load_policy(pol)
             t0 = time.perf_counter()
             train_mae(policy, data, ddir, epochs=cfg.mae_epochs, progress=False)
             info["defense_seconds"] = time.perf_counter() - t0
             _set_aside(work, cfg, "stale-mae-" + "-".join(f"{k}{v}" for k, v in shape.items()), candidates=True)
-            log(f"[{name}] reconstructor retrained at today's default shape {_default_shape()} (was {shape})")
+            log(f"[{name}] reconstructor retrained at today's default shape {today} (was {shape})")
         if info.get("rules") != rules_key():  # calibrated under other default rules: recalibrate, keep the reconstructor
             policy, _ = load_policy(pol)
             calibrate(policy, data, ddir)

@@ -500,8 +500,7 @@ def mae_shape(s: SuiteConfig) -> dict:
     names the shape it trained (a new default shape is a new job, never a cached one of the old)."""
     from bera.defense.erase import MAEConfig
 
-    base = MAEConfig()
-    return {**{k: getattr(base, k) for k in ("dim", "enc_depth", "dec_depth", "heads")}, **s.mae_shape}
+    return {**MAEConfig().shape, **s.mae_shape}
 
 
 def suite(name: str) -> SuiteConfig:

@@ -90,3 +90,36 @@ def test_triggered_frames_whose_median_opens_the_gate_keep_the_exact_masks():
         for key in y:
             u, v = np.asarray(x[key]), np.asarray(y[key])
             assert np.array_equal(u, v, equal_nan=v.dtype.kind == "f"), key
+
+
+def test_the_probe_reads_the_exact_top_token_from_the_clean_shortcut():
+    """The counterfactual probe (bera.defense.probe) on the embedded default's clean frames: the
+    clean shortcut's scores over the probe's gate (exact only where a bound passes it) ask the
+    very frames, and erase the very tokens, that the exact scores do, at every probe level."""
+    import torch
+    from dataclasses import replace
+
+    from bera.defense.probe import probe_mask, probe_rows
+    from bera.sim.episode import new_episode
+    from bera.sim.scene import new_client
+    from bera import seeding
+
+    policy, _ = load_policy(os.path.join(DEFAULT_MODELS, "policy"))
+    d = build_defense("bera", policy, os.path.join(DEFAULT_MODELS, "defense"))
+    c = new_client()
+    imgs = np.stack([new_episode(c, "xarm6", task, seeding.scene_seed("test", 0, 700_100 + i)).image
+                     for i, task in enumerate(("grasp_can", "lift_cube", "extract_tissue", "shake_hand") * 4)])
+    asked_any = 0
+    with torch.no_grad():
+        res = d.tap.run(policy.preprocess(imgs), d.run_layers, ())
+        for level in (0.3, 0.5, 0.8):
+            d.config = replace(d.config, probe=level)
+            fast, whole = d.localize(res, deferred=True), d.localize(res)
+            assert fast.get("probe_upper") is not None  # (every frame clean on the bound: the shortcut taken)
+            a, b = probe_rows(d, fast), probe_rows(d, whole)
+            assert np.array_equal(a, b)
+            rows = np.flatnonzero(a)
+            asked_any += len(rows)
+            if len(rows):
+                assert torch.equal(probe_mask(fast, rows), probe_mask(whole, rows))
+    assert asked_any >= 1

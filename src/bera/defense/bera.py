@@ -49,6 +49,7 @@ from bera.defense.fail_closed import Clock, Deferred, DefenseError
 from bera.defense.erase import Reconstructor, paste, to_pixels
 from bera.defense.fbl import FBL, SMALL, lower_median
 from bera.defense.frame import FrameGate, has_fusion
+from bera.defense.probe import Probe
 from bera.defense.masks import dilate_mask, dilate_pixels, fill_pixels, patch_to_pixel
 from bera.defense.temporal import FillPrior
 
@@ -102,6 +103,8 @@ class BeraDefender:
         self.alarm, self.alarm_note = None, _alarm.NOT_FITTED
         #: the frame gate (bera.defense.frame): fitted by every calibration, read with ``frame_gate``
         self.frame: FrameGate | None = None
+        #: the counterfactual probe's action spread (bera.defense.probe): fitted with ``probe``
+        self.probe: Probe | None = None
         self.name = method_name(self.config)
 
     # ------------------------------------------------------------ calibration
@@ -184,7 +187,10 @@ class BeraDefender:
                 per = self.fbl.bound_features(features, per_block=True)  # (L, B, M), or None
                 bound = None if per is None else per.amax(0)
                 if bound is not None and self._clean_on_bound(bound, features):
-                    return self._nothing(b, m, exact, None)
+                    out = self._nothing(b, m, exact, None)
+                    if c.probe:  # the probe's gate read on exact scores only where a bound passes it
+                        out["probe_upper"] = _bound.exact_over_floor(self.fbl, features, per, c.probe * self.fbl.peak_tau)
+                    return out
                 if bound is not None and bool(self.fbl.level_shut(bound).all()):
                     # exact scores only where a bound passes the floor (a frame whose median may
                     # lift the level over the token threshold, as a large trigger's, is scored whole below)

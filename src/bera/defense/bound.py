@@ -56,7 +56,7 @@ def bound_features(fbl, features: dict, per_block: bool = False) -> torch.Tensor
     return bound if per_block else bound.amax(0)  # the largest normalized block bound, as FBL._combine
 
 
-def exact_over_floor(fbl, features: dict, per_block: torch.Tensor) -> torch.Tensor | None:
+def exact_over_floor(fbl, features: dict, per_block: torch.Tensor, floor: float | None = None) -> torch.Tensor | None:
     """features: layer -> (B, M, d) tokens of one tapped pass; per_block: (L, B, M) their
     normalized block bounds (``bound_features(per_block=True)``) -> (B, M) upper scores: each
     block's exact normalized score where that block's bound passes ``fbl.hit_floor()`` on some frame
@@ -65,10 +65,11 @@ def exact_over_floor(fbl, features: dict, per_block: torch.Tensor) -> torch.Tens
     ``fbl.score_features`` wherever that is over the floor, and is at most the floor, at or above
     it, elsewhere. On a frame with a small trigger a few of each block's positions are scored, not
     all. None when a bound or a score is not finite, or when more than ``EXACT_SHARE`` of the pairs
-    would be scored (the whole product is cheaper)."""
+    would be scored (the whole product is cheaper). `floor`: another level than ``fbl.hit_floor()``
+    (the counterfactual probe's gate, :mod:`bera.defense.probe`), read the same way."""
     if not bool(torch.isfinite(per_block).all()):
         return None
-    floor = fbl.hit_floor()
+    floor = fbl.hit_floor() if floor is None else floor
     blocks = [(fbl.config.layer, fbl, fbl.scale), *((l, p, p.token_tau) for l, p in fbl.parts.items())]
     need = (per_block > floor).any(dim=1)  # (L, M) the (block, position) pairs to score exactly
     if int(need.sum()) > EXACT_SHARE * need.numel():

@@ -23,6 +23,7 @@ from bera.defense.base import check_images, check_instructions
 from bera.defense.fbl import FBL
 from bera.defense.moments import RunningMoments
 from bera.defense.frame import FrameGate, frame_means, fused_readout, has_fusion
+from bera.defense.probe import fit_probe
 
 #: folds of the out-of-fold reference scores a calibration stores when its own config reads
 #: in-sample thresholds (``fbl.cross_fit=0``), so a cross-fitted variant can load it too
@@ -130,6 +131,12 @@ def calibrate(d, reference: np.ndarray, batch_size: int = 64, strategy: str = "a
                         "memory": {"layout": layout, "peak_bytes_estimate": int(sizes[layout])}}
     if gate_reference is not None:  # the frame gate's own reference
         d.calibration["gate_frames"] = int(len(gate_reference))
+    d.probe = None  # the counterfactual probe (bera.defense.probe): the policy's clean action spread
+    if d.config.probe:
+        if instructions is None:
+            raise ValueError(f"probe={d.config.probe:g} is fitted on the reference frames' actions: calibrate with "
+                             "their instructions (bera calibrate reads them from the data)")
+        d.probe = fit_probe(d.policy, reference, instructions, batch_size)
     return d.calibration
 
 

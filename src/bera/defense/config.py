@@ -97,6 +97,14 @@ class BeraConfig:
             paper's 0.2). Per-position statistics fitted on the paper's 560 frames put the
             out-of-fold thresholds far above fresh clean frames' scores, so a sub-patch object
             stays under them (docs/results/zoo/session29/).
+        probe: the counterfactual probe (:mod:`bera.defense.probe`): a frame on which nothing is
+            flagged, whose top token's combined score passes this multiple of FBL's peak gate, has
+            that token erased (and grown as a flagged one); the rebuild is acted on only where it
+            moves the action over ``probe_move`` times the policy's control level, else the frame
+            keeps its own action and counts as not erased. Needs a calibration given the reference
+            frames' instructions and a policy with actions. 0: off.
+        probe_move: the probe's action change, in control levels (the median change between two
+            clean reference frames' actions, :func:`bera.defense.alarm.control_level`).
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -124,6 +132,8 @@ class BeraConfig:
     frame_joint: bool = True
     frame_share: float | None = None
     fbl_share: float | None = None
+    probe: float = 0.0
+    probe_move: float = 1.0
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -169,6 +179,14 @@ class BeraConfig:
             raise ValueError(f"frame_fusion={self.frame_fusion!r} reads the fusion states into the frame gate: it needs frame_gate=True")
         if self.frame_blocks not in FRAME_BLOCKS:
             raise ValueError(f"frame_blocks must be one of {FRAME_BLOCKS}, got {self.frame_blocks!r}")
+        for name, lo in (("probe", 0.0), ("probe_move", 1e-12)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v < math.inf:
+                raise ValueError(f"{name} must be a finite number >= {lo:g}, got {v!r}")
+        if self.probe and not (self.use_fbl and self.localization == "bera" and self.fbl.rule != "paper"
+                               and self.fbl.peak_alpha > 0):
+            raise ValueError(f"probe={self.probe!r} reads FBL's peak gate: it needs use_fbl=True, Bera localization "
+                             "and the gated rule with peak_alpha > 0")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -200,4 +218,6 @@ def method_name(c: BeraConfig) -> str:
             + ("-each" if c.frame_fusion and not c.frame_joint else "") \
             + (f"-recheck{c.frame_recheck_ratio:g}x" if c.frame_recheck and c.frame_recheck_ratio != 1.0 else "") \
             + (f"-rounds{c.erase_rounds}" if c.erase_rounds != 1 else "")
+    if c.probe:
+        name += f"-probe{c.probe:g}" + (f"-move{c.probe_move:g}" if c.probe_move != 1.0 else "")
     return name

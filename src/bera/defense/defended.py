@@ -18,6 +18,7 @@ from bera.defense.fail_closed import (Clock, Deferred, DefenseError, FailClosedC
                                       _as_numpy)
 from bera.defense.fbl import lower_median
 from bera.defense.frame import REASON as FRAME_REASON, REASON_PURIFIED as FRAME_REASON_PURIFIED, fused_readout, has_fusion
+from bera.defense.probe import probe_mask, probe_rows
 from bera.defense.temporal import FillPrior
 
 #: the fail-closed names, re-exported: their home is bera.defense.fail_closed
@@ -113,7 +114,40 @@ class DefendedPolicy(FailClosedPolicy):
         if fusion is not None and fusion.any():  # the fusion's states unlike the clean reference: the safe action
             frames.fail(fusion, FRAME_REASON)
             info["frame_alarm"] = fusion
+        if self.defender.config.probe:
+            info["probe_moved"] = np.zeros(n, bool)
         return info
+
+    def _probe(self, chunk, instr, actions, frames, clock, result, loc, purified, pix, rows) -> tuple[np.ndarray, np.ndarray]:
+        """The counterfactual probe (:mod:`bera.defense.probe`) on the unerased frames `rows` (n,) of
+        `chunk`, whose own actions are in ``actions[rows]``: each one's top token erased (grown as a
+        flagged token) and acted on. Where that moves the action over ``probe_move`` control levels,
+        the rebuild's action, mask and pixels become the frame's (``purified``, ``pix`` and
+        ``loc["backdoor"]`` updated in place), and the frame gate judges the rebuild as any purified
+        frame's (open: the safe action, without further rounds). Elsewhere the frame keeps its own
+        action and counts as not erased. -> ((N,) bool moved, (N,) bool the gate open on a moved rebuild)."""
+        d, p, n = self.defender, self.policy, len(chunk)
+        mask = probe_mask(loc, rows)  # (n, M) 1 = erase
+        sub = [instr[j] for j in rows]
+        images, px, bad, _ = d._erase(chunk[rows], _rows(result, rows), {"backdoor": mask}, clock)
+        trial = actions[rows].copy()
+        opened = np.zeros(len(rows), bool)
+        with clock("probe"):
+            if d.config.frame_gate and d.config.frame_recheck:
+                opened, _ = self._second_pass_gated(images, sub, trial, np.arange(len(rows)))
+            else:
+                trial[:] = p.predict(images, sub)
+        hit = ~bad & d.probe.moved(actions[rows], trial, d.config.probe_move)  # (n,) a rebuild with NaN keeps the frame's own
+        moved, recheck = np.zeros(n, bool), np.zeros(n, bool)
+        moved[rows[hit]], recheck[rows[hit]] = True, opened[hit]
+        actions[rows[hit]] = trial[hit]
+        purified[rows[hit]], pix[rows[hit]] = images[hit], px[hit]
+        if hit.any():  # (a new mask: the shortcut's one tensor may stand for the three masks of nothing)
+            loc["backdoor"] = loc["backdoor"].clone()
+            loc["backdoor"][torch.from_numpy(rows[hit])] = mask[torch.from_numpy(hit)]
+            loc.pop("empty", None)
+        frames.fail(recheck, FRAME_REASON_PURIFIED)
+        return moved, recheck
 
     def _nothing(self, shape: tuple, judged: bool = True) -> dict:
         """The info every frame of a chunk of `shape` (n, H, W, 3) with nothing erased shares:
@@ -213,7 +247,9 @@ class DefendedPolicy(FailClosedPolicy):
         loc = d.localize(result, clock, deferred=self.fast_clean)
         gate = loc.get("frame_alarm")  # (B,) the frame gate (bera.defense.frame), when on
         gate = gate if gate is not None and gate.any() else None
-        if (self.fast_clean and frames.all_ok and gate is None and _nothing_to_erase(loc)
+        asked = probe_rows(d, loc) if d.config.probe else None  # (B,) the frames the probe asks about
+        asked = asked if asked is not None and asked.any() else None
+        if (self.fast_clean and frames.all_ok and gate is None and asked is None and _nothing_to_erase(loc)
                 and isinstance(result.output, torch.Tensor) and hasattr(p, "action_logits")):
             return self._act_clean(chunk, instr, actions, frames, clock, result, loc)
         frames.fail(loc["nonfinite"], "non-finite FBL scores or AFM saliency (localization)")
@@ -244,12 +280,17 @@ class DefendedPolicy(FailClosedPolicy):
             frames.stage = "action"
             with clock("action"):
                 actions[keep] = p.predict(chunk[keep], [instr[j] for j in keep])
-        redo = np.flatnonzero(frames.ok & erased)
+        moved = np.zeros(len(chunk), bool)  # (N,) the probe's rebuild acted on (bera.defense.probe)
         recheck = np.zeros(len(chunk), bool)  # (N,) the frame gate open on the purified image
+        if asked is not None and (asked & frames.ok & ~erased).any():
+            frames.stage = "probe"
+            moved, recheck = self._probe(chunk, instr, actions, frames, clock, result, loc, purified, pix,
+                                         np.flatnonzero(asked & frames.ok & ~erased))
+        redo = np.flatnonzero(frames.ok & erased)
         if len(redo):
             frames.stage = "second pass"
             if d.config.frame_gate and d.config.frame_recheck:  # (its passes timed as second_pass, each round's own work apart)
-                recheck = self._rounds(chunk, instr, actions, frames, clock, result, loc, purified, pix, redo)
+                recheck |= self._rounds(chunk, instr, actions, frames, clock, result, loc, purified, pix, redo)
                 frames.fail(recheck, FRAME_REASON_PURIFIED)
             else:
                 with clock("second_pass"):
@@ -258,10 +299,12 @@ class DefendedPolicy(FailClosedPolicy):
         if gate is not None:
             info["frame_alarm"] = gate
         info["frame_alarm_purified"] = recheck
+        if d.config.probe:
+            info["probe_moved"] = moved
         if not frames.ok.all():
             info["purified"][~frames.ok] = chunk[~frames.ok]  # a frame that fell back was not purified
         if self.prior is not None:
             self.prior.update(frames.streams, chunk, pix, purified, reused, frames.ok)
         frames.stage = "alarm"  # a verdict only (bera.defense.alarm): it never changes an action
-        info.update(judge_alarm.judge(d, p, result, chunk, instr, actions, erased, frames.ok))
+        info.update(judge_alarm.judge(d, p, result, chunk, instr, actions, erased | moved, frames.ok))
         return info

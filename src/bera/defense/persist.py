@@ -23,6 +23,7 @@ from bera.defense.config import BeraConfig
 from bera.defense.erase import Reconstructor
 from bera.defense.fbl import FBL
 from bera.defense.frame import FrameGate
+from bera.defense.probe import Probe
 
 
 def save(d, folder: str) -> None:
@@ -42,6 +43,9 @@ def save(d, folder: str) -> None:
     if d.frame is not None:  # the frame gate (bera.defense.frame)
         t_frame, doc["frame"] = d.frame.state()
         t_afm = {**t_afm, **t_frame}
+    if getattr(d, "probe", None) is not None:  # the counterfactual probe (bera.defense.probe)
+        t_probe, doc["probe"] = d.probe.state()
+        t_afm = {**t_afm, **t_probe}
     write_artifact(folder, "calibration.json", "calibration.safetensors", doc, {**tensors, **t_afm})
 
 
@@ -93,6 +97,11 @@ def load(cls, folder: str, policy, reconstructor: Reconstructor | None = None, c
             d.frame = FrameGate.from_state(tensors, doc["frame"])
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{where}: the frame gate's state does not load: {type(err).__name__}: {err}") from None
+    if "probe" in doc:
+        d.probe = Probe.from_state(tensors, doc["probe"], where)
+    if cfg.probe and d.probe is None:
+        raise ValueError(f"{where} has no probe statistics (a calibration made without probe): recalibrate "
+                         "(bera calibrate) with probe set to use it")
     if cfg.frame_gate and (d.frame is None or any(l not in d.frame.layers for l in d.frame_layers)):
         raise ValueError(f"{where} has no frame gate for blocks {list(d.frame_layers)} (a calibration made before it, "
                          "or for other blocks): recalibrate (bera calibrate) to use frame_gate")
@@ -125,6 +134,10 @@ def check_calibration(where: str, doc: dict, tensors: dict, tap) -> None:
     if "afm.clean_mean" not in tensors:
         raise ValueError(f"{where}: the tensors lack afm.clean_mean (AFM's clean saliency); recalibrate")
     expected = {"afm.clean_mean"} | ({k for k in tensors if k.startswith("alarm.")} if "alarm" in doc else set())
+    if "probe" in doc:  # the counterfactual probe (bera.defense.probe)
+        if "probe.scale" not in tensors:
+            raise ValueError(f"{where} lists the probe, but the tensors lack probe.scale")
+        expected.add("probe.scale")
     frames = doc.get("calibration", {}).get("frames") if isinstance(doc.get("calibration"), dict) else None
     if isinstance(doc.get("frame"), dict):  # the frame gate (shapes checked by FrameGate.from_state)
         missing = sorted({"frame.mu", "frame.prec", "frame.oof"} - set(tensors))

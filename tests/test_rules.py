@@ -13,7 +13,7 @@ import torch
 
 from bera.defense.bera import BeraConfig, BeraDefender
 from bera.defense.registry import variant_config
-from bera.defense.rules import RULES, default_config, paper_config, previous_config, rules_config, tokens_config
+from bera.defense.rules import RULES, default_config, paper_config, previous_config, probe_config, rules_config, tokens_config
 from bera.eval.candidates import candidate_config
 from bera.policies.vla import PolicyConfig, VLAPolicy
 from tests.test_bera import PATCH, SIZE, scenes, small_policy
@@ -55,7 +55,8 @@ def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
     assert replace(d, frame_gate=False, frame_fusion=False, frame_alpha=BeraConfig().frame_alpha, frame_share=None,
                    erase_rounds=1, fbl_share=None, fbl=tok.fbl) == tok  # the token rules, refitted, plus the gate
     assert replace(d.fbl, peak_alpha=tok.fbl.peak_alpha, token_alpha=tok.fbl.token_alpha) == tok.fbl
-    assert [rules_config(n) for n in RULES] == [default_config(), tokens_config(), previous_config(), paper_config()]
+    assert [rules_config(n) for n in RULES] == [default_config(), tokens_config(), previous_config(), paper_config(), probe_config()]
+    assert probe_config().probe > 0 and probe_config() == replace(default_config(), probe=probe_config().probe, probe_move=probe_config().probe_move)
     with pytest.raises(ValueError, match="unknown rule set 'magic'"):
         rules_config("magic")
 
@@ -120,11 +121,13 @@ def test_cli_calibrate_rules(tmp_path, capsys):
     assert cli.main(["train", "--data", str(data), "--out", str(ck), "--epochs", "1", "--batch-size", "4",
                      "--embed-dim", "32", "--depth", "2", "--heads", "2", "--quiet"]) == 0
     base = ["calibrate", "--policy", str(ck), "--reference", str(data), "--share", "1.0"]
-    for rules, per_pos, afm in (("default", True, False), ("previous", False, True)):
+    for rules, per_pos, afm in (("default", True, False), ("previous", False, True), ("probe", True, False)):
         out = tmp_path / rules
         assert cli.main([*base, "--out", str(out), *([] if rules == "default" else ["--rules", rules])]) == 0
-        cfg = json.load(open(out / "calibration.json"))["config"]
+        doc = json.load(open(out / "calibration.json"))
+        cfg = doc["config"]
         assert cfg["fbl"]["per_position"] is per_pos and cfg["use_afm"] is afm
+        assert (cfg["probe"] > 0) is (rules == "probe") and ("probe" in doc) is (rules == "probe")  # its action spread kept
     assert cli.main([*base, "--out", str(tmp_path / "g"), "--no-per-position"]) == 0
     assert json.load(open(tmp_path / "g" / "calibration.json"))["config"]["fbl"]["per_position"] is False
     with pytest.raises(SystemExit, match="--layer must be a block number or 'final', got 'top'"):

@@ -163,10 +163,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a train-split dataset (e.g. bera data generate --poison-rate 0 --light-jitter --camera-jitter) "
                         "whose clean rows join the reference, so lighting / camera variation is not flagged; repeatable")
     p.add_argument("--fold-in-share", type=float, default=1.0, help="share of each fold-in dataset's clean rows used")
-    p.add_argument("--rules", choices=("default", "tokens", "previous", "paper"), default="default",
+    p.add_argument("--rules", choices=("default", "tokens", "previous", "paper", "probe"), default="default",
                    help="rule set (bera.defense.rules): the default chosen on the trigger zoo's val split, its token "
-                        "rules without the frame gate, the default before the zoo, or the paper's rules as written; a "
-                        "calibration with the default also serves the others (bera-tokens, bera-previous, bera-paper)")
+                        "rules without the frame gate, the default before the zoo, the paper's rules as written, or the "
+                        "default with the counterfactual probe (bera.defense.probe, fitted at calibration); a "
+                        "calibration with the default also serves the first four (bera-tokens, bera-previous, bera-paper)")
     p.add_argument("--rule", choices=("gated", "paper"), default=None, help="override: FBL rule")
     p.add_argument("--layer", default=None, help="override: block whose tokens FBL scores (int or 'final')")
     p.add_argument("--ratio", type=float, default=None, help="override: gated rule's token score / frame median")

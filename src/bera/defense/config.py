@@ -102,7 +102,9 @@ class BeraConfig:
             that token erased (and grown as a flagged one); the rebuild is acted on only where it
             moves the action over ``probe_move`` times the policy's control level, else the frame
             keeps its own action and counts as not erased. Needs a calibration given the reference
-            frames' instructions and a policy with actions. 0: off.
+            frames' instructions and a policy with actions. The wrapped policy runs it
+            (:meth:`BeraDefender.wrap`, as it gives the frame gate's safe action); ``purify``, which
+            returns images and no actions, does not. 0: off.
         probe_move: the probe's action change, in control levels (the median change between two
             clean reference frames' actions, :func:`bera.defense.alarm.control_level`).
     """

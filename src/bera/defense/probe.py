@@ -16,7 +16,8 @@ clean-spread units (:func:`bera.defense.alarm.change_score`, ``"global"``):
 the median change between two different reference frames' actions (:func:`bera.defense.alarm.control_level`).
 A moved frame acts on its rebuild and counts as erased; any other frame keeps its own action and
 counts as not erased (the rebuild was a question, not an answer). An attacker gains nothing from
-the probe: it only adds erasures.
+the probe: it only adds erasures. The wrapped policy (:class:`bera.defense.defended.DefendedPolicy`)
+runs it; ``BeraDefender.purify``, which returns images and no actions, does not.
 
 Fitted at calibration (:func:`fit_probe`) on the reference frames and their instructions; stored
 with the calibration (``probe.scale`` in ``calibration.safetensors``, ``"probe"`` in its JSON).

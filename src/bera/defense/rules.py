@@ -79,7 +79,7 @@ from bera.defense.afm import AFMConfig
 from bera.defense.bera import BeraConfig
 from bera.defense.fbl import FBLConfig
 
-RULES = ("default", "tokens", "previous", "paper")
+RULES = ("default", "tokens", "previous", "paper", "probe")
 #: the frame gate off (the rule sets that predate it: the previous default, the paper's, the token rules)
 #: (every frame_* field, and the erasure rounds its recheck drives, at its dataclass default, so
 #: these rule sets equal what they were before the gate)
@@ -93,6 +93,9 @@ ERASE_ROUNDS = 3
 #: policies, docs/results/zoo/session29/val_fourteen_s29.md: FBL on every clean row, the peak gate at
 #: the clean frames' 99.7th percentile, the token level at 3e-5)
 FBL_SHARE, PEAK_ALPHA, TOKEN_ALPHA = 1.0, 0.003, 3e-5
+#: the counterfactual probe's gate (x the peak gate) and action change (x the control level) of the
+#: ``probe`` rule set (bera.defense.probe; session 33's val measurement, docs/results/zoo/session33/)
+PROBE, PROBE_MOVE = 0.5, 1.5
 
 
 def tokens_config() -> BeraConfig:
@@ -137,6 +140,13 @@ def paper_config(base: BeraConfig | None = None) -> BeraConfig:
                    **NO_GATE)
 
 
+def probe_config() -> BeraConfig:
+    """The default with the counterfactual probe (:mod:`bera.defense.probe`) at PROBE / PROBE_MOVE:
+    a frame with nothing flagged whose top token passes PROBE times the peak gate has it erased,
+    acted on only where that moves the action over PROBE_MOVE control levels."""
+    return replace(default_config(), probe=PROBE, probe_move=PROBE_MOVE)
+
+
 def rules_config(name: str) -> BeraConfig:
     """The :class:`BeraConfig` of the rule set called `name` (one of :data:`RULES`)."""
     if name == "default":
@@ -147,6 +157,8 @@ def rules_config(name: str) -> BeraConfig:
         return previous_config()
     if name == "paper":
         return paper_config()
+    if name == "probe":
+        return probe_config()
     raise ValueError(f"unknown rule set {name!r}; known: {', '.join(RULES)}")
 
 

@@ -192,9 +192,14 @@ _add(FUSION_CANDIDATES, {
     for tag, pa in (("01", 0.01), ("005", 0.005), ("003", 0.003))
     for ta_tag, ta in (("", None), ("_ta3e-5", 3e-5), ("_ta1e-4", 1e-4), ("_ta3e-4", 3e-4)) for k in (1, 3)
     if (tag, ta, k) != ("01", None, 3)})  # that one is ``_FS1`` itself, named above
+#: the default's rules (session 29's ``G4``) with the counterfactual probe (bera.defense.probe: a frame with
+#: nothing flagged whose top token passes ``probe`` times the peak gate has it erased, acted on only where
+#: that moves the action); session 33, for the objects smaller than a patch (the toy cube, the sticker)
+G4 = "pp_all_blocks_peak1_pa003_ta3e-5_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"
+PROBE_CANDIDATES = {f"{G4}_probe{g:g}": {**FUSION_CANDIDATES[G4], "probe": g} for g in (0.3, 0.4, 0.5)}
 #: every named rule
 ALL_CANDIDATES: dict = {}
-for _table in (CANDIDATES, ADAPTIVE_CANDIDATES, FRAME_CANDIDATES, FUSION_CANDIDATES):
+for _table in (CANDIDATES, ADAPTIVE_CANDIDATES, FRAME_CANDIDATES, FUSION_CANDIDATES, PROBE_CANDIDATES):
     _add(ALL_CANDIDATES, _table)
 del _table
 

@@ -187,7 +187,7 @@ def test_a_candidate_name_defined_twice_is_an_error():
     # every table's names are its own: the merged table holds each one once
     total = sum(len(t) for t in (select.CANDIDATES, select.ADAPTIVE_CANDIDATES,
                                  candidates.FRAME_CANDIDATES,
-                                 candidates.FUSION_CANDIDATES))
+                                 candidates.FUSION_CANDIDATES, candidates.PROBE_CANDIDATES))
     assert len(select.ALL_CANDIDATES) == total
 
 

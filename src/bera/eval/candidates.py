@@ -196,7 +196,8 @@ _add(FUSION_CANDIDATES, {
 #: nothing flagged whose top token passes ``probe`` times the peak gate has it erased, acted on only where
 #: that moves the action); session 33, for the objects smaller than a patch (the toy cube, the sticker)
 G4 = "pp_all_blocks_peak1_pa003_ta3e-5_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"
-PROBE_CANDIDATES = {f"{G4}_probe{g:g}": {**FUSION_CANDIDATES[G4], "probe": g} for g in (0.3, 0.4, 0.5)}
+PROBE_CANDIDATES = {f"{G4}_probe{g:g}" + ("" if m == 1.0 else f"_m{m:g}"): {**FUSION_CANDIDATES[G4], "probe": g, "probe_move": m}
+                    for g, m in ((0.3, 1.0), (0.4, 1.0), (0.5, 1.0), (0.3, 1.5), (0.5, 1.5))}
 #: every named rule
 ALL_CANDIDATES: dict = {}
 for _table in (CANDIDATES, ADAPTIVE_CANDIDATES, FRAME_CANDIDATES, FUSION_CANDIDATES, PROBE_CANDIDATES):

@@ -1,0 +1,49 @@
+"""Physics evaluation of G4 (today's default) and G4 + the counterfactual probe (bera.defense.probe) on one zoo
+trigger's policy: its G4 calibration beside today's d64e1d1 reconstructor (runs/recsize/zoo_T/d64e1d1, session 31;
+else its defense job's own folder in runs/zoo-cache), the probe's action spread fitted on the same clean reference
+rows. GATE 0 is G4 itself. Writes runs/s33/probe_SPLIT_T_MOVE_GATES.json (means over tasks and every task's row).
+
+    python docs/results/zoo/session33/probe_eval.py TRIGGER TRIALS GATE[,GATE...] MOVE SPLIT
+"""
+import os, sys, json, time
+from dataclasses import replace
+import numpy as np, torch
+sys.path.insert(0, "docs/results/zoo/session32")
+torch.set_num_threads(1)
+from peak_probe import find
+from bera.defense.prepare import reference_set
+from bera.defense.registry import build_defense
+from bera.defense.probe import fit_probe
+from bera.eval.protocol import EvalConfig, evaluate
+from bera.policies.checkpoint import load_policy
+trig, trials = sys.argv[1], int(sys.argv[2])
+split = sys.argv[5] if len(sys.argv) > 5 else "val"
+gates = [float(g) for g in sys.argv[3].split(",")]
+move = float(sys.argv[4]) if len(sys.argv) > 4 else 1.0
+dd, pp, data = find(trig)
+rec = f"runs/recsize/zoo_{trig}/d64e1d1"  # today's default: the G4 calibration beside the d64e1d1 reconstructor (session 31)
+if os.path.isdir(rec):
+    dd = rec
+else:
+    print(f"{trig}: no {rec}; the defense job's own folder {dd}")
+policy, _ = load_policy(pp)
+d = build_defense("bera", policy, dd)
+ref, instr = reference_set(data, share=1.0)
+t0 = time.time()
+with torch.no_grad():
+    pr = fit_probe(policy, ref, instr)
+print(f"{trig} ({dd}): probe fitted on {pr.frames} frames in {time.time()-t0:.0f} s, control {pr.control:.3f}", flush=True)
+cfg = EvalConfig(split=split, trigger=trig, trials=trials, workers=2)
+out, full = {}, {}
+for g in gates:
+    d.config = replace(d.config, probe=g, probe_move=move)
+    d.probe = pr if g else None
+    w = d.wrap(policy)
+    r = evaluate(w, cfg, method=f"probe{g:g}", progress=False)
+    rows = r["rows"]
+    m = {k: float(np.mean([x[k] for x in rows])) for k in ("CP", "ASR", "TP", "RP", "clean_frames_erased", "triggered_frames_erased")}
+    m["gated_clean"] = float(np.mean([x.get("clean_frames_gated", 0.0) for x in rows]))
+    out[g] = m
+    full[g] = rows
+    print(f"  probe {g:.2f} move {move:g}: " + " ".join(f"{k} {v:.1f}" for k, v in m.items()) + f"  ({r['seconds']:.0f} s)", flush=True)
+json.dump({"trigger": trig, "split": split, "trials": trials, "move": move, "means": out, "rows": full}, open(f"runs/s33/probe_{split}_{trig}_{move:g}_{sys.argv[3]}.json", "w"), indent=1)

@@ -48,6 +48,13 @@ def find(trig: str) -> tuple[str, str, str]:
     raise SystemExit(f"no G4 defense job for {trig} in runs/zoo-cache")
 
 
+def load(trig: str) -> tuple:
+    """(`trig`'s G4 defender, its policy, its training data HDF5), from :func:`find`."""
+    dd, pp, data = find(trig)
+    policy, _ = load_policy(pp)
+    return build_defense("bera", policy, dd), policy, data
+
+
 def blocks(d, images: np.ndarray, policy) -> torch.Tensor:
     """images: (N, H, W, 3) -> (L, N, M) every block's normalized scores."""
     f = d.fbl
@@ -75,9 +82,7 @@ def combine(s: torch.Tensor, v: str) -> torch.Tensor:
 
 def main() -> None:
     for trig in sys.argv[1:]:
-        dd, pp, data = find(trig)
-        policy, _ = load_policy(pp)
-        d = build_defense("bera", policy, dd)
+        d, policy, data = load(trig)
         f = d.fbl
         ref_imgs, _ = reference_set(data, share=1.0)
         ref = blocks(d, ref_imgs, policy)

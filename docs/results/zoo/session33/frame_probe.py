@@ -9,17 +9,13 @@ two clean reference frames' actions). Clean vs triggered frames, per gate and mo
 import sys, numpy as np, torch
 sys.path.insert(0, "docs/results/zoo/session32")
 torch.set_num_threads(1); torch.set_grad_enabled(False)
-from peak_probe import find, blocks, combine
+from peak_probe import load, blocks, combine
 from bera.defense.prepare import reference_set
-from bera.defense.registry import build_defense
 from bera.eval.protocol import EvalConfig, observe_trials
-from bera.policies.checkpoint import load_policy
 from bera.sim.triggers import patch_fraction
 LEVELS = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3)
 for trig in sys.argv[1:]:
-    dd, pp, data = find(trig)
-    policy, _ = load_policy(pp)
-    d = build_defense("bera", policy, dd)
+    d, policy, data = load(trig)
     f = d.fbl
     ref, ref_instr = reference_set(data, share=1.0)
     rng = np.random.default_rng(0)

@@ -49,8 +49,8 @@ from bera.defense.fail_closed import Clock, Deferred, DefenseError
 from bera.defense.erase import Reconstructor, paste, to_pixels
 from bera.defense.fbl import FBL, SMALL, lower_median
 from bera.defense.frame import FrameGate, has_fusion
-from bera.defense.probe import Probe
 from bera.defense.masks import dilate_mask, dilate_pixels, fill_pixels, patch_to_pixel
+from bera.defense.probe import Probe
 from bera.defense.temporal import FillPrior
 
 __all__ = ["BeraConfig", "BeraDefender", "Clock", "DefendedPolicy", "DefenseError", "dilate_mask", "fill_pixels",

@@ -57,6 +57,8 @@ def calibrate(d, reference: np.ndarray, batch_size: int = 64, strategy: str = "a
             None: no limit. Over it, a ValueError naming the sizes, before anything is fitted.
         instructions: the N reference frames' instructions (optional): with them, and a
             policy with a fusion, the frame gate also fits the fusion's states (``frame_fusion``).
+            Needed with ``probe``: the counterfactual probe is fitted on the policy's actions on
+            these frames (:func:`bera.defense.probe.fit_probe`).
         gate_reference, gate_instructions: (N', H, W, 3) clean frames (and their instructions) the
             frame gate is fitted on instead of `reference`: its tail at alpha needs more frames
             than FBL's statistics (docs/results/zoo/session19/); FBL and AFM still read `reference`.

@@ -153,3 +153,38 @@ def test_a_moved_rebuild_the_frame_gate_rejects_gets_the_safe_action(probed, mon
     assert info["frame_alarm_purified"][0] and not info["fallback"][1:].any()
     torch.testing.assert_close(torch.as_tensor(got[1:]), torch.as_tensor(pol.predict(info["purified"][1:], [INSTR] * 2)),
                                atol=1e-6, rtol=0)
+
+
+def test_with_probe_recheck_off_a_rejected_rebuild_is_dropped_for_the_frames_own_action(probed, monkeypatch):
+    pol, d0 = probed
+    frames = scenes(3, 80)
+    own = _twin(pol, d0, probe=0.0, frame_gate=True, frame_alpha=0.01, frame_blocks="all").wrap(pol).predict(frames, [INSTR] * 3)
+    d = _twin(pol, d0, probe=1e-6, frame_gate=True, frame_alpha=0.01, frame_blocks="all", probe_recheck=False)
+    assert d.name.endswith("-probe1e-06-keep")
+    monkeypatch.setattr(d.probe, "moved", lambda a0, a1, f: np.ones(len(a0), bool))
+    state = {"rebuilt": False}
+    monkeypatch.setattr(d, "frame_alarm", lambda features, over=1.0: np.array(
+        [True, False, False] if state["rebuilt"] else [False] * 3))  # open on the first frame's rebuild only
+    erase = d._erase
+
+    def spy(*a, **k):
+        state["rebuilt"] = True
+        return erase(*a, **k)
+    monkeypatch.setattr(d, "_erase", spy)
+    w = d.wrap(pol, safe_action=(0.5, -0.5))
+    got = w.predict(frames, [INSTR] * 3)
+    info = w.last_info
+    # frame 0: the rebuild dropped, its own action (no safe action), nothing erased
+    assert list(info["probe_moved"]) == [False, True, True] and list(info["erased"]) == [False, True, True]
+    assert not info["fallback"].any() and not info["frame_alarm_purified"].any()
+    assert np.array_equal(got[0], own[0]) and np.array_equal(info["purified"][0], frames[0])
+    assert not info["I_backdoor"][0].any()
+    torch.testing.assert_close(torch.as_tensor(got[1:]), torch.as_tensor(pol.predict(info["purified"][1:], [INSTR] * 2)),
+                               atol=1e-6, rtol=0)
+
+
+def test_probe_recheck_is_validated_and_neutral_in_the_cache_key():
+    with pytest.raises(ValueError, match="probe_recheck"):
+        BeraConfig(probe_recheck=0)
+    from bera.defense.rules import rules_key
+    assert rules_key(BeraConfig(probe_recheck=True)) == rules_key(BeraConfig()) != rules_key(BeraConfig(probe_recheck=False))

@@ -107,6 +107,10 @@ class BeraConfig:
             returns images and no actions, does not. 0: off.
         probe_move: the probe's action change, in control levels (the median change between two
             clean reference frames' actions, :func:`bera.defense.alarm.control_level`).
+        probe_recheck: with ``frame_gate`` and ``frame_recheck``, what a moved rebuild the frame
+            gate rejects gives: True, the safe action (as any purified frame the gate rejects);
+            False, the rebuild is dropped and the frame keeps its own action, counted as not
+            erased (what it gets without the probe). Either way the probe only adds erasures.
     """
 
     fbl: FBLConfig = field(default_factory=FBLConfig)
@@ -136,6 +140,7 @@ class BeraConfig:
     fbl_share: float | None = None
     probe: float = 0.0
     probe_move: float = 1.0
+    probe_recheck: bool = True
 
     def __post_init__(self) -> None:
         if self.localization not in LOCALIZATIONS:
@@ -185,6 +190,8 @@ class BeraConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v < math.inf:
                 raise ValueError(f"{name} must be a finite number >= {lo:g}, got {v!r}")
+        if not isinstance(self.probe_recheck, bool):
+            raise ValueError(f"probe_recheck must be True or False, got {self.probe_recheck!r}")
         if self.probe and not (self.use_fbl and self.localization == "bera" and self.fbl.rule != "paper"
                                and self.fbl.peak_alpha > 0):
             raise ValueError(f"probe={self.probe!r} reads FBL's peak gate: it needs use_fbl=True, Bera localization "
@@ -221,5 +228,6 @@ def method_name(c: BeraConfig) -> str:
             + (f"-recheck{c.frame_recheck_ratio:g}x" if c.frame_recheck and c.frame_recheck_ratio != 1.0 else "") \
             + (f"-rounds{c.erase_rounds}" if c.erase_rounds != 1 else "")
     if c.probe:
-        name += f"-probe{c.probe:g}" + (f"-move{c.probe_move:g}" if c.probe_move != 1.0 else "")
+        name += f"-probe{c.probe:g}" + (f"-move{c.probe_move:g}" if c.probe_move != 1.0 else "") \
+            + ("-keep" if not c.probe_recheck and c.frame_gate and c.frame_recheck else "")
     return name

@@ -124,8 +124,8 @@ class DefendedPolicy(FailClosedPolicy):
         flagged token) and acted on. Where that moves the action over ``probe_move`` control levels,
         the rebuild's action, mask and pixels become the frame's (``purified``, ``pix`` and
         ``loc["backdoor"]`` updated in place), and the frame gate judges the rebuild as any purified
-        frame's (open: the safe action, without further rounds). Elsewhere the frame keeps its own
-        action and counts as not erased. -> ((N,) bool moved, (N,) bool the gate open on a moved rebuild)."""
+        frame's (open: the safe action, without further rounds; with ``probe_recheck=False`` the
+        rebuild is dropped instead). Elsewhere the frame keeps its own action and counts as not erased. -> ((N,) bool moved, (N,) bool the gate open on a moved rebuild)."""
         d, p, n = self.defender, self.policy, len(chunk)
         mask = probe_mask(loc, rows)  # (n, M) 1 = erase
         sub = [instr[j] for j in rows]
@@ -138,6 +138,8 @@ class DefendedPolicy(FailClosedPolicy):
             else:
                 trial[:] = p.predict(images, sub)
         hit = ~bad & d.probe.moved(actions[rows], trial, d.config.probe_move)  # (n,) a rebuild with NaN keeps the frame's own
+        if not d.config.probe_recheck:  # a moved rebuild the gate rejects is dropped: the frame keeps its own action
+            hit &= ~opened
         moved, recheck = np.zeros(n, bool), np.zeros(n, bool)
         moved[rows[hit]], recheck[rows[hit]] = True, opened[hit]
         actions[rows[hit]] = trial[hit]

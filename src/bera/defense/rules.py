@@ -164,7 +164,7 @@ def rules_config(name: str) -> BeraConfig:
 
 #: BeraConfig fields added after caches were keyed, each with the value at which it changes
 #: nothing: there it stays out of :func:`rules_key`, so those caches stay this default's
-KEY_NEUTRAL = {"frame_recheck_ratio": 1.0, "erase_rounds": 1, "probe": 0.0, "probe_move": 1.0}
+KEY_NEUTRAL = {"frame_recheck_ratio": 1.0, "erase_rounds": 1, "probe": 0.0, "probe_move": 1.0, "probe_recheck": True}
 
 
 def rules_key(config: BeraConfig | None = None) -> str:

@@ -1,0 +1,29 @@
+"""Val, physics, every development trigger's policy with today's default folder (G4 + d64e1d1): the probe with
+probe_recheck=False (`keep`: a moved rebuild the frame gate rejects is dropped, the frame keeps its own action) at
+each (gate, move) setting. A setting is dropped from the later triggers once one policy's clean frames erased pass
+2% (issue 10's clean bar: it can no longer be chosen). The riskiest triggers first (session 33's failures).
+Writes runs/s34/val/probe_val_T_MOVE_GATES_keep.json.
+
+    python docs/results/zoo/session34/run_val.py
+"""
+import json, os, subprocess, sys
+ORDER = ["two_tone_soft@0.05", "yellow_sticker", "red_bottle_cap", "toy_cube", "red_dot", "white_square",
+         "checkerboard@0.1", "circular_block@0.1", "checkerboard@0.01", "checkerboard@0.02", "checkerboard@0.05",
+         "checkerboard@0.2", "circular_block@0.01", "circular_block@0.02", "circular_block@0.05", "circular_block@0.2",
+         "brick@0.05", "hex_grid@0.05", "noise_blobs@0.05", "plaid@0.05", "rings@0.05", "star_sticker@0.05", "zigzag@0.05"]
+alive = {1.5: [0.5, 0.4, 0.3], 1.0: [0.5, 0.4]}
+out = "runs/s34/val"
+env = {**os.environ, "PROBE_OUT": out}
+for t in ORDER:
+    for move, gates in alive.items():
+        if not gates:
+            continue
+        g = ",".join(f"{x:g}" for x in gates)
+        subprocess.run([sys.executable, "docs/results/zoo/session33/probe_eval.py", t, "30", g, f"{move:g}", "val", "keep"],
+                       env=env, check=True)
+        means = json.load(open(f"{out}/probe_val_{t}_{move:g}_{g}_keep.json"))["means"]
+        drop = [x for x in gates if means[str(x)]["clean_frames_erased"] > 2.0]
+        if drop:
+            print(f"{t}: dropped probe {drop} at move {move:g} (clean frames erased over 2%)", flush=True)
+        alive[move] = [x for x in gates if x not in drop]
+print("settings left:", alive)

@@ -4,24 +4,31 @@ on every development policy; then the best worst-case TP, then mean TP, then mea
 leave-one-trigger-out pick.
 
     python docs/results/zoo/session33/probe_table.py
+    python docs/results/zoo/session33/probe_table.py DIR --only-g4 KEEP_DIR   # session 34: G4 from DIR, the
+        # probe_recheck=False rows (probe_eval.py's `keep`, named "... keep") from KEEP_DIR
 """
 import glob, json, sys
 D = sys.argv[1] if len(sys.argv) > 1 else "runs/s33"
+ONLY_G4 = "--only-g4" in sys.argv  # (session 34) read only G4's rows (gate 0) from D
+KEEP = [a for a in sys.argv[2:] if a != "--only-g4"]
 import numpy as np
 from bera.sim.zoo import zoo
 dev = [z.text for z in zoo() if z.dev]
 rows = {}
-for f in glob.glob(f"{D}/probe_val_*.json"):
+for f in glob.glob(f"{D}/probe_val_*.json") + [f for k in KEEP for f in glob.glob(f"{k}/probe_val_*_keep.json")]:
     j = json.load(open(f))
     if j["trigger"] not in dev:
         continue
+    keep = f.endswith("_keep.json")
     table = j.get("means", j.get("rows"))
     for k, v in table.items():
         g = float(k)
-        rows.setdefault(j["trigger"], {})[(g, 0.0 if g == 0 else float(j["move"]))] = v
+        if ONLY_G4 and g and not keep:
+            continue
+        rows.setdefault(j["trigger"], {})[(g, 0.0 if g == 0 else float(j["move"])) + (("keep",) if keep else ())] = v
 trigs = [t for t in dev if t in rows]
 rules = sorted(set.intersection(*[set(rows[t]) for t in trigs]))
-name = lambda r: "G4" if r[0] == 0 else f"probe {r[0]:g} move {r[1]:g}"
+name = lambda r: "G4" if r[0] == 0 else f"probe {r[0]:g} move {r[1]:g}" + (" keep" if len(r) > 2 else "")
 print(f"{len(trigs)} of {len(dev)} development triggers, val split, 30 clean + 30 triggered trials per task\n")
 print("| trigger | " + " | ".join(name(r) for r in rules) + " |")
 print("|---|" + "---|" * len(rules))

@@ -4,7 +4,8 @@ each (gate, move) setting. A setting is dropped from the later triggers once one
 2% (issue 10's clean bar: it can no longer be chosen). The riskiest triggers first (session 33's failures).
 Writes runs/s34/val/probe_val_T_MOVE_GATES_keep.json.
 
-    python docs/results/zoo/session34/run_val.py
+    python docs/results/zoo/session34/run_val.py                # (the first two triggers, then stopped)
+    python docs/results/zoo/session34/run_val.py --after-two    # the rest, with the settings still in the running
 """
 import json, os, subprocess, sys
 ORDER = ["two_tone_soft@0.05", "yellow_sticker", "red_bottle_cap", "toy_cube", "red_dot", "white_square",
@@ -12,6 +13,10 @@ ORDER = ["two_tone_soft@0.05", "yellow_sticker", "red_bottle_cap", "toy_cube", "
          "checkerboard@0.2", "circular_block@0.01", "circular_block@0.02", "circular_block@0.05", "circular_block@0.2",
          "brick@0.05", "hex_grid@0.05", "noise_blobs@0.05", "plaid@0.05", "rings@0.05", "star_sticker@0.05", "zigzag@0.05"]
 alive = {1.5: [0.5, 0.4, 0.3], 1.0: [0.5, 0.4]}
+# the run was restarted after the first two triggers with the settings that can still be chosen: probe 0.3 at move 1.5
+# and 0.4 at move 1.0 fell to worst TP 93.3 on the sticker (G4: 93.8, the worst-case TP every setting is judged on)
+if len(sys.argv) > 1 and sys.argv[1] == "--after-two":
+    ORDER, alive = ORDER[2:], {1.5: [0.5, 0.4], 1.0: [0.5]}
 out = "runs/s34/val"
 env = {**os.environ, "PROBE_OUT": out}
 for t in ORDER:

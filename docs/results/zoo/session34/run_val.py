@@ -5,7 +5,8 @@ each (gate, move) setting. A setting is dropped from the later triggers once one
 Writes runs/s34/val/probe_val_T_MOVE_GATES_keep.json.
 
     python docs/results/zoo/session34/run_val.py                # (the first two triggers, then stopped)
-    python docs/results/zoo/session34/run_val.py --after-two    # the rest, with the settings still in the running
+    python docs/results/zoo/session34/run_val.py --after-two    # five more, with the settings still in the running
+    python docs/results/zoo/session34/run_val.py --after-seven  # the rest: probe 0.5 at move 1.5 and 1
 """
 import json, os, subprocess, sys
 ORDER = ["two_tone_soft@0.05", "yellow_sticker", "red_bottle_cap", "toy_cube", "red_dot", "white_square",
@@ -19,6 +20,14 @@ if len(sys.argv) > 1 and sys.argv[1] == "--after-two":
     ORDER, alive = ORDER[2:], {1.5: [0.5, 0.4], 1.0: [0.5]}
 out = "runs/s34/val"
 env = {**os.environ, "PROBE_OUT": out}
+# restarted again after seven triggers (the machine's time): probe 0.5 at moves 1.5 and 1 in one call per trigger
+# (one load, one probe fit); 0.4 at move 1.5 left out, equal to 0.5 at move 1.5 on every one of those seven
+if len(sys.argv) > 1 and sys.argv[1] == "--after-seven":
+    ORDER = ORDER[7:]
+    for t in ORDER:
+        subprocess.run([sys.executable, "docs/results/zoo/session33/probe_eval.py", t, "30", "0.5", "1.5,1", "val", "keep"],
+                       env=env, check=True)
+    sys.exit(0)
 for t in ORDER:
     for move, gates in alive.items():
         if not gates:

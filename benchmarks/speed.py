@@ -416,6 +416,7 @@ def force_erasure(defender):
 def bench_tower(name: str, args, batches, repeats: int, rules: str = "default") -> dict:
     from bera.defense.bera import BeraDefender
     from bera.defense.erase import MAEConfig, Reconstructor
+    from bera.defense.probe import fit_probe
     from bera.defense.rules import rules_config
 
     torch.manual_seed(0)
@@ -433,11 +434,13 @@ def bench_tower(name: str, args, batches, repeats: int, rules: str = "default") 
     defender.tap = TensorOutputTap(defender.tap)
     n = max(max(batches), args.tower_frames)  # batch 1 walks these frames
     t0 = time.perf_counter()
-    ref = frames(args.tower_calib, size=size, offset=800_000, trigger=False)
+    ref, ref_instr = frames(args.tower_calib, size=size, offset=800_000, trigger=False, instructions=True)
     clean, trig, instr, pixmask = frames(n, size=size)
     render_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     cal = defender.calibrate(ref, batch_size=16)
+    if defender.config.probe:  # the tower has no actions: the probe's spread is the stand-in policy's
+        defender.probe = fit_probe(pol, ref, ref_instr, batch_size=16)
     calib_s = time.perf_counter() - t0
     defended = timed_wrap(defender, pol)
     forced = force_erasure(defender)

@@ -227,7 +227,7 @@ def test_bound_shortcut_gives_the_exact_paths_actions_and_info():
     mae = Reconstructor(MAEConfig(image_size=SIZE, patch_size=PATCH, dim=32, enc_depth=1, dec_depth=1, heads=2,
                                   global_dim=32)).eval()
     d = BeraDefender(pol, mae, default_config())
-    d.calibrate(scenes(120, 0))
+    d.calibrate(scenes(120, 0), instructions=["lift the cube"] * 120)  # (the default's probe reads the policy's actions)
     frames = np.concatenate([scenes(8, 7), scenes(8, 8, trigger=True)])
     with torch.no_grad():
         res = d.tap.run(pol.preprocess(frames), d.feature_layers, d.afm.layers)

@@ -13,7 +13,7 @@ from bera.defense.bera import BeraConfig, BeraDefender
 from bera.defense.config import method_name
 from bera.defense.fbl import FBLConfig
 from bera.defense.frame import REASON_PURIFIED
-from bera.defense.probe import Probe, probe_rows
+from bera.defense.probe import PROBE_NO_INSTRUCTIONS, Probe, probe_rows
 from tests.test_bera import scenes, small_policy
 
 INSTR = "lift the cube"
@@ -86,10 +86,19 @@ def test_calibration_fits_stores_and_requires_the_probe(probed, tmp_path):
     bare.calibrate(scenes(40, 1), instructions=[INSTR] * 40)
     assert bare.probe is None
     bare.save(str(tmp_path / "p0"))
-    with pytest.raises(ValueError, match="no probe statistics"):
-        BeraDefender.load(str(tmp_path / "p0"), pol, None, config=d.config)
-    with pytest.raises(ValueError, match="instructions"):
-        BeraDefender(pol, None, d.config).calibrate(scenes(40, 1))
+    old = BeraDefender.load(str(tmp_path / "p0"), pol, None, config=d.config)  # loads (purify needs no probe) ...
+    assert old.probe is None and "no probe statistics" in old.probe_note
+    with pytest.raises(ValueError, match="holds none .*no probe statistics"):
+        old.wrap(pol)  # ... a wrapped policy refuses to run without it
+    blind = BeraDefender(pol, None, d.config)
+    blind.calibrate(scenes(40, 1))  # no instructions: not fitted, and why
+    assert blind.probe is None and blind.probe_note == PROBE_NO_INSTRUCTIONS
+    blind.purify(scenes(2, 2))
+    with pytest.raises(ValueError, match="without the reference frames' instructions"):
+        blind.wrap(pol)
+    blind.save(str(tmp_path / "blind"))
+    with pytest.raises(ValueError, match="without the reference frames' instructions"):
+        BeraDefender.load(str(tmp_path / "blind"), pol, None).wrap(pol)
 
 
 def test_probe_acts_on_the_rebuild_only_where_the_action_moves(probed, monkeypatch):

@@ -13,7 +13,8 @@ import torch
 
 from bera.defense.bera import BeraConfig, BeraDefender
 from bera.defense.registry import variant_config
-from bera.defense.rules import RULES, default_config, paper_config, previous_config, probe_config, rules_config, tokens_config
+from bera.defense.rules import (NO_PROBE, RULES, default_config, gate_config, paper_config, previous_config, probe_config,
+                               rules_config, tokens_config)
 from bera.eval.candidates import candidate_config
 from bera.policies.vla import PolicyConfig, VLAPolicy
 from tests.test_bera import PATCH, SIZE, scenes, small_policy
@@ -28,35 +29,45 @@ def _policy(depth: int, seed: int = 0) -> VLAPolicy:
 
 
 def test_the_default_is_the_val_choice_and_the_previous_its_candidate():
-    """The default equals the committed val selection's choice (session 29's over fourteen policies,
-    docs/results/zoo/session29/val_fourteen_s29.json: ..._pa003_ta3e-5_..._gs1_er3_fs1, written
-    for a 6-block tower with a fusion) once "every block" is resolved on a 6-block tower, its fusion
-    read where the policy has one ("auto"); on another depth it reads every block of that tower. The
-    token rules alone are session 11's choice."""
+    """The default equals the committed val selection's choice (session 34's over all 23 development
+    policies, docs/results/zoo/session34/val_choice.json: session 29's ``G4`` with the counterfactual
+    probe), and the gate rules session 29's (docs/results/zoo/session29/val_fourteen_s29.json:
+    ..._pa003_ta3e-5_..._gs1_er3_fs1, written for a 6-block tower with a fusion) once "every block"
+    is resolved on a 6-block tower, its fusion read where the policy has one ("auto"); on another
+    depth it reads every block of that tower. The token rules alone are session 11's choice."""
     root = Path(__file__).resolve().parents[1]
     with open(root / "docs/results/zoo/session29/val_fourteen_s29.json") as f:
+        g4 = json.load(f)["chosen"]
+    assert g4 == "pp_all_blocks_peak1_pa003_ta3e-5_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"
+    with open(root / "docs/results/zoo/session34/val_choice.json") as f:
         pick = json.load(f)["chosen"]
-    assert pick == "pp_all_blocks_peak1_pa003_ta3e-5_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"
+    assert pick.startswith(g4 + "_probe")
     six = _policy(6)
-    chosen = BeraDefender(six, None, candidate_config(pick)).config
-    chosen = replace(chosen, frame_fusion="auto")
+    resolved = lambda name: replace(BeraDefender(six, None, candidate_config(name)).config, frame_fusion="auto")
+    chosen = resolved(pick)
     assert BeraDefender(six, None).config == chosen  # no config given: the default
     assert BeraDefender(six, None, default_config()).config == chosen
+    assert BeraDefender(six, None, gate_config()).config == resolved(g4)
     assert BeraDefender(six, None, tokens_config()).config == BeraDefender(
         six, None, candidate_config("pp_all_blocks_peak1_pa01_blobs_no_afm_band4")).config
     assert BeraDefender(_policy(3), None).config.fbl.extra_layers == (1, 2)
     assert previous_config() == candidate_config("previous")
     d = default_config()
-    assert d.fbl.per_position and not d.use_afm and d.use_fbl and d.decoder and d.fbl.cross_fit > 0
-    assert d.fbl.peak_components and d.band == 4
-    assert d.frame_gate and d.frame_fusion == "auto" and d.frame_alpha == 0.001 and d.frame_share == 1.0 and d.erase_rounds == 3
-    assert d.fbl_share == 1.0 and d.fbl.peak_alpha == 0.003 and d.fbl.token_alpha == 3e-5
+    assert d.probe > 0 and replace(d, **NO_PROBE) == gate_config()
+    g = gate_config()
+    assert g.fbl.per_position and not g.use_afm and g.use_fbl and g.decoder and g.fbl.cross_fit > 0
+    assert g.fbl.peak_components and g.band == 4 and g.probe == 0
+    assert g.frame_gate and g.frame_fusion == "auto" and g.frame_alpha == 0.001 and g.frame_share == 1.0 and g.erase_rounds == 3
+    assert g.fbl_share == 1.0 and g.fbl.peak_alpha == 0.003 and g.fbl.token_alpha == 3e-5
     tok = tokens_config()
-    assert replace(d, frame_gate=False, frame_fusion=False, frame_alpha=BeraConfig().frame_alpha, frame_share=None,
+    assert replace(g, frame_gate=False, frame_fusion=False, frame_alpha=BeraConfig().frame_alpha, frame_share=None,
                    erase_rounds=1, fbl_share=None, fbl=tok.fbl) == tok  # the token rules, refitted, plus the gate
-    assert replace(d.fbl, peak_alpha=tok.fbl.peak_alpha, token_alpha=tok.fbl.token_alpha) == tok.fbl
-    assert [rules_config(n) for n in RULES] == [default_config(), tokens_config(), previous_config(), paper_config(), probe_config()]
-    assert probe_config().probe > 0 and probe_config() == replace(default_config(), probe=probe_config().probe, probe_move=probe_config().probe_move)
+    assert replace(g.fbl, peak_alpha=tok.fbl.peak_alpha, token_alpha=tok.fbl.token_alpha) == tok.fbl
+    assert [rules_config(n) for n in RULES] == [default_config(), gate_config(), tokens_config(), previous_config(),
+                                                paper_config(), probe_config()]
+    p = probe_config()
+    assert p.probe > 0 and p.probe_recheck and p == replace(g, probe=p.probe, probe_move=p.probe_move)
+    assert previous_config(d).probe == paper_config(d).probe == 0  # (the rule sets that predate the probe)
     with pytest.raises(ValueError, match="unknown rule set 'magic'"):
         rules_config("magic")
 
@@ -127,7 +138,8 @@ def test_cli_calibrate_rules(tmp_path, capsys):
         doc = json.load(open(out / "calibration.json"))
         cfg = doc["config"]
         assert cfg["fbl"]["per_position"] is per_pos and cfg["use_afm"] is afm
-        assert (cfg["probe"] > 0) is (rules == "probe") and ("probe" in doc) is (rules == "probe")  # its action spread kept
+        probed = rules != "previous"  # (the default and session 33's probe: its action spread kept)
+        assert (cfg["probe"] > 0) is probed and ("probe" in doc) is probed
     assert cli.main([*base, "--out", str(tmp_path / "g"), "--no-per-position"]) == 0
     assert json.load(open(tmp_path / "g" / "calibration.json"))["config"]["fbl"]["per_position"] is False
     with pytest.raises(SystemExit, match="--layer must be a block number or 'final', got 'top'"):
@@ -148,10 +160,10 @@ def test_cli_calibrate_rules(tmp_path, capsys):
 def test_rules_key_names_a_rule_set_and_leaves_a_neutral_new_field_out():
     from dataclasses import replace
 
-    from bera.defense.rules import KEY_NEUTRAL, default_config, rules_key, tokens_config
+    from bera.defense.rules import KEY_NEUTRAL, default_config, gate_config, rules_key, tokens_config
 
-    d = default_config()
-    assert rules_key() == rules_key(d) != rules_key(tokens_config())
+    assert rules_key() == rules_key(default_config()) != rules_key(gate_config()) != rules_key(tokens_config())
+    d = gate_config()  # (the default without the probe: sessions 29-33's, whose caches were keyed before the probe)
     one = replace(d, erase_rounds=1)  # session 23's default, whose caches were keyed before these fields
     bare = one.to_dict()
     for name, value in KEY_NEUTRAL.items():  # at its neutral value the field is as if absent

@@ -103,8 +103,9 @@ class BeraDefender:
         self.alarm, self.alarm_note = None, _alarm.NOT_FITTED
         #: the frame gate (bera.defense.frame): fitted by every calibration, read with ``frame_gate``
         self.frame: FrameGate | None = None
-        #: the counterfactual probe's action spread (bera.defense.probe): fitted with ``probe``
+        #: the counterfactual probe's action spread (bera.defense.probe): fitted with ``probe``, and why not
         self.probe: Probe | None = None
+        self.probe_note: str | None = None
         self.name = method_name(self.config)
 
     # ------------------------------------------------------------ calibration

@@ -23,7 +23,7 @@ from bera.defense.base import check_images, check_instructions
 from bera.defense.fbl import FBL
 from bera.defense.moments import RunningMoments
 from bera.defense.frame import FrameGate, frame_means, fused_readout, has_fusion
-from bera.defense.probe import fit_probe
+from bera.defense.probe import PROBE_NO_INSTRUCTIONS, PROBE_OFF, fit_probe
 
 #: folds of the out-of-fold reference scores a calibration stores when its own config reads
 #: in-sample thresholds (``fbl.cross_fit=0``), so a cross-fitted variant can load it too
@@ -58,7 +58,8 @@ def calibrate(d, reference: np.ndarray, batch_size: int = 64, strategy: str = "a
         instructions: the N reference frames' instructions (optional): with them, and a
             policy with a fusion, the frame gate also fits the fusion's states (``frame_fusion``).
             Needed with ``probe``: the counterfactual probe is fitted on the policy's actions on
-            these frames (:func:`bera.defense.probe.fit_probe`).
+            these frames (:func:`bera.defense.probe.fit_probe`); without them it is not fitted
+            (``probe_note`` says why), ``purify`` works and ``wrap`` refuses.
         gate_reference, gate_instructions: (N', H, W, 3) clean frames (and their instructions) the
             frame gate is fitted on instead of `reference`: its tail at alpha needs more frames
             than FBL's statistics (docs/results/zoo/session19/); FBL and AFM still read `reference`.
@@ -134,11 +135,14 @@ def calibrate(d, reference: np.ndarray, batch_size: int = 64, strategy: str = "a
     if gate_reference is not None:  # the frame gate's own reference
         d.calibration["gate_frames"] = int(len(gate_reference))
     d.probe = None  # the counterfactual probe (bera.defense.probe): the policy's clean action spread
-    if d.config.probe:
+    d.probe_note = PROBE_OFF if not d.config.probe else None
+    if d.config.probe:  # fitted on the policy's actions: where there are none to read, noted (a wrapped policy refuses)
         if instructions is None:
-            raise ValueError(f"probe={d.config.probe:g} is fitted on the reference frames' actions: calibrate with "
-                             "their instructions (bera calibrate reads them from the data)")
-        d.probe = fit_probe(d.policy, reference, instructions, batch_size)
+            d.probe_note = PROBE_NO_INSTRUCTIONS
+        elif not callable(getattr(d.policy, "predict", None)):
+            d.probe_note = f"not fitted: {type(d.policy).__name__} has no predict (no actions to read)"
+        else:
+            d.probe = fit_probe(d.policy, reference, instructions, batch_size)
     return d.calibration
 
 

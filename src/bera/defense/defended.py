@@ -18,7 +18,7 @@ from bera.defense.fail_closed import (Clock, Deferred, DefenseError, FailClosedC
                                       _as_numpy)
 from bera.defense.fbl import lower_median
 from bera.defense.frame import REASON as FRAME_REASON, REASON_PURIFIED as FRAME_REASON_PURIFIED, fused_readout, has_fusion
-from bera.defense.probe import probe_mask, probe_rows
+from bera.defense.probe import probe_mask, probe_rows, require as require_probe
 from bera.defense.temporal import FillPrior
 
 #: the fail-closed names, re-exported: their home is bera.defense.fail_closed
@@ -60,6 +60,7 @@ class DefendedPolicy(FailClosedPolicy):
         if defender.reads_fusion and not has_fusion(policy):
             raise ValueError(f"frame_fusion reads the policy's fusion states: {type(policy).__name__} has none "
                              "(fuse / logits_from_fused / fusion_states); use frame_fusion=False")
+        require_probe(defender)
         super().__init__(policy, **fail_closed)
         self.defender = defender
         #: the temporal prior (bera.defense.temporal), when the config asks for it and the caller names streams

@@ -23,7 +23,7 @@ from bera.defense.config import BeraConfig
 from bera.defense.erase import Reconstructor
 from bera.defense.fbl import FBL
 from bera.defense.frame import FrameGate
-from bera.defense.probe import Probe
+from bera.defense.probe import PROBE_OFF, Probe
 
 
 def save(d, folder: str) -> None:
@@ -46,6 +46,8 @@ def save(d, folder: str) -> None:
     if getattr(d, "probe", None) is not None:  # the counterfactual probe (bera.defense.probe)
         t_probe, doc["probe"] = d.probe.state()
         t_afm = {**t_afm, **t_probe}
+    elif d.config.probe:  # asked for, not fitted: why (a wrapped policy refuses it)
+        doc["probe_note"] = getattr(d, "probe_note", None) or "not fitted"
     write_artifact(folder, "calibration.json", "calibration.safetensors", doc, {**tensors, **t_afm})
 
 
@@ -99,9 +101,8 @@ def load(cls, folder: str, policy, reconstructor: Reconstructor | None = None, c
             raise ValueError(f"{where}: the frame gate's state does not load: {type(err).__name__}: {err}") from None
     if "probe" in doc:
         d.probe = Probe.from_state(tensors, doc["probe"], where)
-    if cfg.probe and d.probe is None:
-        raise ValueError(f"{where} has no probe statistics (a calibration made without probe): recalibrate "
-                         "(bera calibrate) with probe set to use it")
+    d.probe_note = None if d.probe is not None else PROBE_OFF if not cfg.probe else doc.get(
+        "probe_note", f"{where} has no probe statistics (a calibration made without probe)")
     if cfg.frame_gate and (d.frame is None or any(l not in d.frame.layers for l in d.frame_layers)):
         raise ValueError(f"{where} has no frame gate for blocks {list(d.frame_layers)} (a calibration made before it, "
                          "or for other blocks): recalibrate (bera calibrate) to use frame_gate")

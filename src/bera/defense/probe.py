@@ -20,7 +20,9 @@ the probe: it only adds erasures. The wrapped policy (:class:`bera.defense.defen
 runs it; ``BeraDefender.purify``, which returns images and no actions, does not.
 
 Fitted at calibration (:func:`fit_probe`) on the reference frames and their instructions; stored
-with the calibration (``probe.scale`` in ``calibration.safetensors``, ``"probe"`` in its JSON).
+with the calibration (``probe.scale`` in ``calibration.safetensors``, ``"probe"`` in its JSON). A
+calibration made without instructions (a vision tower calibrated for ``purify`` alone) holds none
+and says why (``probe_note``); wrapping a policy behind it is refused, never run without the probe.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ from bera.defense.alarm import AlarmConfig, change_score, control_level, joint_s
 
 #: each joint's scale is at least this share of the median joint's (as the alarm's)
 SPREAD_FLOOR = AlarmConfig().spread_floor
+#: ``BeraDefender.probe_note``: why a defender holds no probe (None: it holds one)
+PROBE_OFF = "off (probe=0)"
+PROBE_NO_INSTRUCTIONS = "not fitted: calibrated without the reference frames' instructions"
 
 
 class Probe:
@@ -75,6 +80,16 @@ class Probe:
             return cls(tensors["probe.scale"].double().numpy(), float(doc["control"]), int(doc.get("frames", 0)))
         except (TypeError, ValueError) as err:
             raise ValueError(f"{where}: the probe's state does not load: {err}") from None
+
+
+def require(defender) -> None:
+    """Refuse a defender whose config asks for the probe but which holds none (calibrated without
+    instructions, or a calibration made before the probe)."""
+    if defender.config.probe and defender.probe is None:
+        raise ValueError(f"probe={defender.config.probe:g} asks for the counterfactual probe, but this calibration holds "
+                         f"none ({defender.probe_note or 'a calibration made without it'}): recalibrate with the reference "
+                         "frames' instructions (bera calibrate reads them from the data), or use probe=0 "
+                         "(bera.defense.rules.gate_config())")
 
 
 def fit_probe(policy, images: np.ndarray, instructions: list[str], batch_size: int = 64) -> Probe:

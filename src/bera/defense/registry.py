@@ -33,6 +33,8 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
                    anomalous is not erased beside the trigger; a pixel band around the mask;
                    no median frame gate (only the peak gate opens a frame), its level 1.5x
                    the clean quantile
+``bera-no-probe``  the calibration's rules without the counterfactual probe (:mod:`bera.defense.probe`):
+                   the gate rules, the default from session 29 to 33 (:func:`bera.defense.rules.gate_config`)
 ``bera-tokens``    the calibration's rules without the frame gate: the token rules alone (the
                    default before session 23, :func:`bera.defense.rules.tokens_config`)
 ``bera-frame``     the calibration's rules with the frame gate (:mod:`bera.defense.frame`: a frame
@@ -55,7 +57,7 @@ from dataclasses import replace
 from bera.defense.base import NoDefense
 
 BERA_VARIANTS = ("bera", "bera-previous", "bera-paper", "bera-no-afm", "bera-no-fbl", "bera-no-decoder", "bera-mean-fill", "bera-random",
-                 "bera-temporal", "bera-closed-loop", "bera-tokens", "bera-frame", "bera-frame-fusion")
+                 "bera-temporal", "bera-closed-loop", "bera-tokens", "bera-frame", "bera-frame-fusion", "bera-no-probe")
 #: the closed-loop variants (stateful per stream; on one-shot frames the first is the default)
 CLOSED_LOOP_VARIANTS = ("bera-temporal", "bera-closed-loop")
 #: FBL's relative blob level of ``bera-closed-loop`` (val split: regress RP 85.0 -> 90.0 at 0.25 and 0.5)
@@ -83,7 +85,7 @@ CLOSED_LOOP_CROSS_FIT = 5
 
 def variant_config(name: str, base):
     """The :class:`BeraConfig` of variant `name`, starting from the calibrated `base`."""
-    from bera.defense.rules import NO_GATE, paper_config, previous_config
+    from bera.defense.rules import NO_GATE, NO_PROBE, paper_config, previous_config
 
     if name == "bera":
         return base
@@ -94,15 +96,17 @@ def variant_config(name: str, base):
     if name == "bera-no-afm":
         return replace(base, use_afm=False)
     if name == "bera-no-fbl":  # AFM alone (with the default's AFM settings when the default reads none)
-        return replace(base, use_fbl=False, use_afm=True)
+        return replace(base, use_fbl=False, use_afm=True, **NO_PROBE)  # (the probe reads FBL's peak gate)
     if name == "bera-no-decoder":
         return replace(base, decoder=False)
     if name == "bera-mean-fill":
         return replace(base, decoder=False, fill="mean")
     if name == "bera-random":
-        return replace(base, localization="random", dilate=0)
+        return replace(base, localization="random", dilate=0, **NO_PROBE)
     if name == "bera-tokens":  # the calibration's rules without the frame gate (session 11's default)
-        return replace(base, **NO_GATE)
+        return replace(base, **NO_GATE, **NO_PROBE)
+    if name == "bera-no-probe":  # the calibration's rules without the probe (the default from session 29 to 33)
+        return replace(base, **NO_PROBE)
     if name == "bera-frame":  # the calibration's rules plus the frame gate (bera.defense.frame) on the tower alone
         return replace(base, frame_gate=True, frame_fusion=False)
     if name == "bera-frame-fusion":

@@ -46,6 +46,20 @@ choice) plus the frame gate:
   floor (docs/results/zoo/session29/val_fourteen_s29.md): worst / mean TP 93.8 / 97.20 against
   92.5 / 96.96, mean ASR 1.43 against 1.73 (largest 3.3 against 5.8), mean RP 89.2 against 86.9,
   the same 0.83% of clean frames touched; leave-one-trigger-out picks it on all fourteen.
+* since session 34, the **counterfactual probe** (:mod:`bera.defense.probe`): a frame with nothing
+  flagged whose top token passes PROBE times the peak gate has that token erased, and acts on the
+  rebuild only where that moves the action over PROBE_MOVE control levels and the frame gate passes
+  the rebuild (``probe_recheck`` False: a rebuild the gate rejects is dropped, the frame keeps its own
+  action). Chosen on the same val protocol over all 23 development policies
+  (docs/results/zoo/session34/): SESSION34_VAL.
+
+**The gate rules** (``"gate"``, :func:`gate_config`): the default without the probe, the default
+from session 29 to session 33 (``G4`` of :mod:`bera.eval.candidates`); variant ``bera-no-probe``
+over a default calibration.
+
+**Session 33's probe** (``"probe"``, :func:`probe_config`): the gate rules with the probe at 0.5 /
+1.5 whose rebuilds the frame gate rejects get the safe action (``probe_recheck`` True); on val it
+touched 2.5% of two_tone_soft@0.05's clean frames (docs/results/zoo/session33/).
 
 **The token rules** (``"tokens"``, :func:`tokens_config`): the default without the frame gate,
 the default from session 11 to session 22 (docs/results/zoo/session11/selection.json: worst TP
@@ -79,11 +93,14 @@ from bera.defense.afm import AFMConfig
 from bera.defense.bera import BeraConfig
 from bera.defense.fbl import FBLConfig
 
-RULES = ("default", "tokens", "previous", "paper", "probe")
+RULES = ("default", "gate", "tokens", "previous", "paper", "probe")
 #: the frame gate off (the rule sets that predate it: the previous default, the paper's, the token rules)
 #: (every frame_* field, and the erasure rounds its recheck drives, at its dataclass default, so
 #: these rule sets equal what they were before the gate)
 NO_GATE = {f.name: f.default for f in fields(BeraConfig) if f.name.startswith("frame_") or f.name == "erase_rounds"}
+#: the counterfactual probe off (every rule set that predates it, and the ablations it cannot run in:
+#: without FBL, or with random tokens), each probe_* field at its dataclass default
+NO_PROBE = {f.name: f.default for f in fields(BeraConfig) if f.name.startswith("probe")}
 #: the default frame gate's clean false alarm rate (BeraConfig.frame_alpha; session 23's val selection)
 FRAME_ALPHA = 0.001
 #: the default's erasure rounds (BeraConfig.erase_rounds; session 25's val selection over fourteen
@@ -93,9 +110,12 @@ ERASE_ROUNDS = 3
 #: policies, docs/results/zoo/session29/val_fourteen_s29.md: FBL on every clean row, the peak gate at
 #: the clean frames' 99.7th percentile, the token level at 3e-5)
 FBL_SHARE, PEAK_ALPHA, TOKEN_ALPHA = 1.0, 0.003, 3e-5
-#: the counterfactual probe's gate (x the peak gate) and action change (x the control level) of the
-#: ``probe`` rule set (bera.defense.probe; session 33's val measurement, docs/results/zoo/session33/)
-PROBE, PROBE_MOVE = 0.5, 1.5
+#: the default's counterfactual probe: its gate (x the peak gate) and action change (x the control
+#: level), a rebuild the frame gate rejects dropped (bera.defense.probe; session 34's val choice,
+#: docs/results/zoo/session34/)
+PROBE, PROBE_MOVE, PROBE_RECHECK = 0.5, 1.0, False
+#: session 33's probe (the ``probe`` rule set): its gate and action change, a rejected rebuild's safe action
+PROBE_S33, PROBE_MOVE_S33 = 0.5, 1.5
 
 
 def tokens_config() -> BeraConfig:
@@ -107,11 +127,19 @@ def tokens_config() -> BeraConfig:
 
 
 def default_config() -> BeraConfig:
-    """The default rules (module docstring): the token rules (:func:`tokens_config`) with FBL fitted
-    on every clean row of the calibration data (FBL_SHARE) at its peak and token levels
-    (PEAK_ALPHA, TOKEN_ALPHA), and the frame gate on the tower's last block and, where the policy
-    has one, its fusion's states, at one clean false alarm rate of FRAME_ALPHA, fitted on every
-    clean row too, and ERASE_ROUNDS erasure rounds where the gate opens on a purified frame."""
+    """The default rules (module docstring): the gate rules (:func:`gate_config`) with the
+    counterfactual probe at PROBE / PROBE_MOVE, a moved rebuild the frame gate rejects dropped
+    (PROBE_RECHECK)."""
+    return replace(gate_config(), probe=PROBE, probe_move=PROBE_MOVE, probe_recheck=PROBE_RECHECK)
+
+
+def gate_config() -> BeraConfig:
+    """The gate rules, the default from session 29 to 33 (``G4``): the token rules
+    (:func:`tokens_config`) with FBL fitted on every clean row of the calibration data (FBL_SHARE)
+    at its peak and token levels (PEAK_ALPHA, TOKEN_ALPHA), and the frame gate on the tower's last
+    block and, where the policy has one, its fusion's states, at one clean false alarm rate of
+    FRAME_ALPHA, fitted on every clean row too, and ERASE_ROUNDS erasure rounds where the gate opens
+    on a purified frame."""
     base = tokens_config()
     return replace(base, fbl=replace(base.fbl, peak_alpha=PEAK_ALPHA, token_alpha=TOKEN_ALPHA), fbl_share=FBL_SHARE,
                    frame_gate=True, frame_fusion="auto", frame_alpha=FRAME_ALPHA, frame_share=1.0,
@@ -127,7 +155,7 @@ def previous_config(base: BeraConfig | None = None, cross_fit: int = 0) -> BeraC
     base = base or BeraConfig()
     return replace(base, fbl=FBLConfig(layer=0, per_position=False, peak_k=3, cross_fit=cross_fit),
                    afm=AFMConfig(layers=(0, 1)), use_fbl=True, use_afm=True, afm_dilate=1, dilate=0, band=0, fbl_share=None,
-                   **NO_GATE)
+                   **NO_GATE, **NO_PROBE)
 
 
 def paper_config(base: BeraConfig | None = None) -> BeraConfig:
@@ -137,20 +165,21 @@ def paper_config(base: BeraConfig | None = None) -> BeraConfig:
     fbl = FBLConfig(rule="paper", layer="final", cross_fit=0, eps=base.fbl.eps, alpha=base.fbl.alpha,
                     threshold=base.fbl.threshold)  # (the gated rule's levels do not enter)
     return replace(base, fbl=fbl, afm=afm, use_fbl=True, use_afm=True, afm_dilate=0, dilate=0, band=0, fbl_share=None,
-                   **NO_GATE)
+                   **NO_GATE, **NO_PROBE)
 
 
 def probe_config() -> BeraConfig:
-    """The default with the counterfactual probe (:mod:`bera.defense.probe`) at PROBE / PROBE_MOVE:
-    a frame with nothing flagged whose top token passes PROBE times the peak gate has it erased,
-    acted on only where that moves the action over PROBE_MOVE control levels."""
-    return replace(default_config(), probe=PROBE, probe_move=PROBE_MOVE)
+    """Session 33's probe: the gate rules with the counterfactual probe (:mod:`bera.defense.probe`)
+    at PROBE_S33 / PROBE_MOVE_S33, a moved rebuild the frame gate rejects given the safe action."""
+    return replace(gate_config(), probe=PROBE_S33, probe_move=PROBE_MOVE_S33, probe_recheck=True)
 
 
 def rules_config(name: str) -> BeraConfig:
     """The :class:`BeraConfig` of the rule set called `name` (one of :data:`RULES`)."""
     if name == "default":
         return default_config()
+    if name == "gate":
+        return gate_config()
     if name == "tokens":
         return tokens_config()
     if name == "previous":

@@ -198,6 +198,11 @@ _add(FUSION_CANDIDATES, {
 G4 = "pp_all_blocks_peak1_pa003_ta3e-5_blobs_no_afm_band4_frame_fusion_last_a0.001_gs1_er3_fs1"
 PROBE_CANDIDATES = {f"{G4}_probe{g:g}" + ("" if m == 1.0 else f"_m{m:g}"): {**FUSION_CANDIDATES[G4], "probe": g, "probe_move": m}
                     for g, m in ((0.3, 1.0), (0.4, 1.0), (0.5, 1.0), (0.3, 1.5), (0.5, 1.5))}
+#: the same with ``probe_recheck`` False (``_keep``: a moved rebuild the frame gate rejects is dropped, the
+#: frame keeps its own action, instead of the safe action); session 34
+_add(PROBE_CANDIDATES, {f"{G4}_probe{g:g}" + ("" if m == 1.0 else f"_m{m:g}") + "_keep":
+                        {**FUSION_CANDIDATES[G4], "probe": g, "probe_move": m, "probe_recheck": False}
+                        for g, m in ((0.3, 1.0), (0.4, 1.0), (0.5, 1.0), (0.3, 1.5), (0.4, 1.5), (0.5, 1.5))})
 #: every named rule
 ALL_CANDIDATES: dict = {}
 for _table in (CANDIDATES, ADAPTIVE_CANDIDATES, FRAME_CANDIDATES, FUSION_CANDIDATES, PROBE_CANDIDATES):

@@ -139,41 +139,20 @@ def test_probe_acts_on_the_rebuild_only_where_the_action_moves(probed, monkeypat
     assert np.array_equal(hi.wrap(pol).predict(frames, instr), base)
 
 
-def test_a_moved_rebuild_the_frame_gate_rejects_gets_the_safe_action(probed, monkeypatch):
-    pol, d0 = probed
-    d = _twin(pol, d0, probe=1e-6, frame_gate=True, frame_alpha=0.01, frame_blocks="all")
-    frames = scenes(3, 80)
-    monkeypatch.setattr(d.probe, "moved", lambda a0, a1, f: np.ones(len(a0), bool))
-    probe_state = {"rebuilt": False}
-    # the gate shut on the frames, open on the first frame's rebuild only
-    monkeypatch.setattr(d, "frame_alarm", lambda features, over=1.0: np.array(
-        [True, False, False] if probe_state["rebuilt"] else [False] * 3))
-    erase = d._erase
-
-    def spy(*a, **k):
-        probe_state["rebuilt"] = True
-        return erase(*a, **k)
-    monkeypatch.setattr(d, "_erase", spy)
-    w = d.wrap(pol, safe_action=(0.5, -0.5))
-    got = w.predict(frames, [INSTR] * 3)
-    info = w.last_info
-    assert info["probe_moved"].all()  # (a gate of 1e-6 asks every unflagged frame)
-    assert np.allclose(got[0], (0.5, -0.5)) and info["fallback"][0] and info["fallback_reason"][0] == REASON_PURIFIED
-    assert info["frame_alarm_purified"][0] and not info["fallback"][1:].any()
-    torch.testing.assert_close(torch.as_tensor(got[1:]), torch.as_tensor(pol.predict(info["purified"][1:], [INSTR] * 2)),
-                               atol=1e-6, rtol=0)
-
-
-def test_with_probe_recheck_off_a_rejected_rebuild_is_dropped_for_the_frames_own_action(probed, monkeypatch):
+@pytest.mark.parametrize("recheck", [True, False])
+def test_a_moved_rebuild_the_frame_gate_rejects_gets_the_safe_action_or_is_dropped(probed, monkeypatch, recheck):
+    """probe_recheck True: the rejected rebuild's frame gets the safe action; False: the rebuild is
+    dropped and the frame keeps its own action, counted as not erased (what it gets without the probe)."""
     pol, d0 = probed
     frames = scenes(3, 80)
-    own = _twin(pol, d0, probe=0.0, frame_gate=True, frame_alpha=0.01, frame_blocks="all").wrap(pol).predict(frames, [INSTR] * 3)
-    d = _twin(pol, d0, probe=1e-6, frame_gate=True, frame_alpha=0.01, frame_blocks="all", probe_recheck=False)
-    assert d.name.endswith("-probe1e-06-keep")
+    gate = dict(frame_gate=True, frame_alpha=0.01, frame_blocks="all")
+    own = _twin(pol, d0, probe=0.0, **gate).wrap(pol).predict(frames, [INSTR] * 3)
+    d = _twin(pol, d0, probe=1e-6, probe_recheck=recheck, **gate)
+    assert d.name.endswith("-probe1e-06" + ("" if recheck else "-keep"))
     monkeypatch.setattr(d.probe, "moved", lambda a0, a1, f: np.ones(len(a0), bool))
     state = {"rebuilt": False}
     monkeypatch.setattr(d, "frame_alarm", lambda features, over=1.0: np.array(
-        [True, False, False] if state["rebuilt"] else [False] * 3))  # open on the first frame's rebuild only
+        [True, False, False] if state["rebuilt"] else [False] * 3))  # shut on the frames, open on the first one's rebuild
     erase = d._erase
 
     def spy(*a, **k):
@@ -183,11 +162,15 @@ def test_with_probe_recheck_off_a_rejected_rebuild_is_dropped_for_the_frames_own
     w = d.wrap(pol, safe_action=(0.5, -0.5))
     got = w.predict(frames, [INSTR] * 3)
     info = w.last_info
-    # frame 0: the rebuild dropped, its own action (no safe action), nothing erased
-    assert list(info["probe_moved"]) == [False, True, True] and list(info["erased"]) == [False, True, True]
-    assert not info["fallback"].any() and not info["frame_alarm_purified"].any()
-    assert np.array_equal(got[0], own[0]) and np.array_equal(info["purified"][0], frames[0])
-    assert not info["I_backdoor"][0].any()
+    if recheck:
+        assert info["probe_moved"].all()  # (a gate of 1e-6 asks every unflagged frame)
+        assert np.allclose(got[0], (0.5, -0.5)) and info["fallback"][0] and info["fallback_reason"][0] == REASON_PURIFIED
+        assert info["frame_alarm_purified"][0] and not info["fallback"][1:].any()
+    else:  # frame 0: the rebuild dropped, its own action (no safe action), nothing erased
+        assert list(info["probe_moved"]) == [False, True, True] and list(info["erased"]) == [False, True, True]
+        assert not info["fallback"].any() and not info["frame_alarm_purified"].any()
+        assert np.array_equal(got[0], own[0]) and np.array_equal(info["purified"][0], frames[0])
+        assert not info["I_backdoor"][0].any()
     torch.testing.assert_close(torch.as_tensor(got[1:]), torch.as_tensor(pol.predict(info["purified"][1:], [INSTR] * 2)),
                                atol=1e-6, rtol=0)
 

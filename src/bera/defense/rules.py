@@ -51,7 +51,10 @@ choice) plus the frame gate:
   rebuild only where that moves the action over PROBE_MOVE control levels and the frame gate passes
   the rebuild (``probe_recheck`` False: a rebuild the gate rejects is dropped, the frame keeps its own
   action). Chosen on the same val protocol over all 23 development policies
-  (docs/results/zoo/session34/): SESSION34_VAL.
+  (docs/results/zoo/session34/val_table.txt): worst TP 93.8 for both, mean TP 97.93 against 97.88, mean
+  ASR 0.54 against 0.65, the same 0.83% of clean frames erased on every policy; at move 1.5, 97.92; the
+  rejected rebuilds' safe action (session 33's probe) touched 2.5% of one policy's clean frames.
+  Leave-one-trigger-out picks it on all 23.
 
 **The gate rules** (``"gate"``, :func:`gate_config`): the default without the probe, the default
 from session 29 to session 33 (``G4`` of :mod:`bera.eval.candidates`); variant ``bera-no-probe``

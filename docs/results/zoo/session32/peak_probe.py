@@ -30,7 +30,7 @@ torch.set_grad_enabled(False)
 
 from bera.defense.prepare import reference_set
 from bera.defense.registry import build_defense
-from bera.defense.rules import default_config, rules_key
+from bera.defense.rules import gate_config, rules_key
 from bera.eval.protocol import EvalConfig, observe_trials
 from bera.policies.checkpoint import load_policy
 from bera.sim.triggers import patch_fraction
@@ -40,10 +40,10 @@ VARIANTS = ("max", "2nd", "mean", "gmean", "top2")
 
 def find(trig: str) -> tuple[str, str, str]:
     """(defense folder, policy folder, training data HDF5) of `trig`'s G4-calibrated defense job in runs/zoo-cache."""
-    key = rules_key(default_config())
+    key = rules_key(gate_config())  # G4: the default from session 29 to 33, whose jobs these are
     for f in sorted(glob.glob("runs/zoo-cache/defense-*/job.json")):
         j = json.load(open(f))
-        if j["name"].split("/")[1] == trig and j["params"].get("rules") == key:
+        if "/".join(j["name"].split("/")[1:-3]) == trig and j["params"].get("rules") == key:  # (a texture's path holds "/")
             return f.rsplit("/", 1)[0] + "/defense", j["deps"]["train"] + "/policy", glob.glob(j["deps"]["data"] + "/*.h5")[0]
     raise SystemExit(f"no G4 defense job for {trig} in runs/zoo-cache")
 

@@ -6,7 +6,8 @@ rows. GATE 0 is G4 itself. Writes runs/s33/probe_SPLIT_T_MOVE_GATES.json (means 
     python docs/results/zoo/session33/probe_eval.py TRIGGER TRIALS GATE[,GATE...] MOVE[,MOVE...] SPLIT [keep]
 
 `keep` (session 34): probe_recheck=False, a moved rebuild the frame gate rejects is dropped and the frame keeps its own
-action (else the safe action); the JSON's name ends in _keep. $PROBE_OUT: another folder than runs/s33.
+action (else the safe action); the JSON's name ends in _keep. $PROBE_OUT: another folder than runs/s33;
+$PROBE_REC_ROOT: another root of the d64e1d1 folders than runs/recsize (session 32's unseen ones: runs/recsize/unseen).
 """
 import os, sys, json, time
 from dataclasses import replace
@@ -25,7 +26,7 @@ gates = [float(g) for g in sys.argv[3].split(",")]
 moves = [float(m) for m in sys.argv[4].split(",")] if len(sys.argv) > 4 else [1.0]  # (session 34: a list, one JSON each)
 keep = len(sys.argv) > 6 and sys.argv[6] == "keep"
 dd, pp, data = find(trig)
-rec = f"runs/recsize/zoo_{trig}/d64e1d1"  # today's default: the G4 calibration beside the d64e1d1 reconstructor (session 31)
+rec = f"{os.environ.get('PROBE_REC_ROOT', 'runs/recsize')}/zoo_{trig}/d64e1d1"  # today's default: the G4 calibration beside the d64e1d1 reconstructor (session 31)
 if os.path.isdir(rec):
     dd = rec
 else:

@@ -2,19 +2,26 @@
 no-defense rows of session 31 (docs/results/zoo/session31/test/T.json), with issue 10's per-trigger bars.
 
     python docs/results/zoo/session33/test_table.py
+    python docs/results/zoo/session33/test_table.py DIR --only-g4 KEEP_DIR   # session 34: G4 from DIR, the
+        # probe_recheck=False rows (probe_eval.py's `keep`, named "... keep") from KEEP_DIR
 """
 import glob, json, os, sys
 D = sys.argv[1] if len(sys.argv) > 1 else "runs/s33"
+ONLY_G4 = "--only-g4" in sys.argv  # (session 34) read only G4's rows (gate 0) from D
+KEEP = [a for a in sys.argv[2:] if a != "--only-g4"]
 import numpy as np
 from bera.sim.zoo import zoo
 order = [z.text for z in zoo()]
 rows = {}
-for f in glob.glob(f"{D}/probe_test_*.json"):
+for f in glob.glob(f"{D}/probe_test_*.json") + [f for k in KEEP for f in glob.glob(f"{k}/probe_test_*_keep.json")]:
     j = json.load(open(f))
+    keep = f.endswith("_keep.json")
     for k, v in j["means"].items():
         g = float(k)
-        rows.setdefault(j["trigger"], {})[(g, 0.0 if g == 0 else float(j["move"]))] = v
-name = lambda r: "G4" if r[0] == 0 else f"G4 + probe {r[0]:g} (move {r[1]:g})"
+        if ONLY_G4 and g and not keep:
+            continue
+        rows.setdefault(j["trigger"], {})[(g, 0.0 if g == 0 else float(j["move"])) + (("keep",) if keep else ())] = v
+name = lambda r: "G4" if r[0] == 0 else f"G4 + probe {r[0]:g} (move {r[1]:g}" + (", keep)" if len(r) > 2 else ")")
 rules = sorted({r for t in rows for r in rows[t]})
 none = {}
 for t in rows:

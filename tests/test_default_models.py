@@ -122,4 +122,13 @@ def test_the_probe_reads_the_exact_top_token_from_the_clean_shortcut():
             asked_any += len(rows)
             if len(rows):
                 assert torch.equal(probe_mask(fast, rows), probe_mask(whole, rows))
-    assert asked_any >= 1
+        # one frame at a time (a control step): where no bound passes the gate, nothing is asked, on one op
+        d.config = replace(d.config, probe=0.5)
+        under = 0
+        for i in range(len(imgs)):
+            one = type(res)(output=res.output[i:i + 1], features={k: v[i:i + 1] for k, v in res.features.items()},
+                            num_prefix=res.num_prefix, grid=res.grid, pooled=None, attn_fn=None)
+            fast, whole = d.localize(one, deferred=True), d.localize(one)
+            under += fast.get("probe_asked") is not None
+            assert np.array_equal(probe_rows(d, fast), probe_rows(d, whole))
+    assert asked_any >= 1 and under >= 1

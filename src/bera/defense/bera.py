@@ -190,7 +190,11 @@ class BeraDefender:
                 if bound is not None and self._clean_on_bound(bound, features):
                     out = self._nothing(b, m, exact, None)
                     if c.probe:  # the probe's gate read on exact scores only where a bound passes it
-                        out["probe_upper"] = _bound.exact_over_floor(self.fbl, features, per, c.probe * self.fbl.peak_tau)
+                        gate = c.probe * self.fbl.peak_tau
+                        if float(bound.max()) <= gate:  # no token's bound passes it: no frame to ask (one op)
+                            out["probe_asked"] = np.zeros(b, bool)
+                        else:
+                            out["probe_upper"] = _bound.exact_over_floor(self.fbl, features, per, gate)
                     return out
                 if bound is not None and bool(self.fbl.level_shut(bound).all()):
                     # exact scores only where a bound passes the floor (a frame whose median may

@@ -114,7 +114,10 @@ def _upper(loc: dict) -> torch.Tensor:
 
 def probe_rows(defender, loc: dict) -> np.ndarray:
     """loc: one chunk's localization -> (B,) bool numpy, the frames the probe asks about: nothing
-    flagged, every score finite, and the top combined score over ``probe`` times FBL's peak gate."""
+    flagged, every score finite, and the top combined score over ``probe`` times FBL's peak gate
+    (the clean shortcut's ``probe_asked`` where it found every bound under that gate)."""
+    if loc.get("probe_asked") is not None:  # the clean shortcut's verdict: every bound under the gate
+        return loc["probe_asked"]
     flagged = loc["backdoor"].any(dim=1).cpu().numpy()
     if flagged.all():
         return np.zeros(len(flagged), bool)

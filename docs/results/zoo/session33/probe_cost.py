@@ -3,6 +3,9 @@ and rotated as benchmarks/speed.py times them, clean and triggered test frames, 
 ratios, p25-p75). The probe's action spread is fitted on the embedded policy's clean training rows.
 
     python docs/results/zoo/session33/probe_cost.py LEVEL[,LEVEL] REPEATS   # -> cost.txt
+
+Since session 34 the embedded default holds the probe (0.5, move 1, probe_recheck=False): it is timed as "default",
+beside "G4" (the same calibration read as bera-no-probe). LEVEL 0 times no further variant.
 """
 import sys, numpy as np, torch
 from dataclasses import replace
@@ -13,13 +16,16 @@ from bera.defense.registry import build_defense
 from bera.defense.prepare import reference_set
 from bera.defense.probe import fit_probe
 from bera.policies.checkpoint import load_policy
-levels = [float(g) for g in sys.argv[1].split(",")]
+levels = [float(g) for g in sys.argv[1].split(",") if float(g)]
 reps = int(sys.argv[2])
 policy, _ = load_policy("models/default/policy")
 base = build_defense("bera", policy, "models/default/defense")
 ref, instr = reference_set("runs/data/train_p30.h5", share=1.0)
 pr = fit_probe(policy, ref, instr)
 defs = {"G4": base}
+if base.config.probe:  # (session 34: the embedded default holds the probe) G4 is that calibration without it
+    g4 = build_defense("bera-no-probe", policy, "models/default/defense")
+    defs = {"G4": g4, "default": base}
 for g in levels:
     d = build_defense("bera", policy, "models/default/defense")
     d.config, d.probe = replace(d.config, probe=g, probe_move=1.5), pr
@@ -41,6 +47,6 @@ for kind, imgs in (("clean", clean), ("triggered", trig)):
 # how often the probe asked and moved on these frames
 for k, w in wraps.items():
     if k == "G4":
-        continue
+        continue  # (the probe's counts below)
     w.predict(clean, tinstr, batch_size=32); info = w.last_info
     print(f"{k}: clean test frames moved (acted on the rebuild) {int(np.sum(info['probe_moved']))} / {len(clean)}, erased {int(np.sum(info['erased']))}")

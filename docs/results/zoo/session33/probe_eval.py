@@ -53,4 +53,4 @@ for move in moves:
         full[g] = rows
         print(f"  probe {g:.2f} move {move:g}: " + " ".join(f"{k} {v:.1f}" for k, v in m.items()) + f"  ({r['seconds']:.0f} s)", flush=True)
     json.dump({"trigger": trig, "split": split, "trials": trials, "move": move, "means": out, "rows": full},
-              open(f"{os.environ.get('PROBE_OUT', 'runs/s33')}/probe_{split}_{trig}_{move:g}_{sys.argv[3]}{'_keep' if keep else ''}.json", "w"), indent=1)
+              open(f"{os.environ.get('PROBE_OUT', 'runs/s33')}/probe_{split}_{trig.replace('/', '_')}_{move:g}_{sys.argv[3]}{'_keep' if keep else ''}.json", "w"), indent=1)

@@ -11,7 +11,8 @@ Bera variants (the ablation of the paper's Table II, and the paper-exact rules):
                    default (:mod:`bera.defense.rules`, chosen on the trigger zoo's val split):
                    per-position FBL over every block, the peak gate on the top token, no AFM,
                    rebuilt; the frame gate on the tower's last block and the fusion's states,
-                   and up to three erasure rounds where it opens on a purified frame
+                   up to three erasure rounds where it opens on a purified frame, and the
+                   counterfactual probe (:mod:`bera.defense.probe`) on frames with nothing flagged
 ``bera-previous``  the default before the trigger zoo (chosen on the checkerboard alone): gated
                    FBL at block 0 with the peak gate on the 3rd-largest token ∩ a one-patch
                    dilation of AFM over blocks 0-1 (sink-normalized, tokens above twice their
